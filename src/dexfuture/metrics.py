@@ -1,0 +1,345 @@
+"""Tracking errors, the failure rule and episode metrics (DESIGN §6).
+
+Per control step, :func:`tracking_errors` compares the live state with the reference frame the env is
+tracking. :func:`failed` applies the failure thresholds (:class:`FailureThresholds`), and
+:class:`EpisodeMetrics` accumulates, for a batch of N vectorised envs, the per-episode metrics the
+paper reports: success (SR), ``E_t`` (cm, tool + object position), ``E_r`` (deg, tool + object
+rotation), ``E_j`` (cm, non-tip hand links) and ``E_ft`` (cm, fingertips) — each the mean over *all*
+tracked steps of the episode, not only the last one. :func:`summarize` / :func:`group_by_task` turn
+per-episode rows into tables.
+
+Step counting: an env's *step index* is the number of updates it received since its episode started
+(0 for the first step after reset). Failures count only from step index ``grace_steps`` (default 8)
+on, i.e. the first 8 steps of an episode can never fail.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterable, Mapping, Sequence
+from dataclasses import dataclass, replace
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+
+from dexfuture.geometry.rotations import quat_angle, quat_conj, quat_mul, quat_normalize
+from dexfuture.sim.hands.base import TIP_ORDER
+from dexfuture.targets import LiveState, Reference
+
+if TYPE_CHECKING:
+    from dexfuture.sim.hands import Hand
+
+GRACE_STEPS = 8
+SUCCESS_MARGIN_STEPS = 4  # success = reaching the end of the reference minus 4 steps
+TRAIN_THRESHOLD_FACTOR = 1.5
+
+#: Keys of the :func:`tracking_errors` dict and their per-sample shapes (after the batch dims).
+ERROR_SHAPES: dict[str, tuple[int, ...]] = {
+    "entity_pos_err": (2,),
+    "entity_rot_err": (2,),
+    "tip_err": (2, 5),
+    "link_err": (2, 28),
+    "wrist_pos_err": (2,),
+    "wrist_rot_err": (2,),
+    "level1_err": (2,),
+    "level2_err": (2,),
+    "non_tip_err": (2,),
+}
+
+
+def _rot_err(q_ref: np.ndarray, q_cur: np.ndarray) -> np.ndarray:
+    """Geodesic angle (rad, [0, π]) between orientations; via the relative quaternion, which stays
+    accurate near zero (``arccos`` of the dot product does not)."""
+    return quat_angle(quat_mul(quat_normalize(q_cur), quat_conj(quat_normalize(q_ref))))
+
+
+def tracking_errors(reference: Reference | LiveState, live: LiveState, hands: Sequence[Hand]) -> dict:
+    """Per-step tracking errors of the live state w.r.t. the reference (batched over ``...``).
+
+    Args:
+        reference: the reference frame being tracked (``tip_entity_dist`` is not used).
+        live: the current simulator state, batch broadcastable with the reference's.
+        hands: ``(hand_right, hand_left)``; their ``tip_indices`` / ``level1_links`` /
+            ``level2_links`` / ``non_tip_links`` select the link groups.
+
+    Returns:
+        dict of float64 arrays (m and rad):
+
+        - ``entity_pos_err (..., 2)``, ``entity_rot_err (..., 2)``: the hand's entity (0 tool, 1 object)
+        - ``tip_err (..., 2, 5)``: fingertip position errors in TIP_ORDER (thumb, index, middle, ring, pinky)
+        - ``link_err (..., 2, 28)``: all links, link 0 = wrist
+        - ``wrist_pos_err (..., 2)``, ``wrist_rot_err (..., 2)``
+        - ``level1_err (..., 2)``, ``level2_err (..., 2)``, ``non_tip_err (..., 2)``: mean link error
+          over each hand's level-1 links, level-2 links and non-tip links (1..27 minus the tips)
+    """
+    if len(hands) != 2:
+        raise ValueError(f"hands must be (right, left), got {len(hands)}")
+    f8 = np.float64
+    link_err = np.linalg.norm(
+        np.asarray(reference.link_pos, dtype=f8) - np.asarray(live.link_pos, dtype=f8), axis=-1
+    )
+
+    def per_hand(fn) -> np.ndarray:
+        return np.stack([fn(link_err[..., h, :], hand) for h, hand in enumerate(hands)], axis=-1)
+
+    tip_err = np.stack([link_err[..., h, list(hand.tip_indices)] for h, hand in enumerate(hands)], axis=-2)
+    errors = {
+        "entity_pos_err": np.linalg.norm(
+            np.asarray(reference.entity_pos, dtype=f8) - np.asarray(live.entity_pos, dtype=f8), axis=-1
+        ),
+        "entity_rot_err": _rot_err(reference.entity_quat, live.entity_quat),
+        "tip_err": tip_err,
+        "link_err": link_err,
+        "wrist_pos_err": np.linalg.norm(
+            np.asarray(reference.wrist_pos, dtype=f8) - np.asarray(live.wrist_pos, dtype=f8), axis=-1
+        ),
+        "wrist_rot_err": _rot_err(reference.wrist_quat, live.wrist_quat),
+        "level1_err": per_hand(lambda e, hand: e[..., list(hand.level1_links)].mean(-1)),
+        "level2_err": per_hand(lambda e, hand: e[..., list(hand.level2_links)].mean(-1)),
+        "non_tip_err": per_hand(lambda e, hand: e[..., list(hand.non_tip_links)].mean(-1)),
+    }
+    return errors
+
+
+@dataclass(frozen=True)
+class FailureThresholds:
+    """Failure thresholds (m, rad) of DESIGN §6; an error strictly above its threshold fails.
+
+    Test mode (:meth:`test`, the evaluation setting): entity position 0.058 m, entity rotation 87°;
+    fingertips thumb 0.04, index 0.045, middle 0.05, ring 0.06, pinky 0.06 m, each ÷ 0.7; the *mean*
+    error of the level-1 links (MCP bodies + thumb CMC) 0.07 / 0.7 m and of the level-2 links (PIP/DIP
+    + thumb MCP/IP) 0.08 / 0.7 m. Tips are named by finger: DESIGN lists the reward's tip terms as
+    thumb/index/middle/pinky/ring, the thresholds "4/4.5/5/6/6 cm" — ring and pinky share 6 cm, so
+    both orders give the same mapping. Train mode (:meth:`train`) multiplies every threshold by a
+    factor (default 1.5) so early policies are not cut off too soon.
+    """
+
+    entity_pos: float = 0.058
+    entity_rot: float = float(np.deg2rad(87.0))
+    tip_thumb: float = 0.04 / 0.7
+    tip_index: float = 0.045 / 0.7
+    tip_middle: float = 0.05 / 0.7
+    tip_ring: float = 0.06 / 0.7
+    tip_pinky: float = 0.06 / 0.7
+    level1: float = 0.07 / 0.7
+    level2: float = 0.08 / 0.7
+    grace_steps: int = GRACE_STEPS
+
+    @classmethod
+    def test(cls) -> FailureThresholds:
+        """Evaluation thresholds (DESIGN §6 test mode)."""
+        return cls()
+
+    @classmethod
+    def train(cls, factor: float = TRAIN_THRESHOLD_FACTOR) -> FailureThresholds:
+        """Training thresholds: the test thresholds × ``factor`` (looser for ``factor > 1``)."""
+        return cls.test().scaled(factor)
+
+    def scaled(self, factor: float) -> FailureThresholds:
+        """All distance/angle thresholds × ``factor`` (grace unchanged)."""
+        if factor <= 0:
+            raise ValueError(f"threshold factor must be positive, got {factor}")
+        names = ("entity_pos", "entity_rot", *(f"tip_{f}" for f in TIP_ORDER), "level1", "level2")
+        return replace(self, **{n: getattr(self, n) * factor for n in names})
+
+    @property
+    def tips(self) -> np.ndarray:
+        """``(5,)`` tip thresholds in TIP_ORDER (thumb, index, middle, ring, pinky)."""
+        return np.array([getattr(self, f"tip_{f}") for f in TIP_ORDER])
+
+    def tip_by_finger(self) -> dict[str, float]:
+        return {f: getattr(self, f"tip_{f}") for f in TIP_ORDER}
+
+
+def failure_terms(errors: Mapping[str, np.ndarray], thresholds: FailureThresholds) -> dict[str, np.ndarray]:
+    """Which criterion fails, per hand: ``{criterion: (..., 2) bool}`` (``tip``: any of the 5 tips)."""
+    return {
+        "entity_pos": np.asarray(errors["entity_pos_err"]) > thresholds.entity_pos,
+        "entity_rot": np.asarray(errors["entity_rot_err"]) > thresholds.entity_rot,
+        "tip": np.any(np.asarray(errors["tip_err"]) > thresholds.tips, axis=-1),
+        "level1": np.asarray(errors["level1_err"]) > thresholds.level1,
+        "level2": np.asarray(errors["level2_err"]) > thresholds.level2,
+    }
+
+
+def failed(
+    errors: Mapping[str, np.ndarray], thresholds: FailureThresholds, step: int | np.ndarray | None = None
+) -> np.ndarray:
+    """``(...)`` bool: any hand fails any criterion (entity pos/rot, any tip, level-1 mean, level-2 mean).
+
+    With ``step`` (int or ``(...)`` step indices since the episode start) the grace rule applies:
+    nothing fails while ``step < thresholds.grace_steps``. Without it, the raw per-step test.
+    """
+    terms = failure_terms(errors, thresholds)
+    out = np.zeros(np.shape(terms["entity_pos"])[:-1], dtype=bool)
+    for v in terms.values():
+        out = out | np.any(v, axis=-1)
+    if step is not None:
+        out = out & (np.asarray(step) >= thresholds.grace_steps)
+    return out
+
+
+class EpisodeMetrics:
+    """Accumulates per-episode metrics for ``num_envs`` vectorised envs.
+
+    Call :meth:`update` once per control step with that step's :func:`tracking_errors` (leading axis
+    ``(N,)``) and the mask of envs that are running. An env's episode ends at its first failure (after
+    the grace steps): that step's errors are included, later updates for the env are ignored until
+    :meth:`reset`. :meth:`finish` returns the metrics as ``(N,)`` arrays; :meth:`rows` as one dict per
+    env for :func:`summarize`.
+    """
+
+    def __init__(self, num_envs: int, thresholds: FailureThresholds | None = None) -> None:
+        if num_envs < 1:
+            raise ValueError(f"num_envs must be ≥ 1, got {num_envs}")
+        self.num_envs = num_envs
+        self.thresholds = thresholds if thresholds is not None else FailureThresholds.test()
+        self.reset()
+
+    def reset(self, env_mask: np.ndarray | None = None) -> None:
+        """Start new episodes for the envs in ``env_mask`` ``(N,)`` bool (all envs if None)."""
+        n = self.num_envs
+        if env_mask is None:
+            self.steps = np.zeros(n, dtype=np.int64)
+            self.failed_at = np.full(n, -1, dtype=np.int64)
+            self._sums = {k: np.zeros(n) for k in ("E_t", "E_r", "E_j", "E_ft")}
+            return
+        m = np.asarray(env_mask, dtype=bool)
+        self.steps[m] = 0
+        self.failed_at[m] = -1
+        for v in self._sums.values():
+            v[m] = 0.0
+
+    @property
+    def done(self) -> np.ndarray:
+        """``(N,)`` bool: the env's episode ended by failure."""
+        return self.failed_at >= 0
+
+    def update(self, errors: Mapping[str, np.ndarray], active_mask: np.ndarray | None = None) -> np.ndarray:
+        """Add one control step.
+
+        Args:
+            errors: :func:`tracking_errors` output with batch ``(N,)`` (or no batch dim when N = 1).
+            active_mask: ``(N,)`` bool, envs that stepped (default: all). Envs already failed are
+                skipped regardless.
+
+        Returns:
+            ``(N,)`` bool, envs that failed at this step (use it to terminate them).
+        """
+        n = self.num_envs
+        err = {k: np.asarray(errors[k], dtype=np.float64) for k in ERROR_SHAPES if k in errors}
+        for k, v in err.items():
+            if v.ndim == len(ERROR_SHAPES[k]):
+                err[k] = v = v[None]
+            if v.shape != (n, *ERROR_SHAPES[k]):
+                raise ValueError(f"errors[{k!r}]: expected shape ({n}, {ERROR_SHAPES[k]}), got {v.shape}")
+        active = np.ones(n, dtype=bool) if active_mask is None else np.asarray(active_mask, dtype=bool)
+        active = active & ~self.done
+
+        self._sums["E_t"] += np.where(active, err["entity_pos_err"].mean(-1), 0.0)
+        self._sums["E_r"] += np.where(active, err["entity_rot_err"].mean(-1), 0.0)
+        self._sums["E_j"] += np.where(active, err["non_tip_err"].mean(-1), 0.0)
+        self._sums["E_ft"] += np.where(active, err["tip_err"].mean((-2, -1)), 0.0)
+
+        fail_now = active & failed(err, self.thresholds, step=self.steps)
+        self.failed_at = np.where(fail_now, self.steps, self.failed_at)
+        self.steps = self.steps + active
+        return fail_now
+
+    def finish(
+        self, reached_step: np.ndarray | int | None = None, ref_length: np.ndarray | int | None = None
+    ) -> dict[str, np.ndarray]:
+        """Per-env episode metrics, each ``(N,)``.
+
+        Args:
+            reached_step: progress index each env reached (number of reference frames advanced since
+                frame 0). Default: the number of tracked steps.
+            ref_length: number of frames of each env's reference (required).
+
+        Returns:
+            ``success`` (bool: not failed and ``reached_step ≥ ref_length − 1 − 4``, both hands — the
+            failure test already covers both), ``E_t`` cm, ``E_r`` deg, ``E_j`` cm, ``E_ft`` cm (means over
+            the tracked steps; NaN for an env with none), ``steps`` (int), ``failed_at`` (int step index,
+            −1 when the env did not fail).
+        """
+        if ref_length is None:
+            raise ValueError("finish needs ref_length (frames in each env's reference)")
+        reached = self.steps if reached_step is None else np.asarray(reached_step)
+        target_step = np.asarray(ref_length) - 1 - SUCCESS_MARGIN_STEPS
+        success = ~self.done & (reached >= target_step)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            denom = np.where(self.steps > 0, self.steps, np.nan)
+            out = {
+                "success": np.broadcast_to(success, (self.num_envs,)).copy(),
+                "E_t": 100.0 * self._sums["E_t"] / denom,
+                "E_r": np.rad2deg(self._sums["E_r"] / denom),
+                "E_j": 100.0 * self._sums["E_j"] / denom,
+                "E_ft": 100.0 * self._sums["E_ft"] / denom,
+                "steps": self.steps.copy(),
+                "failed_at": self.failed_at.copy(),
+            }
+        return out
+
+    def rows(
+        self,
+        reached_step: np.ndarray | int | None = None,
+        ref_length: np.ndarray | int | None = None,
+        task: Sequence[str] | str | None = None,
+    ) -> list[dict[str, Any]]:
+        """:meth:`finish` as one plain dict per env (``failed_at`` None when it did not fail)."""
+        return episode_rows(self.finish(reached_step, ref_length), task)
+
+
+def episode_rows(result: Mapping[str, np.ndarray], task: Sequence[str] | str | None = None) -> list[dict]:
+    """Split an :meth:`EpisodeMetrics.finish` result into per-env rows of Python scalars."""
+    n = len(result["success"])
+    tasks = [task] * n if task is None or isinstance(task, str) else list(task)
+    if len(tasks) != n:
+        raise ValueError(f"got {len(tasks)} task names for {n} envs")
+    rows = []
+    for i in range(n):
+        fa = int(result["failed_at"][i])
+        row = {
+            "success": bool(result["success"][i]),
+            **{k: float(result[k][i]) for k in ("E_t", "E_r", "E_j", "E_ft")},
+            "steps": int(result["steps"][i]),
+            "failed_at": None if fa < 0 else fa,
+        }
+        if tasks[i] is not None:
+            row["task"] = tasks[i]
+        rows.append(row)
+    return rows
+
+
+METRIC_KEYS = ("E_t", "E_r", "E_j", "E_ft")
+
+
+def summarize(rows: Iterable[Mapping[str, Any]], success_only_errors: bool = False) -> dict[str, float]:
+    """Average episodes: ``{"episodes", "SR" (%), "E_t", "E_r", "E_j", "E_ft", "steps"}``.
+
+    Errors are the mean of the per-episode means over all episodes (NaN-aware), or only over the
+    successful ones with ``success_only_errors``.
+    """
+    rows = list(rows)
+    n = len(rows)
+    if n == 0:
+        nan = float("nan")
+        return {"episodes": 0, "SR": nan, **{k: nan for k in METRIC_KEYS}, "steps": nan}
+    success = np.array([bool(r["success"]) for r in rows])
+    pick = success if success_only_errors else np.ones(n, dtype=bool)
+    out: dict[str, float] = {"episodes": n, "SR": 100.0 * float(success.mean())}
+    for k in METRIC_KEYS:
+        vals = np.array([r[k] for r in rows], dtype=np.float64)[pick]
+        vals = vals[~np.isnan(vals)]
+        out[k] = float(vals.mean()) if vals.size else float("nan")
+    out["steps"] = float(np.mean([r["steps"] for r in rows]))
+    return out
+
+
+def group_by_task(
+    rows: Iterable[Mapping[str, Any]], key: str = "task", success_only_errors: bool = False
+) -> dict[str, dict[str, float]]:
+    """Per-task tables: ``{task: summarize(rows of that task)}``, tasks in first-seen order."""
+    groups: dict[str, list[Mapping[str, Any]]] = {}
+    for r in rows:
+        groups.setdefault(r[key], []).append(r)
+    return {t: summarize(g, success_only_errors) for t, g in groups.items()}

@@ -1,0 +1,36 @@
+"""Offscreen RGB rendering of the egocentric camera (EGL on headless machines, shadows/reflections off)."""
+
+from __future__ import annotations
+
+import mujoco
+import numpy as np
+
+
+class EgoRenderer:
+    """Renders ``camera`` of a scene's model at ``height × width`` → uint8 (H, W, 3).
+
+    One renderer owns one OpenGL context; create it once per process/model and reuse it.
+    """
+
+    def __init__(self, model: mujoco.MjModel, *, height: int = 224, width: int = 224, camera: str = "ego"):
+        self._renderer = mujoco.Renderer(model, height=height, width=width)
+        flags = self._renderer.scene.flags
+        flags[mujoco.mjtRndFlag.mjRND_SHADOW] = False
+        flags[mujoco.mjtRndFlag.mjRND_REFLECTION] = False
+        flags[mujoco.mjtRndFlag.mjRND_SKYBOX] = False
+        self.camera = camera
+        self.height = height
+        self.width = width
+
+    def render(self, data: mujoco.MjData) -> np.ndarray:
+        self._renderer.update_scene(data, camera=self.camera)
+        return self._renderer.render().copy()
+
+    def close(self) -> None:
+        self._renderer.close()
+
+    def __enter__(self) -> EgoRenderer:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()

@@ -1,0 +1,328 @@
+"""The bimanual tool-use scene: table, two hands, entity slots, egocentric camera (DESIGN §3).
+
+:class:`Scene` compiles an ``MjSpec`` and keeps the index tables (body ids, qpos/dof addresses) that
+state extraction, the kinematic demo player and the env use, so nothing else looks names up. Entity
+slot 0 is the tool (right hand's entity), slot 1 the object (left hand's entity); further slots hold
+extra entities, unused slots are masked out by ``entity_valid``.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+
+import mujoco
+import numpy as np
+
+from dexfuture.geometry.rotations import quat_rotate, wxyz_to_xyzw, xyzw_to_wxyz
+from dexfuture.sim.camera import Camera, project_points
+from dexfuture.sim.entities import BPS_DIM, NUM_ANCHORS, EntitySpec
+from dexfuture.sim.hands import Hand, get_hand
+
+TABLE_TOP_Z = 0.70  # m, world z of the table surface
+TABLE_HALF_EXTENTS = (0.40, 0.55, TABLE_TOP_Z / 2)
+TABLE_CENTER = (0.10, 0.0, TABLE_TOP_Z / 2)
+ENTITY_CONTYPE = 1
+ENTITY_CONAFFINITY = 3  # entities touch entities, the table and hands
+HAND_ENTITY_SLOT = (0, 1)  # right hand ↔ tool (slot 0), left hand ↔ object (slot 1)
+
+DEFAULT_CAMERA = Camera(pos=(-0.30, 0.0, 1.08), look_at=(0.10, -0.02, 0.70), fovy_deg=58.0)
+HOME_WRIST_POS = ((0.0, -0.18, TABLE_TOP_Z + 0.15), (0.0, 0.18, TABLE_TOP_Z + 0.15))
+
+
+@dataclass(frozen=True)
+class SceneConfig:
+    hand: str = "mano"
+    entity_slots: int = 4  # E_max
+    camera: Camera = DEFAULT_CAMERA
+    control_hz: float = 60.0
+    physics_substeps: int = 8  # physics at 480 Hz
+    impratio: float = 10.0  # elliptic-cone impedance ratio: stiffer friction, less slip in grasps
+    extra: dict = field(default_factory=dict, compare=False)
+
+    @property
+    def physics_dt(self) -> float:
+        return 1.0 / (self.control_hz * self.physics_substeps)
+
+    @property
+    def control_dt(self) -> float:
+        return 1.0 / self.control_hz
+
+
+def _volume(p) -> float:
+    s = p.size
+    if p.kind == "box":
+        return 8 * s[0] * s[1] * s[2]
+    if p.kind == "sphere":
+        return 4 / 3 * np.pi * s[0] ** 3
+    if p.kind == "ellipsoid":
+        return 4 / 3 * np.pi * s[0] * s[1] * s[2]
+    if p.kind == "cylinder":
+        return np.pi * s[0] ** 2 * 2 * s[1]
+    return np.pi * s[0] ** 2 * 2 * s[1] + 4 / 3 * np.pi * s[0] ** 3
+
+
+_GEOM_TYPE = {
+    "box": mujoco.mjtGeom.mjGEOM_BOX,
+    "capsule": mujoco.mjtGeom.mjGEOM_CAPSULE,
+    "cylinder": mujoco.mjtGeom.mjGEOM_CYLINDER,
+    "sphere": mujoco.mjtGeom.mjGEOM_SPHERE,
+    "ellipsoid": mujoco.mjtGeom.mjGEOM_ELLIPSOID,
+}
+
+
+def entity_body_name(slot: int, entity: EntitySpec) -> str:
+    return f"ent{slot}_{entity.name}"
+
+
+def build_spec(entities: Sequence[EntitySpec], config: SceneConfig) -> mujoco.MjSpec:
+    """Assemble the scene spec (hands at home pose, entities at the origin of their slots)."""
+    if len(entities) < 2 or entities[0].type != "tool" or entities[1].type != "object":
+        raise ValueError("scene needs entities [tool, object, ...extra]: slot 0 = tool, slot 1 = object")
+    if len(entities) > config.entity_slots:
+        entities = entities[: config.entity_slots]  # paper: keep the first E_max entity specs
+    spec = mujoco.MjSpec()
+    spec.modelname = "dexfuture_bimanual"
+    opt = spec.option
+    opt.timestep = config.physics_dt
+    opt.gravity = [0, 0, -9.81]
+    opt.integrator = mujoco.mjtIntegrator.mjINT_IMPLICITFAST
+    opt.cone = mujoco.mjtCone.mjCONE_ELLIPTIC
+    opt.impratio = config.impratio
+    spec.visual.quality.shadowsize = 0
+    spec.visual.global_.offwidth = max(640, config.camera.width)
+    spec.visual.global_.offheight = max(480, config.camera.height)
+
+    world = spec.worldbody
+    world.add_light(pos=[-0.3, 0.0, 2.0], dir=[0.3, 0.0, -1.0], castshadow=False, diffuse=[0.7, 0.7, 0.7])
+    world.add_light(pos=[0.6, -0.8, 1.6], dir=[-0.4, 0.6, -0.8], castshadow=False, diffuse=[0.35, 0.35, 0.35])
+    world.add_geom(
+        name="floor", type=mujoco.mjtGeom.mjGEOM_PLANE, size=[2, 2, 0.1], rgba=[0.35, 0.37, 0.40, 1],
+        contype=ENTITY_CONTYPE, conaffinity=ENTITY_CONAFFINITY,
+    )  # fmt: skip
+    world.add_geom(
+        name="table", type=mujoco.mjtGeom.mjGEOM_BOX, pos=list(TABLE_CENTER), size=list(TABLE_HALF_EXTENTS),
+        rgba=[0.30, 0.42, 0.55, 1], friction=[0.8, 0.005, 0.0001],
+        contype=ENTITY_CONTYPE, conaffinity=ENTITY_CONAFFINITY,
+    )  # fmt: skip
+    cam = config.camera
+    world.add_camera(name="ego", pos=list(cam.pos), quat=cam.mujoco_quat_wxyz(), fovy=cam.fovy_deg)
+
+    for side, home in zip(("right", "left"), HOME_WRIST_POS):
+        get_hand(config.hand, side).build(spec, pos=home)
+
+    for slot, ent in enumerate(entities):
+        body = world.add_body(name=entity_body_name(slot, ent), pos=[0.1 + 0.1 * slot, 0.0, TABLE_TOP_Z + 0.2])
+        body.add_freejoint(name=entity_body_name(slot, ent) + "_free")
+        vols = np.array([_volume(p) for p in ent.primitives])
+        for i, (prim, vol) in enumerate(zip(ent.primitives, vols)):
+            body.add_geom(
+                name=f"{entity_body_name(slot, ent)}_g{i}",
+                type=_GEOM_TYPE[prim.kind],
+                size=list(prim.size) + [0.0] * (3 - len(prim.size)),
+                pos=list(prim.pos),
+                quat=xyzw_to_wxyz(np.asarray(prim.quat)).tolist(),
+                rgba=list(prim.rgba),
+                mass=float(ent.mass * vol / vols.sum()),
+                friction=[ent.friction, 0.005, 0.0001],
+                contype=ENTITY_CONTYPE,
+                conaffinity=ENTITY_CONAFFINITY,
+                condim=4,
+            )
+    return spec
+
+
+class Scene:
+    """A compiled scene plus the index tables used to read and write its state.
+
+    Arrays indexed by hand have a leading axis of 2 (right, left).
+    """
+
+    def __init__(self, entities: Sequence[EntitySpec], config: SceneConfig | None = None):
+        self.config = config or SceneConfig()
+        self.entities = list(entities)[: self.config.entity_slots]
+        self.spec = build_spec(self.entities, self.config)
+        self.model = self.spec.compile()
+        m = self.model
+        self.hands: tuple[Hand, Hand] = (get_hand(self.config.hand, "right"), get_hand(self.config.hand, "left"))
+        self.link_body_ids = np.array([[m.body(h.body(i)).id for i in range(h.num_links)] for h in self.hands])
+        self.wrist_body_ids = self.link_body_ids[:, 0].copy()
+        free = [m.joint(h.prefix + "wrist") for h in self.hands]
+        self.wrist_qpos_adr = np.array([j.qposadr[0] for j in free])
+        self.wrist_dof_adr = np.array([j.dofadr[0] for j in free])
+        self.joint_qpos_adr = np.array([[m.joint(h.joint(i)).qposadr[0] for i in range(h.num_dofs)] for h in self.hands])
+        self.joint_dof_adr = np.array([[m.joint(h.joint(i)).dofadr[0] for i in range(h.num_dofs)] for h in self.hands])
+        self.actuator_ids = np.array([[m.actuator(h.joint(i)).id for i in range(h.num_dofs)] for h in self.hands])
+        self.hand_body_ids = [self._subtree(b) for b in self.wrist_body_ids]
+
+        n_ent = len(self.entities)
+        self.entity_body_ids = np.array([m.body(entity_body_name(s, e)).id for s, e in enumerate(self.entities)])
+        ent_free = [m.joint(entity_body_name(s, e) + "_free") for s, e in enumerate(self.entities)]
+        self.entity_qpos_adr = np.array([j.qposadr[0] for j in ent_free])
+        self.entity_dof_adr = np.array([j.dofadr[0] for j in ent_free])
+        self.entity_geom_ids = [np.flatnonzero(m.geom_bodyid == b) for b in self.entity_body_ids]
+
+        e_max = self.config.entity_slots
+        self.entity_valid = np.zeros(e_max, bool)
+        self.entity_valid[:n_ent] = True
+        self.entity_type = np.zeros(e_max, np.int8)
+        self.entity_bps = np.zeros((e_max, BPS_DIM), np.float32)
+        self.entity_anchors_local = np.zeros((e_max, NUM_ANCHORS, 3), np.float32)
+        self.entity_mass = np.zeros(e_max, np.float32)
+        for s, e in enumerate(self.entities):
+            self.entity_type[s] = e.type_index
+            self.entity_bps[s] = e.bps()
+            self.entity_anchors_local[s] = e.anchors()
+            self.entity_mass[s] = m.body_subtreemass[self.entity_body_ids[s]]
+        self.hand_bps = self.entity_bps[list(HAND_ENTITY_SLOT)]  # (2, 128)
+        self.intrinsics = self.config.camera.intrinsics
+        self.extrinsics = self.config.camera.extrinsics
+
+    def _subtree(self, root: int) -> np.ndarray:
+        m = self.model
+        ids = [b for b in range(m.nbody) if b == root or self._is_descendant(b, root)]
+        return np.array(ids)
+
+    def _is_descendant(self, b: int, root: int) -> bool:
+        while b > 0:
+            b = self.model.body_parentid[b]
+            if b == root:
+                return True
+        return False
+
+    def entity_geoms(self, slot: int) -> np.ndarray:
+        """Geom ids of the entity in ``slot``."""
+        return self.entity_geom_ids[slot]
+
+    @property
+    def num_entities(self) -> int:
+        return len(self.entities)
+
+    # ---- writing a kinematic configuration ---------------------------------------------------
+    def set_configuration(
+        self,
+        data: mujoco.MjData,
+        *,
+        wrist_pos: np.ndarray,
+        wrist_quat: np.ndarray,
+        joint_pos: np.ndarray,
+        entity_pos: np.ndarray,
+        entity_quat: np.ndarray,
+        forward: bool = True,
+    ) -> None:
+        """Write a pose into ``data.qpos`` and zero velocities. Shapes: wrist_pos (2,3), wrist_quat
+        (2,4) xyzw, joint_pos (2,22) rad, entity_pos (n_ent,3), entity_quat (n_ent,4) xyzw."""
+        q = data.qpos
+        for h in range(2):
+            a = self.wrist_qpos_adr[h]
+            q[a : a + 3] = wrist_pos[h]
+            q[a + 3 : a + 7] = xyzw_to_wxyz(np.asarray(wrist_quat[h]))
+            q[self.joint_qpos_adr[h]] = joint_pos[h]
+        for e in range(self.num_entities):
+            a = self.entity_qpos_adr[e]
+            q[a : a + 3] = entity_pos[e]
+            q[a + 3 : a + 7] = xyzw_to_wxyz(np.asarray(entity_quat[e]))
+        data.qvel[:] = 0.0
+        if forward:
+            mujoco.mj_forward(self.model, data)
+        else:
+            mujoco.mj_kinematics(self.model, data)
+
+    # ---- reading state ------------------------------------------------------------------------
+    def read_pose(self, data: mujoco.MjData) -> dict[str, np.ndarray]:
+        """Positions/orientations after kinematics (no velocities) — the part that needs no history."""
+        e_max = self.config.entity_slots
+        n = self.num_entities
+        entity_pos = np.zeros((e_max, 3))
+        entity_quat = np.tile([0.0, 0.0, 0.0, 1.0], (e_max, 1))
+        entity_pos[:n] = data.xpos[self.entity_body_ids]
+        entity_quat[:n] = wxyz_to_xyzw(data.xquat[self.entity_body_ids])
+        link_pos = data.xpos[self.link_body_ids]  # (2, 28, 3)
+        anchor_pos = quat_rotate(entity_quat[:, None], self.entity_anchors_local) + entity_pos[:, None]
+        return {
+            "wrist_pos": link_pos[:, 0].copy(),
+            "wrist_quat": wxyz_to_xyzw(data.xquat[self.wrist_body_ids]),
+            "joint_pos": data.qpos[self.joint_qpos_adr].copy(),
+            "link_pos": link_pos.copy(),
+            "entity_pos": entity_pos,
+            "entity_quat": entity_quat,
+            "anchor_pos": anchor_pos,
+        }
+
+    def read_velocities(self, data: mujoco.MjData) -> dict[str, np.ndarray]:
+        """Exact world-frame velocities from the simulator (links via the spatial velocity ``cvel``)."""
+        m = self.model
+        cvel = data.cvel  # (nbody, 6): [ω, v] at subtree_com of each body's root, world orientation
+        ids = self.link_body_ids
+        root = m.body_rootid[ids]
+        omega = cvel[ids, :3]
+        v = cvel[ids, 3:] + np.cross(omega, data.xpos[ids] - data.subtree_com[root])
+        e_max = self.config.entity_slots
+        n = self.num_entities
+        ent_lin = np.zeros((e_max, 3))
+        ent_ang = np.zeros((e_max, 3))
+        eids = self.entity_body_ids
+        ent_ang[:n] = cvel[eids, :3]
+        ent_lin[:n] = cvel[eids, 3:] + np.cross(cvel[eids, :3], data.xpos[eids] - data.subtree_com[m.body_rootid[eids]])
+        return {
+            "wrist_lin_vel": v[:, 0].copy(),
+            "wrist_ang_vel": omega[:, 0].copy(),
+            "joint_vel": data.qvel[self.joint_dof_adr].copy(),
+            "link_vel": v,
+            "entity_lin_vel": ent_lin,
+            "entity_ang_vel": ent_ang,
+        }
+
+    def project(self, points_world: np.ndarray) -> np.ndarray:
+        """World points (..., 3) → egocentric pixel coordinates (..., 2)."""
+        return project_points(points_world, self.intrinsics, self.extrinsics)
+
+    def tip_entity_distances(self, data: mujoco.MjData, max_dist: float = 0.5) -> np.ndarray:
+        """Distance (m) from each fingertip (thumb..pinky) to the surface of its hand's entity → (2, 5).
+
+        Uses MuJoCo's signed geom distance from the distal phalanx capsule's end point proxy: the tip
+        site position against every primitive of the entity (negative inside → clipped at 0)."""
+        out = np.full((2, 5), max_dist)
+        for h, hand in enumerate(self.hands):
+            slot = HAND_ENTITY_SLOT[h]
+            if slot >= self.num_entities:
+                continue
+            tips = data.xpos[self.link_body_ids[h, list(hand.tip_indices)]]
+            for k, p in enumerate(tips):
+                out[h, k] = min(max_dist, self._point_entity_distance(data, p, slot))
+        return out
+
+    def _point_entity_distance(self, data: mujoco.MjData, point: np.ndarray, slot: int) -> float:
+        best = np.inf
+        for g in self.entity_geom_ids[slot]:
+            best = min(best, _point_geom_distance(self.model, data, g, point))
+        return max(best, 0.0)
+
+    def render_camera(self) -> str:
+        return "ego"
+
+
+def _point_geom_distance(model: mujoco.MjModel, data: mujoco.MjData, geom: int, point: np.ndarray) -> float:
+    """Signed distance from a world point to a primitive geom's surface (analytic)."""
+    r = data.geom_xmat[geom].reshape(3, 3)
+    local = r.T @ (point - data.geom_xpos[geom])
+    size = model.geom_size[geom]
+    t = model.geom_type[geom]
+    if t == mujoco.mjtGeom.mjGEOM_SPHERE:
+        return float(np.linalg.norm(local) - size[0])
+    if t == mujoco.mjtGeom.mjGEOM_CAPSULE:
+        z = np.clip(local[2], -size[1], size[1])
+        return float(np.linalg.norm(local - [0, 0, z]) - size[0])
+    if t == mujoco.mjtGeom.mjGEOM_CYLINDER:
+        dr = np.hypot(local[0], local[1]) - size[0]
+        dz = abs(local[2]) - size[1]
+        return float(min(max(dr, dz), 0.0) + np.hypot(max(dr, 0.0), max(dz, 0.0)))
+    if t == mujoco.mjtGeom.mjGEOM_BOX:
+        q = np.abs(local) - size[:3]
+        return float(np.linalg.norm(np.maximum(q, 0.0)) + min(q.max(), 0.0))
+    if t == mujoco.mjtGeom.mjGEOM_ELLIPSOID:
+        # first-order approximation of the ellipsoid SDF (exact on the axes)
+        k0 = np.linalg.norm(local / size[:3])
+        k1 = np.linalg.norm(local / size[:3] ** 2)
+        return float(k0 * (k0 - 1.0) / max(k1, 1e-9))
+    raise ValueError(f"unsupported geom type {t} for distance queries")

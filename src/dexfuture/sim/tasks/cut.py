@@ -1,0 +1,171 @@
+"""Cut: the right hand saws a knife across the top of an object the left hand holds down.
+
+Counterparts of OakInk2 ``083f7@0`` (chop knife / bread) and ``9fc3e@0`` (fruit knife / apple).
+The knife lies flat on the table with its handle gripped from above; it is lifted, rolled so the blade
+stands vertical over the object, sawn back and forth along the blade with the edge on the object's
+top surface (a few mm of pressure), then put back and released. The left hand holds the object from
+above and slides it towards the knife before the cut.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from dexfuture.data.demos.script import DemoScript, Pose
+from dexfuture.geometry.rotations import mat_to_quat, quat_mul, quat_rotate
+from dexfuture.sim.entities import EntitySpec, Primitive
+from dexfuture.sim.tasks.base import TaskSpec, register_task
+from dexfuture.sim.tasks.common import (
+    LEFT, RIGHT, grasp_and_hold, hand_frame, lift_away, preshape, rot, standard_timeline, uniform,
+)  # fmt: skip
+
+WOOD = (0.35, 0.22, 0.12, 1.0)
+STEEL = (0.78, 0.80, 0.84, 1.0)
+
+
+def _knife(rng: np.random.Generator, *, kind: str) -> EntitySpec:
+    """Knife in its own frame: handle along +x centred at the origin, blade beyond it, blade plane = xz
+    (edge along −z) — lying flat on the table the blade plane is horizontal."""
+    if kind == "chop":
+        hl, hr = uniform(rng, 0.050, 0.060), uniform(rng, 0.011, 0.013)
+        bl, bh = uniform(rng, 0.075, 0.090), uniform(rng, 0.035, 0.045)
+    else:
+        hl, hr = uniform(rng, 0.045, 0.052), uniform(rng, 0.009, 0.011)
+        bl, bh = uniform(rng, 0.055, 0.070), uniform(rng, 0.014, 0.018)
+    handle = Primitive("capsule", (hr, hl), quat=tuple(rot([0, 1, 0], np.pi / 2)), rgba=WOOD, role="handle")
+    blade = Primitive("box", (bl, 0.0015, bh / 2), pos=(hl + hr + bl, 0.0, -(bh / 2 - hr * 0.6)), rgba=STEEL,
+                      role="blade")  # fmt: skip
+    name = "chop_knife" if kind == "chop" else "fruit_knife"
+    return EntitySpec(name, "tool", (handle, blade), mass=0.18 if kind == "chop" else 0.09, friction=1.0,
+                      meta={"handle_half_length": hl, "handle_radius": hr, "blade_half_length": bl, "blade_height": bh})  # fmt: skip
+
+
+def _bread(rng: np.random.Generator) -> EntitySpec:
+    half = (uniform(rng, 0.040, 0.050), uniform(rng, 0.060, 0.080), uniform(rng, 0.030, 0.040))
+    crust = (0.78, 0.55, 0.28, 1.0)
+    return EntitySpec("bread", "object", (Primitive("box", half, rgba=crust, role="body"),), mass=0.15,
+                      friction=0.9, meta={"half_extents": half})  # fmt: skip
+
+
+def _apple(rng: np.random.Generator) -> EntitySpec:
+    r = uniform(rng, 0.036, 0.044)
+    return EntitySpec("apple", "object", (Primitive("sphere", (r,), rgba=(0.75, 0.12, 0.10, 1.0), role="body"),),
+                      mass=0.18, friction=0.9, meta={"radius": r})  # fmt: skip
+
+
+def _object_top(obj: EntitySpec) -> float:
+    """Height of the object's top above its origin (m)."""
+    return obj.meta["half_extents"][2] if "half_extents" in obj.meta else obj.meta["radius"]
+
+
+def generate_cut(scene, entities: list[EntitySpec], rng: np.random.Generator, *, task: str, seed: int):
+    knife, obj = entities[0], entities[1]
+    s = DemoScript(scene, entities, task=task, seed=seed)
+    # Knife flat on the table, pointing forward (+x), to the right; object ahead-left.
+    knife_yaw = uniform(rng, -0.25, 0.25)
+    q_flat = rot([1, 0, 0], np.pi / 2)  # blade plane horizontal
+    q_knife = quat_mul(rot([0, 0, 1], knife_yaw), q_flat)
+    knife_rest = s.place(0, (uniform(rng, -0.06, 0.0), uniform(rng, -0.24, -0.18)), q_knife)
+    obj_rest = s.place(1, (uniform(rng, 0.10, 0.16), uniform(rng, -0.02, 0.05)))
+
+    # Right grasp: palm down over the handle, fingers across it (towards +y of the world), thumb back.
+    hr = knife.meta["handle_radius"]
+    handle_axis = quat_rotate(q_knife, np.array([1.0, 0.0, 0.0]))
+    fingers_dir = np.cross([0, 0, 1], handle_axis)  # horizontal, perpendicular to the handle, to the left
+    q_wrist = hand_frame(fingers_dir, [0, 0, -1])
+    wrist_world = Pose.of(knife_rest.pos - fingers_dir * 0.075 + np.array([0, 0, hr + 0.0135]), q_wrist)
+    s.grasp(RIGHT, knife_rest.inverse().compose(wrist_world), preshape(curl=0.1, thumb_opposition=0.9))
+
+    # Left grasp: the object is held away from the cut (far +y side), so knife and hand never meet.
+    top = _object_top(obj)
+    if "half_extents" in obj.meta:  # bread: palm down on its left half, fingers over the far edge
+        hx, hy, _ = obj.meta["half_extents"]
+        q_wl = hand_frame([1.0, 0.0, -0.25], [0, 0, -1])
+        wl = Pose.of(obj_rest.pos + np.array([-0.07, 0.35 * hy, top + 0.012]), q_wl)
+        cut_offset_y = -0.55 * hy
+    else:  # apple: cupped from its left side, palm facing the apple
+        r = obj.meta["radius"]
+        q_wl = hand_frame([1.0, 0.0, -0.3], [0, -1, 0])
+        wl = Pose.of(obj_rest.pos + np.array([-0.07, r + 0.012, 0.01]), q_wl)
+        cut_offset_y = -0.35 * r
+    s.grasp(LEFT, obj_rest.inverse().compose(wl), preshape(curl=0.1, thumb_opposition=0.3))
+
+    n_strokes = int(rng.integers(2, 5))
+    stroke_hz = uniform(rng, 0.9, 1.4)
+    use_s = n_strokes / stroke_hz
+    times = standard_timeline(s, rng, use_s=use_s)
+    for h in (RIGHT, LEFT):
+        grasp_and_hold(s, h, times)
+
+    # Object: slides a few cm towards the knife during the approach, held still during the cut.
+    slide = np.array([0.0, -uniform(rng, 0.01, 0.04), 0.0])
+    obj_cut = Pose(obj_rest.pos + slide, obj_rest.quat)
+    s.key_entity(LEFT, times["grasp"], obj_rest)
+    s.key_entity(LEFT, times["approach"], obj_rest)
+    s.key_entity(LEFT, times["use"] - 0.2, obj_cut)
+    s.key_entity(LEFT, times["retreat"] + 0.3, obj_cut)
+    s.key_entity(LEFT, times["release"], obj_cut)
+    lift_away(s, LEFT, times, obj_cut)
+
+    # Knife: lift, roll the blade upright above the object with the edge on its top surface.
+    bl = knife.meta["blade_half_length"]
+    bh = knife.meta["blade_height"]
+    blade_center_x = knife.meta["handle_half_length"] + hr + bl
+    cut_dir = np.array([1.0, uniform(rng, -0.15, 0.15), 0.0])
+    cut_dir /= np.linalg.norm(cut_dir)
+    q_cut = _knife_upright(cut_dir)  # knife x along cut_dir, edge (−z_knife) down
+    edge_depth = bh - hr * 0.6  # edge below the knife origin in the upright pose
+    press = uniform(rng, 0.001, 0.003)
+    knife_origin_cut = (obj_cut.pos + np.array([0, cut_offset_y, top + edge_depth - press])
+                        - cut_dir * blade_center_x)  # fmt: skip
+    lift = Pose(knife_rest.pos + [0, 0, 0.10], quat_mul(rot([0, 0, 1], knife_yaw), rot([1, 0, 0], np.pi / 4)))
+    above = Pose(knife_origin_cut + [0, 0, 0.05], q_cut)
+    on_top = Pose(knife_origin_cut, q_cut)
+    rest_above = Pose(knife_rest.pos + [0, 0, 0.04], knife_rest.quat)
+    t_a, t_u, t_r, t_l = times["approach"], times["use"], times["retreat"], times["release"]
+    s.key_entity(RIGHT, times["grasp"], knife_rest)
+    s.key_entity(RIGHT, t_a, knife_rest)
+    s.key_entity(RIGHT, t_a + 0.2 * (t_u - t_a), rest_above)
+    s.key_entity(RIGHT, t_a + 0.55 * (t_u - t_a), lift)
+    s.key_entity(RIGHT, t_u - 0.25, above)
+    s.key_entity(RIGHT, t_u, on_top)
+    s.key_entity(RIGHT, t_r, on_top)
+    s.key_entity(RIGHT, t_r + 0.25 * (t_l - t_r), above)
+    s.key_entity(RIGHT, t_r + 0.6 * (t_l - t_r), lift)
+    s.key_entity(RIGHT, t_r + 0.85 * (t_l - t_r), rest_above)
+    s.key_entity(RIGHT, t_l, knife_rest)
+    lift_away(s, RIGHT, times, knife_rest)
+
+    amp = uniform(rng, 0.02, 0.035) * min(1.0, bl / 0.07)
+    t0, t1 = times["use"], times["retreat"]
+
+    def saw(t: np.ndarray) -> np.ndarray:
+        phase = np.clip((t - t0) / (t1 - t0), 0, 1)
+        active = (t >= t0) & (t <= t1)
+        return (amp * np.sin(2 * np.pi * n_strokes * phase) * active)[:, None] * cut_dir
+
+    s.add_wrist_offset(RIGHT, saw)
+    s.params.update(n_strokes=n_strokes, stroke_amplitude_m=amp, press_m=press, slide_m=float(-slide[1]))
+    return s.build(times["end"])
+
+
+def _knife_upright(cut_dir) -> np.ndarray:
+    """Knife orientation with its x axis along ``cut_dir`` (horizontal) and the blade plane vertical."""
+    x = np.asarray(cut_dir, float)
+    z = np.array([0.0, 0.0, 1.0])
+    y = np.cross(z, x)
+    return mat_to_quat(np.stack([x, y, z], axis=1))
+
+
+register_task(TaskSpec(
+    name="cut_bread", paper_id="083f7@0", verb="cut", tool="chop knife", object="bread", split="train",
+    make_entities=lambda rng: [_knife(rng, kind="chop"), _bread(rng)],
+    generate=lambda scene, ents, rng, seed=0: generate_cut(scene, ents, rng, task="cut_bread", seed=seed),
+    description="saw a chop knife across a loaf held down by the left hand",
+))  # fmt: skip
+register_task(TaskSpec(
+    name="cut_apple", paper_id="9fc3e@0", verb="cut", tool="fruit knife", object="apple", split="heldout",
+    make_entities=lambda rng: [_knife(rng, kind="fruit"), _apple(rng)],
+    generate=lambda scene, ents, rng, seed=0: generate_cut(scene, ents, rng, task="cut_apple", seed=seed),
+    description="saw a fruit knife across an apple held by the left hand",
+))  # fmt: skip
