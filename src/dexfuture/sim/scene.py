@@ -83,6 +83,7 @@ def build_spec(entities: Sequence[EntitySpec], config: SceneConfig) -> mujoco.Mj
         entities = entities[: config.entity_slots]  # paper: keep the first E_max entity specs
     spec = mujoco.MjSpec()
     spec.modelname = "dexfuture_bimanual"
+    spec.compiler.degree = False  # every angle in dexfuture is in radians
     opt = spec.option
     opt.timestep = config.physics_dt
     opt.gravity = [0, 0, -9.81]

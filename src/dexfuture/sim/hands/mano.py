@@ -253,6 +253,7 @@ def mano_hand(side: str) -> Hand:
 def standalone_hand_spec(side: str = "right") -> mujoco.MjSpec:
     """A spec holding only one hand (for tests and inspection)."""
     spec = mujoco.MjSpec()
+    spec.compiler.degree = False
     spec.option.gravity = [0, 0, -9.81]
     mano_hand(side).build(spec)
     return spec

@@ -1,0 +1,117 @@
+"""Generate procedural demos of registered tasks and write them as one dataset."""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import Iterator, Sequence
+from dataclasses import dataclass, replace
+from pathlib import Path
+
+import numpy as np
+from tqdm import tqdm
+
+from dexfuture.data.dataset import DatasetWriter
+from dexfuture.data.demos.base import PlausibilityReport, record_demo
+from dexfuture.sim.entities import NUM_ANCHORS
+from dexfuture.sim.scene import DEFAULT_CAMERA, Scene, SceneConfig
+from dexfuture.sim.tasks import demo_split, get_task, registered_tasks
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class GenerateConfig:
+    tasks: tuple[str, ...] = ()  # empty = every registered task
+    per_task: int = 4
+    seed: int = 0  # demo i of a task uses seed + i
+    render: bool = True
+    image_size: int = 224
+    overwrite: bool = False
+
+
+def resolve_tasks(names: Sequence[str] | str | None) -> list[str]:
+    """'all' / None / [] → every registered task; otherwise validate the names."""
+    if names is None or names == "all" or list(names) in ([], ["all"]):
+        return registered_tasks()
+    names = [n for n in (names.split(",") if isinstance(names, str) else names) if n]
+    for n in names:
+        get_task(n)  # raises KeyError naming the registered tasks
+    return names
+
+
+def scene_config(image_size: int) -> SceneConfig:
+    return SceneConfig(camera=replace(DEFAULT_CAMERA, width=image_size, height=image_size))
+
+
+def make_demo(task_name: str, seed: int, config: SceneConfig):
+    """(scene, demo) for one seed of one task; all randomness comes from the seed."""
+    task = get_task(task_name)
+    rng = np.random.default_rng(_task_seed(task_name, seed))
+    entities = task.make_entities(rng)
+    scene = Scene(entities, config)
+    demo = task.generate(scene, entities, rng, seed=seed)
+    return scene, demo
+
+
+def _task_seed(task_name: str, seed: int) -> np.random.SeedSequence:
+    # stable across processes (no Python hash randomisation)
+    return np.random.SeedSequence([seed, *task_name.encode()])
+
+
+def iter_demos(
+    tasks: Sequence[str], per_task: int, *, seed: int = 0, render: bool = True, image_size: int = 224
+) -> Iterator[tuple[dict, dict, dict, PlausibilityReport]]:
+    """Yield (frames, episode_fields, meta, report) for every (task, seed)."""
+    from dexfuture.sim.render import EgoRenderer
+
+    config = scene_config(image_size)
+    for task_index, name in enumerate(tasks):
+        task = get_task(name)
+        for i in range(per_task):
+            s = seed + i
+            scene, demo = make_demo(name, s, config)
+            renderer = EgoRenderer(scene.model, height=image_size, width=image_size) if render else None
+            try:
+                frames, episode, report = record_demo(scene, demo, task_index=task_index, renderer=renderer)
+            finally:
+                if renderer is not None:
+                    renderer.close()
+            meta = {
+                "task": name,
+                "split": demo_split(s),
+                "seed": s,
+                "entities": [e.to_json() for e in scene.entities],
+                "task_split": task.split,
+                "paper_id": task.paper_id,
+                "verb": task.verb,
+                "params": demo.params,
+                "phase": demo.phase.tolist(),
+                "plausibility": report.as_dict(),
+            }
+            yield frames, episode, meta, report
+
+
+def generate_dataset(out: str | Path, config: GenerateConfig, *, progress: bool = True) -> Path:
+    """Generate ``config.per_task`` demos of each task into the dataset directory ``out``."""
+    tasks = resolve_tasks(list(config.tasks))
+    total = len(tasks) * config.per_task
+    image = (config.image_size, config.image_size) if config.render else None
+    with DatasetWriter(
+        out,
+        fps=60,
+        hand="mano",
+        entity_slots=SceneConfig().entity_slots,
+        num_anchors=NUM_ANCHORS,
+        image_size=image,
+        task_names=tasks,
+        overwrite=config.overwrite,
+    ) as writer:
+        bar = tqdm(total=total, desc="demos", unit="demo", disable=not progress)
+        for frames, episode, meta, report in iter_demos(
+            tasks, config.per_task, seed=config.seed, render=config.render, image_size=config.image_size
+        ):
+            writer.add_episode(frames, episode, meta)
+            bar.set_postfix(task=meta["task"], pen_mm=f"{1000 * report.max_penetration_m:.1f}")
+            bar.update()
+        bar.close()
+    return Path(out)

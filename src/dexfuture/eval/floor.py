@@ -1,0 +1,81 @@
+"""Tracking floor: replay a demo's reference in physics with a plain PD controller.
+
+The sim starts in the demo's frame 0 (tool and object resting in their hands' grasps); at every
+control step the finger actuators get the next reference joint angles and the wrists a PD wrench
+towards the next reference wrist pose. No learning, no squeezing beyond the reference: how far this
+gets (SR, E_t, E_j, E_ft with the test-mode failure rule) is the floor a learned policy must beat.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from dataclasses import dataclass
+
+import mujoco
+import numpy as np
+
+from dexfuture.metrics import EpisodeMetrics, FailureThresholds, tracking_errors
+from dexfuture.sim.entities import EntitySpec
+from dexfuture.sim.physics import WristPDGains, apply_controls, is_unstable, wrist_pd_wrench
+from dexfuture.sim.scene import Scene, SceneConfig
+from dexfuture.targets import LiveState, Reference
+
+
+@dataclass(frozen=True)
+class FloorConfig:
+    gains: WristPDGains = WristPDGains()
+    thresholds: FailureThresholds = FailureThresholds.test()
+    scene: SceneConfig = SceneConfig()
+
+
+def scene_for_episode(meta: Mapping, config: SceneConfig | None = None) -> Scene:
+    """Rebuild the scene of a recorded episode from its entity specs."""
+    entities = [EntitySpec.from_json(e) for e in meta["entities"]]
+    return Scene(entities, config)
+
+
+def live_state(scene: Scene, data: mujoco.MjData) -> LiveState:
+    """The simulator's current state in the target/metrics structure (hand axis first)."""
+    return LiveState.from_frames({**scene.read_pose(data), **scene.read_velocities(data)})
+
+
+def replay_pd(frames: Mapping[str, np.ndarray], meta: Mapping, config: FloorConfig = FloorConfig()) -> dict:
+    """Replay one episode with the PD floor → metrics row (success, E_t cm, E_r deg, E_j cm, E_ft cm)."""
+    scene = scene_for_episode(meta, config.scene)
+    m = scene.model
+    data = mujoco.MjData(m)
+    ref = Reference.from_frames(frames)
+    n_ent = scene.num_entities
+    t_len = len(frames["wrist_pos"])
+    scene.set_configuration(
+        data,
+        wrist_pos=frames["wrist_pos"][0],
+        wrist_quat=frames["wrist_quat"][0],
+        joint_pos=frames["joint_pos"][0],
+        entity_pos=frames["entity_pos"][0, :n_ent],
+        entity_quat=frames["entity_quat"][0, :n_ent],
+    )
+    metrics = EpisodeMetrics(1, config.thresholds)
+    unstable = False
+    reached = 0
+    for t in range(1, t_len):
+        r = ref.index(t)
+        for _ in range(scene.config.physics_substeps):
+            wrench = wrist_pd_wrench(
+                scene, data, r.wrist_pos, r.wrist_quat, r.wrist_lin_vel, r.wrist_ang_vel, config.gains
+            )
+            apply_controls(scene, data, frames["joint_pos"][t], wrench)
+            mujoco.mj_step(m, data)
+        if is_unstable(data):
+            unstable = True
+            break
+        errors = tracking_errors(r, live_state(scene, data), scene.hands)
+        failed_now = metrics.update(errors)
+        reached = t
+        if failed_now[0]:
+            break
+    row = metrics.rows(reached_step=reached, ref_length=t_len, task=meta["task"])[0]
+    row.update(unstable=unstable, seed=int(meta.get("seed", -1)), frames=t_len)
+    if unstable:
+        row["success"] = False
+    return row

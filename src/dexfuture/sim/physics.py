@@ -1,0 +1,114 @@
+"""Actuation and stepping of the bimanual scene at the control rate.
+
+Action per hand = wrist force/torque (6, world frame, N and N·m) + 22 finger joint position targets
+(rad). The wrist is a gravity-compensated free body (``gravcomp`` on every hand body), so the wrench
+only has to move the hand (and whatever it holds); it is applied through ``xfrc_applied`` at the palm.
+:class:`BatchedSim` steps N independent scenes with a thread pool; MuJoCo releases the GIL inside
+``mj_step``, so the physics of different envs runs in parallel on the available cores.
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Sequence
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass
+
+import mujoco
+import numpy as np
+
+from dexfuture.geometry.rotations import quat_conj, quat_mul, quat_to_axis_angle, wxyz_to_xyzw
+from dexfuture.sim.scene import Scene
+
+
+def apply_controls(scene: Scene, data: mujoco.MjData, finger_targets: np.ndarray, wrist_wrench: np.ndarray) -> None:
+    """Write finger targets (2, 22) rad into ``ctrl`` and wrist wrenches (2, 6) [force, torque] into
+    ``xfrc_applied`` of the palms."""
+    data.ctrl[scene.actuator_ids.reshape(-1)] = np.asarray(finger_targets).reshape(-1)
+    data.xfrc_applied[scene.wrist_body_ids] = wrist_wrench
+
+
+@dataclass(frozen=True)
+class WristPDGains:
+    """Critically-damped-ish PD on the wrist pose; gains sized for a 0.3 kg hand holding ≤ 0.3 kg."""
+
+    kp_pos: float = 300.0  # N/m
+    kd_pos: float = 20.0  # N·s/m
+    kp_rot: float = 3.0  # N·m/rad
+    kd_rot: float = 0.12  # N·m·s/rad
+    max_force: float = 40.0  # N
+    max_torque: float = 2.0  # N·m
+
+
+def wrist_pd_wrench(
+    scene: Scene,
+    data: mujoco.MjData,
+    ref_pos: np.ndarray,
+    ref_quat: np.ndarray,
+    ref_lin_vel: np.ndarray,
+    ref_ang_vel: np.ndarray,
+    gains: WristPDGains = WristPDGains(),
+) -> np.ndarray:
+    """PD wrench (2, 6) driving each wrist towards its reference pose/velocity (world frame)."""
+    ids = scene.wrist_body_ids
+    pos = data.xpos[ids]
+    quat = wxyz_to_xyzw(data.xquat[ids])
+    dofs = scene.wrist_dof_adr
+    lin_vel = np.stack([data.qvel[a : a + 3] for a in dofs])
+    ang_local = np.stack([data.qvel[a + 3 : a + 6] for a in dofs])
+    ang_vel = np.einsum("hij,hj->hi", data.xmat[ids].reshape(-1, 3, 3), ang_local)
+    rot_err = quat_to_axis_angle(quat_mul(ref_quat, quat_conj(quat)))
+    force = gains.kp_pos * (ref_pos - pos) + gains.kd_pos * (ref_lin_vel - lin_vel)
+    torque = gains.kp_rot * rot_err + gains.kd_rot * (ref_ang_vel - ang_vel)
+    force = _clip_norm(force, gains.max_force)
+    torque = _clip_norm(torque, gains.max_torque)
+    return np.concatenate([force, torque], axis=-1)
+
+
+def _clip_norm(v: np.ndarray, max_norm: float) -> np.ndarray:
+    n = np.linalg.norm(v, axis=-1, keepdims=True)
+    return v * np.minimum(1.0, max_norm / np.maximum(n, 1e-9))
+
+
+def is_unstable(data: mujoco.MjData, max_speed: float = 50.0) -> bool:
+    """True if the state has NaN/inf or absurd velocities (an exploded simulation)."""
+    return bool(not np.all(np.isfinite(data.qpos)) or not np.all(np.isfinite(data.qvel)) or np.abs(data.qvel).max() > max_speed * 10)
+
+
+class BatchedSim:
+    """N scenes stepped together at the control rate.
+
+    ``step(finger_targets (N,2,22), wrist_wrench (N,2,6))`` applies the controls and advances each env
+    by ``substeps`` physics steps. Work is split into contiguous chunks, one per worker thread.
+    """
+
+    def __init__(self, scenes: Sequence[Scene], *, num_threads: int | None = None):
+        self.scenes = list(scenes)
+        self.datas = [mujoco.MjData(s.model) for s in self.scenes]
+        self.substeps = self.scenes[0].config.physics_substeps
+        self.num_threads = num_threads or min(len(self.scenes), os.cpu_count() or 1)
+        self._pool = ThreadPoolExecutor(self.num_threads) if self.num_threads > 1 else None
+        bounds = np.linspace(0, len(self.scenes), self.num_threads + 1).astype(int)
+        self._chunks = [range(bounds[i], bounds[i + 1]) for i in range(self.num_threads)]
+
+    def __len__(self) -> int:
+        return len(self.scenes)
+
+    def _step_chunk(self, idx: range, finger_targets: np.ndarray, wrist_wrench: np.ndarray) -> None:
+        for i in idx:
+            s, d = self.scenes[i], self.datas[i]
+            apply_controls(s, d, finger_targets[i], wrist_wrench[i])
+            for _ in range(self.substeps):
+                mujoco.mj_step(s.model, d)
+
+    def step(self, finger_targets: np.ndarray, wrist_wrench: np.ndarray) -> None:
+        if self._pool is None:
+            self._step_chunk(range(len(self.scenes)), finger_targets, wrist_wrench)
+            return
+        futures = [self._pool.submit(self._step_chunk, c, finger_targets, wrist_wrench) for c in self._chunks]
+        for f in futures:
+            f.result()
+
+    def close(self) -> None:
+        if self._pool is not None:
+            self._pool.shutdown()
