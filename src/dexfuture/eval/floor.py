@@ -16,7 +16,7 @@ import numpy as np
 
 from dexfuture.metrics import EpisodeMetrics, FailureThresholds, tracking_errors
 from dexfuture.sim.entities import EntitySpec
-from dexfuture.sim.physics import WristPDGains, apply_controls, is_unstable, wrist_pd_wrench
+from dexfuture.sim.physics import WristPDGains, apply_controls, is_unstable, sync_kinematics, wrist_pd_wrench
 from dexfuture.sim.scene import Scene, SceneConfig
 from dexfuture.targets import LiveState, Reference
 
@@ -66,6 +66,7 @@ def replay_pd(frames: Mapping[str, np.ndarray], meta: Mapping, config: FloorConf
             )
             apply_controls(scene, data, frames["joint_pos"][t], wrench)
             mujoco.mj_step(m, data)
+        sync_kinematics(m, data)
         if is_unstable(data):
             unstable = True
             break

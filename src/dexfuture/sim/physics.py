@@ -17,7 +17,7 @@ from dataclasses import dataclass
 import mujoco
 import numpy as np
 
-from dexfuture.geometry.rotations import quat_conj, quat_mul, quat_to_axis_angle, wxyz_to_xyzw
+from dexfuture.geometry.rotations import quat_conj, quat_mul, quat_rotate, quat_to_axis_angle, wxyz_to_xyzw
 from dexfuture.sim.scene import Scene
 
 
@@ -50,13 +50,13 @@ def wrist_pd_wrench(
     gains: WristPDGains = WristPDGains(),
 ) -> np.ndarray:
     """PD wrench (2, 6) driving each wrist towards its reference pose/velocity (world frame)."""
-    ids = scene.wrist_body_ids
-    pos = data.xpos[ids]
-    quat = wxyz_to_xyzw(data.xquat[ids])
+    # read the free joints directly: exact at every substep (xpos lags one step behind mj_step)
+    q = np.stack([data.qpos[a : a + 7] for a in scene.wrist_qpos_adr])
+    pos = q[:, :3]
+    quat = wxyz_to_xyzw(q[:, 3:])
     dofs = scene.wrist_dof_adr
     lin_vel = np.stack([data.qvel[a : a + 3] for a in dofs])
-    ang_local = np.stack([data.qvel[a + 3 : a + 6] for a in dofs])
-    ang_vel = np.einsum("hij,hj->hi", data.xmat[ids].reshape(-1, 3, 3), ang_local)
+    ang_vel = quat_rotate(quat, np.stack([data.qvel[a + 3 : a + 6] for a in dofs]))
     rot_err = quat_to_axis_angle(quat_mul(ref_quat, quat_conj(quat)))
     force = gains.kp_pos * (ref_pos - pos) + gains.kd_pos * (ref_lin_vel - lin_vel)
     torque = gains.kp_rot * rot_err + gains.kd_rot * (ref_ang_vel - ang_vel)
@@ -68,6 +68,16 @@ def wrist_pd_wrench(
 def _clip_norm(v: np.ndarray, max_norm: float) -> np.ndarray:
     n = np.linalg.norm(v, axis=-1, keepdims=True)
     return v * np.minimum(1.0, max_norm / np.maximum(n, 1e-9))
+
+
+def sync_kinematics(model: mujoco.MjModel, data: mujoco.MjData) -> None:
+    """Recompute poses and spatial velocities for the current qpos/qvel.
+
+    ``mj_step`` integrates *after* computing kinematics, so right after it ``xpos``/``cvel`` describe
+    the previous physics step; call this before reading state for observations or metrics."""
+    mujoco.mj_kinematics(model, data)
+    mujoco.mj_comPos(model, data)
+    mujoco.mj_comVel(model, data)
 
 
 def is_unstable(data: mujoco.MjData, max_speed: float = 50.0) -> bool:
@@ -100,6 +110,7 @@ class BatchedSim:
             apply_controls(s, d, finger_targets[i], wrist_wrench[i])
             for _ in range(self.substeps):
                 mujoco.mj_step(s.model, d)
+            sync_kinematics(s.model, d)
 
     def step(self, finger_targets: np.ndarray, wrist_wrench: np.ndarray) -> None:
         if self._pool is None:

@@ -78,18 +78,28 @@ def generate_cut(scene, entities: list[EntitySpec], rng: np.random.Generator, *,
 
     # Left grasp: the object is held away from the cut (far +y side), so knife and hand never meet.
     top = _object_top(obj)
-    if "half_extents" in obj.meta:  # bread: palm down on its left half, fingers over the far edge
+    if "half_extents" in obj.meta:  # bread: palm down on its left end, fingers over the end face
         hx, hy, _ = obj.meta["half_extents"]
-        q_wl = hand_frame([1.0, 0.0, -0.25], [0, 0, -1])
-        wl = Pose.of(obj_rest.pos + np.array([-0.07, 0.35 * hy, top + 0.012]), q_wl)
-        cut_offset_y = -0.55 * hy
-    else:  # apple: cupped from its left side, palm facing the apple
+        tilt = uniform(rng, 0.05, 0.25)
+        q_wl = hand_frame([0.0, 1.0, -tilt], [0, 0, -1])
+        wl = Pose.of(obj_rest.pos + np.array([hx - 0.014, hy - 0.078, top + 0.013]), q_wl)
+        shape = preshape(curl=0.15, thumb_opposition=0.2)
+    else:  # apple: clawed from its upper left side, fingers curled over it
         r = obj.meta["radius"]
-        q_wl = hand_frame([1.0, 0.0, -0.3], [0, -1, 0])
-        wl = Pose.of(obj_rest.pos + np.array([-0.07, r + 0.012, 0.01]), q_wl)
-        cut_offset_y = -0.35 * r
-    s.grasp(LEFT, obj_rest.inverse().compose(wl), preshape(curl=0.1, thumb_opposition=0.3))
-
+        a = uniform(rng, 0.8, 1.0)
+        f = np.array([0.0, np.cos(a), -np.sin(a)])
+        v = np.array([0.0, -np.sin(a), -np.cos(a)])
+        touch = np.array([0.0, r * np.sin(a), r * np.cos(a)])
+        wl = Pose.of(obj_rest.pos + touch - 0.05 * f - 0.013 * v, hand_frame(f, v))
+        shape = preshape(curl=0.45, thumb_opposition=0.3)
+    g_left = s.grasp(LEFT, obj_rest.inverse().compose(wl), shape)
+    heel_y = g_left.wrist_in_entity.pos[1]
+    if "half_extents" in obj.meta:
+        cut_offset_y = min(-hy + uniform(rng, 0.015, 0.025), heel_y - 0.025)
+        surf = top
+    else:
+        cut_offset_y = min(-uniform(rng, 0.4, 0.5) * r, heel_y - 0.03)
+        surf = np.sqrt(r**2 - cut_offset_y**2)
     n_strokes = int(rng.integers(2, 5))
     stroke_hz = uniform(rng, 0.9, 1.4)
     use_s = n_strokes / stroke_hz
@@ -111,12 +121,12 @@ def generate_cut(scene, entities: list[EntitySpec], rng: np.random.Generator, *,
     bl = knife.meta["blade_half_length"]
     bh = knife.meta["blade_height"]
     blade_center_x = knife.meta["handle_half_length"] + hr + bl
-    cut_dir = np.array([1.0, uniform(rng, -0.15, 0.15), 0.0])
+    cut_dir = np.array([1.0, uniform(rng, -0.1, 0.1), 0.0])
     cut_dir /= np.linalg.norm(cut_dir)
     q_cut = _knife_upright(cut_dir)  # knife x along cut_dir, edge (−z_knife) down
     edge_depth = bh - hr * 0.6  # edge below the knife origin in the upright pose
     press = uniform(rng, 0.001, 0.003)
-    knife_origin_cut = (obj_cut.pos + np.array([0, cut_offset_y, top + edge_depth - press])
+    knife_origin_cut = (obj_cut.pos + np.array([0, cut_offset_y, surf + edge_depth - press])
                         - cut_dir * blade_center_x)  # fmt: skip
     lift = Pose(knife_rest.pos + [0, 0, 0.10], quat_mul(rot([0, 0, 1], knife_yaw), rot([1, 0, 0], np.pi / 4)))
     above = Pose(knife_origin_cut + [0, 0, 0.05], q_cut)

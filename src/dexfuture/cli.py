@@ -1,0 +1,195 @@
+"""``dexfuture`` command line: demos, tracking floor, and the embedded main job.
+
+Every subcommand parses into a typed config; bad flags or bad files end with one line on stderr
+(``dexfuture: error: ...``) and exit status 2, never a traceback (set DEXFUTURE_DEBUG=1 to see one).
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import os
+import sys
+import time
+from pathlib import Path
+
+log = logging.getLogger("dexfuture")
+
+
+def _add_tasks_arg(p: argparse.ArgumentParser, default: str = "all") -> None:
+    p.add_argument("--tasks", default=default, help="comma-separated task names, or 'all' (see `dexfuture tasks`)")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="dexfuture", description=__doc__.splitlines()[0])
+    sub = parser.add_subparsers(dest="command", required=True)
+
+    sub.add_parser("tasks", help="list the registered tasks and their splits")
+
+    demos = sub.add_parser("demos", help="procedural demonstrations").add_subparsers(dest="demos_cmd", required=True)
+    g = demos.add_parser("generate", help="generate demos of tasks into a dataset directory")
+    _add_tasks_arg(g)
+    g.add_argument("--per-task", type=int, default=4, help="demos per task (seeds seed..seed+N-1)")
+    g.add_argument("--seed", type=int, default=0)
+    g.add_argument("--out", required=True, help="dataset directory to create")
+    g.add_argument("--no-rgb", action="store_true", help="skip rendering egocentric RGB")
+    g.add_argument("--image-size", type=int, default=224)
+    g.add_argument("--overwrite", action="store_true")
+    v = demos.add_parser("video", help="mp4 of one episode from the egocentric camera")
+    v.add_argument("--data", required=True)
+    v.add_argument("--episode", type=int, default=0)
+    v.add_argument("--out", required=True)
+    s = demos.add_parser("sheet", help="one PNG with a tool-use frame of every task")
+    s.add_argument("--data", required=True)
+    s.add_argument("--out", required=True)
+    c = demos.add_parser("check", help="plausibility table (penetration, contact) over seeds")
+    _add_tasks_arg(c)
+    c.add_argument("--seeds", type=int, default=5)
+
+    f = sub.add_parser("floor", help="tracking floor: replay demos with a plain PD controller")
+    f.add_argument("--data", required=True, help="dataset directory (from `demos generate`)")
+    f.add_argument("--split", default="heldout", choices=["train", "heldout", "all"])
+    f.add_argument("--max-episodes-per-task", type=int, default=0, help="0 = all")
+    f.add_argument("--csv", default=None, help="write per-episode rows here")
+    f.add_argument("--markdown", default=None, help="write the per-task table here")
+
+    r = sub.add_parser("run", help="main job: demos of every task, contact sheet, video, tracking floor")
+    r.add_argument("--out", default="runs/main", help="output directory")
+    r.add_argument("--per-task", type=int, default=2)
+    r.add_argument("--image-size", type=int, default=224)
+    return parser
+
+
+def _cmd_tasks(args) -> None:
+    from dexfuture.sim.tasks import get_task, registered_tasks
+
+    print(f"{'name':<18} {'paper id':<9} {'split':<8} tool / object")
+    for name in registered_tasks():
+        t = get_task(name)
+        print(f"{name:<18} {t.paper_id:<9} {t.split:<8} {t.tool} / {t.object}")
+
+
+def _cmd_generate(args) -> Path:
+    from dexfuture.data.demos.generate import GenerateConfig, generate_dataset, resolve_tasks
+
+    if args.per_task < 1:
+        raise ValueError(f"--per-task must be ≥ 1, got {args.per_task}")
+    if not 32 <= args.image_size <= 1024:
+        raise ValueError(f"--image-size must be in [32, 1024], got {args.image_size}")
+    cfg = GenerateConfig(
+        tasks=tuple(resolve_tasks(args.tasks)), per_task=args.per_task, seed=args.seed,
+        render=not args.no_rgb, image_size=args.image_size, overwrite=args.overwrite,
+    )  # fmt: skip
+    t0 = time.time()
+    out = generate_dataset(args.out, cfg)
+    n = len(cfg.tasks) * cfg.per_task
+    print(f"wrote {n} demos to {out} in {time.time() - t0:.1f} s ({60 * n / (time.time() - t0):.1f} demos/min)")
+    return out
+
+
+def _cmd_video(args) -> None:
+    from dexfuture.data.dataset import DemoDataset
+    from dexfuture.eval.video import episode_video
+
+    ds = DemoDataset(args.data)
+    if not 0 <= args.episode < ds.num_episodes:
+        raise ValueError(f"--episode {args.episode} out of range: {args.data} has {ds.num_episodes} episodes")
+    print(episode_video(ds, args.episode, args.out))
+
+
+def _cmd_sheet(args) -> None:
+    from dexfuture.data.dataset import DemoDataset
+    from dexfuture.eval.video import contact_sheet
+
+    print(contact_sheet(DemoDataset(args.data), args.out))
+
+
+def _cmd_check(args) -> None:
+    from dexfuture.data.demos.base import record_demo
+    from dexfuture.data.demos.generate import make_demo, resolve_tasks, scene_config
+
+    print(f"{'task':<18} {'seed':>4} {'frames':>6} {'pen mm':>7} {'contact':>7} {'fingers R/L':>11}")
+    for name in resolve_tasks(args.tasks):
+        for seed in range(args.seeds):
+            scene, demo = make_demo(name, seed, scene_config(224))
+            _, _, rep = record_demo(scene, demo)
+            fingers = demo.params.get("grasp_fingers", "-")
+            print(f"{name:<18} {seed:>4} {rep.num_frames:>6} {1000 * rep.max_penetration_m:>7.1f} "
+                  f"{rep.use_contact_fraction:>7.2f} {str(fingers):>11}")  # fmt: skip
+
+
+def _cmd_floor(args) -> list[dict]:
+    from dexfuture.data.dataset import DemoDataset
+    from dexfuture.eval.floor import FloorConfig, replay_pd
+    from dexfuture.eval.tables import floor_markdown, write_rows_csv
+    from dexfuture.metrics import group_by_task
+
+    ds = DemoDataset(args.data)
+    split = None if args.split == "all" else args.split
+    indices = ds.episode_indices(split=split)
+    if args.max_episodes_per_task:
+        per: dict[str, int] = {}
+        keep = []
+        for i in indices:
+            task = ds.episodes[i]["task"]
+            if per.get(task, 0) < args.max_episodes_per_task:
+                per[task] = per.get(task, 0) + 1
+                keep.append(i)
+        indices = keep
+    if not indices:
+        raise ValueError(f"{args.data}: no episodes in split {args.split!r}")
+    from tqdm import tqdm
+
+    rows = []
+    fields = [f for f in ds.frame_fields if f != "rgb"]
+    for i in tqdm(indices, desc="floor", unit="ep"):
+        rows.append(replay_pd(ds.episode(i, fields=fields), ds.episodes[i], FloorConfig()))
+    table = floor_markdown(group_by_task(rows), rows)
+    print(table)
+    if args.csv:
+        write_rows_csv(rows, args.csv)
+    if args.markdown:
+        Path(args.markdown).parent.mkdir(parents=True, exist_ok=True)
+        Path(args.markdown).write_text(table + "\n")
+    return rows
+
+
+def _cmd_run(args) -> None:
+    out = Path(args.out)
+    data = out / "demos"
+    ns = argparse.Namespace
+    _cmd_generate(ns(tasks="all", per_task=args.per_task, seed=0, out=str(data), no_rgb=False,
+                     image_size=args.image_size, overwrite=True))  # fmt: skip
+    _cmd_sheet(ns(data=str(data), out=str(out / "contact_sheet.png")))
+    _cmd_video(ns(data=str(data), episode=0, out=str(out / "episode0.mp4")))
+    _cmd_floor(ns(data=str(data), split="all", max_episodes_per_task=0, csv=str(out / "floor.csv"),
+                  markdown=str(out / "tracking_floor.md")))  # fmt: skip
+    print(f"main job done: {out}/ (contact_sheet.png, episode0.mp4, tracking_floor.md, floor.csv)")
+
+
+COMMANDS = {
+    "tasks": _cmd_tasks, "floor": _cmd_floor, "run": _cmd_run,
+    ("demos", "generate"): _cmd_generate, ("demos", "video"): _cmd_video,
+    ("demos", "sheet"): _cmd_sheet, ("demos", "check"): _cmd_check,
+}  # fmt: skip
+
+
+def main(argv: list[str] | None = None) -> int:
+    logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
+    log.setLevel(logging.INFO)
+    args = build_parser().parse_args(argv)
+    key = (args.command, args.demos_cmd) if args.command == "demos" else args.command
+    try:
+        COMMANDS[key](args)
+    except (ValueError, KeyError, FileNotFoundError, FileExistsError, RuntimeError) as e:
+        if os.environ.get("DEXFUTURE_DEBUG"):
+            raise
+        msg = e.args[0] if isinstance(e, KeyError) and e.args else str(e)
+        print(f"dexfuture: error: {' '.join(str(msg).split())}", file=sys.stderr)
+        return 2
+    return 0
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())
+
