@@ -14,6 +14,7 @@ import numpy as np
 from dexfuture.data.demos.script import DemoScript, Pose
 from dexfuture.geometry.rotations import mat_to_quat, quat_mul, quat_rotate
 from dexfuture.sim.entities import EntitySpec, Primitive
+from dexfuture.sim.hands.mano import DOF_NAMES
 from dexfuture.sim.tasks.base import TaskSpec, register_task
 from dexfuture.sim.tasks.common import (
     LEFT, RIGHT, grasp_and_hold, hand_frame, lift_away, preshape, rot, standard_timeline, uniform,
@@ -53,6 +54,14 @@ def _apple(rng: np.random.Generator) -> EntitySpec:
                       mass=0.18, friction=0.9, meta={"radius": r})  # fmt: skip
 
 
+def with_joints(q: np.ndarray, **angles: float) -> np.ndarray:
+    """Copy of a pre-shape (22,) with some joints set by body name, e.g. ``thumb1x=-0.4``."""
+    q = np.array(q, dtype=float)
+    for name, value in angles.items():
+        q[DOF_NAMES.index(f"j_{name}")] = value
+    return q
+
+
 def _object_top(obj: EntitySpec) -> float:
     """Height of the object's top above its origin (m)."""
     return obj.meta["half_extents"][2] if "half_extents" in obj.meta else obj.meta["radius"]
@@ -80,10 +89,11 @@ def generate_cut(scene, entities: list[EntitySpec], rng: np.random.Generator, *,
     top = _object_top(obj)
     if "half_extents" in obj.meta:  # bread: palm down on its left end, fingers over the end face
         hx, hy, _ = obj.meta["half_extents"]
-        tilt = uniform(rng, 0.05, 0.25)
-        q_wl = hand_frame([0.0, 1.0, -tilt], [0, 0, -1])
-        wl = Pose.of(obj_rest.pos + np.array([hx - 0.014, hy - 0.078, top + 0.013]), q_wl)
-        shape = preshape(curl=0.15, thumb_opposition=0.2)
+        q_wl = hand_frame([0.0, 1.0, 0.0], [0, 0, -1])
+        wl = Pose.of(obj_rest.pos + np.array([hx - 0.008, hy - uniform(rng, 0.072, 0.082), top + 0.016]), q_wl)
+        # knuckles over the end edge; thumb rolled so that it curls down the far face, not into the top
+        shape = with_joints(preshape(curl=0.15, thumb_opposition=0.2), index1z=0.4, middle1z=0.4, ring1z=0.4,
+                            pinky1z=0.4, thumb1x=uniform(rng, -0.5, -0.3), thumb1y=uniform(rng, 0.0, 0.3))
     else:  # apple: clawed from its upper left side, fingers curled over it
         r = obj.meta["radius"]
         a = uniform(rng, 0.8, 1.0)

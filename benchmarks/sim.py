@@ -1,0 +1,111 @@
+"""Simulation speed figures (prints them; not a test).
+
+    python benchmarks/sim.py [--envs 16] [--seconds 3]
+
+- physics steps/s of the bimanual scene with the tool and object in contact (hands holding them);
+- env control steps/s for a batch of envs stepped on all cores (BatchedSim, 60 Hz, 8 substeps);
+- ratio env control step ÷ raw mj_step work for the same step (overhead of our stepping layer);
+- render ms/frame at 224×224 (EGL, shadows/reflections off);
+- demos generated per minute (kinematics + plausibility + RGB), and without RGB.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import time
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+import mujoco  # noqa: E402
+import numpy as np  # noqa: E402
+
+from dexfuture.data.demos.base import record_demo  # noqa: E402
+from dexfuture.data.demos.generate import make_demo, scene_config  # noqa: E402
+from dexfuture.sim.physics import BatchedSim  # noqa: E402
+from dexfuture.sim.render import EgoRenderer  # noqa: E402
+from dexfuture.sim.tasks import registered_tasks  # noqa: E402
+
+
+def _held_state(scene, demo, data, t):
+    scene.set_configuration(
+        data, wrist_pos=demo.wrist_pos[t], wrist_quat=demo.wrist_quat[t], joint_pos=demo.joint_pos[t],
+        entity_pos=demo.entity_pos[t], entity_quat=demo.entity_quat[t],
+    )  # fmt: skip
+    data.ctrl[scene.actuator_ids.reshape(-1)] = demo.joint_pos[t].reshape(-1) + 0.1  # squeeze
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--envs", type=int, default=16)
+    ap.add_argument("--seconds", type=float, default=3.0)
+    ap.add_argument("--task", default="cut_bread")
+    args = ap.parse_args()
+    print(f"cores: {os.cpu_count()}  mujoco {mujoco.__version__}  task {args.task}")
+
+    scene, demo = make_demo(args.task, 0, scene_config(224))
+    data = mujoco.MjData(scene.model)
+    _held_state(scene, demo, data, 0)
+    mujoco.mj_forward(scene.model, data)
+    n, t0 = 0, time.perf_counter()
+    ncon = []
+    while time.perf_counter() - t0 < args.seconds:
+        mujoco.mj_step(scene.model, data)
+        n += 1
+        ncon.append(data.ncon)
+    raw_sps = n / (time.perf_counter() - t0)
+    print(f"physics: {raw_sps:,.0f} mj_step/s single thread (dt {scene.model.opt.timestep * 1e3:.3f} ms, "
+          f"{np.mean(ncon):.1f} contacts avg)")  # fmt: skip
+
+    scenes = [make_demo(args.task, s, scene_config(224))[0] for s in range(args.envs)]
+    demos = [make_demo(args.task, s, scene_config(224))[1] for s in range(args.envs)]
+    sim = BatchedSim(scenes)
+    for s, d, dm in zip(scenes, sim.datas, demos):
+        _held_state(s, dm, d, 0)
+    fingers = np.stack([dm.joint_pos[0] + 0.1 for dm in demos])
+    wrench = np.zeros((args.envs, 2, 6))
+    n, t0 = 0, time.perf_counter()
+    while time.perf_counter() - t0 < args.seconds:
+        sim.step(fingers, wrench)
+        n += 1
+    env_sps = n * args.envs / (time.perf_counter() - t0)
+    substeps = scenes[0].config.physics_substeps
+    print(f"env: {env_sps:,.0f} control steps/s for {args.envs} envs on {sim.num_threads} threads "
+          f"(= {env_sps * substeps:,.0f} mj_step/s)")  # fmt: skip
+    # Same work sequentially with raw mj_step calls only (no controls, no threads):
+    n, t0 = 0, time.perf_counter()
+    while time.perf_counter() - t0 < args.seconds:
+        for s, d in zip(scenes, sim.datas):
+            for _ in range(substeps):
+                mujoco.mj_step(s.model, d)
+        n += 1
+    raw_ctrl_sps = n * args.envs / (time.perf_counter() - t0)
+    print(f"ratio env control step / raw mj_step work (1 thread): {raw_ctrl_sps / env_sps * sim.num_threads:.2f} "
+          f"(per-thread time of one env step ÷ time of its {substeps} raw mj_steps); "
+          f"batch speed-up vs 1 thread raw: {env_sps / raw_ctrl_sps:.2f}×")  # fmt: skip
+    sim.close()
+
+    with EgoRenderer(scene.model) as r:
+        r.render(data)
+        t0 = time.perf_counter()
+        k = 0
+        while time.perf_counter() - t0 < args.seconds:
+            r.render(data)
+            k += 1
+        print(f"render: {1000 * (time.perf_counter() - t0) / k:.2f} ms/frame at 224x224")
+
+    tasks = registered_tasks()
+    for render in (True, False):
+        t0 = time.perf_counter()
+        for i, name in enumerate(tasks):
+            sc, dm = make_demo(name, 100 + i, scene_config(224))
+            rr = EgoRenderer(sc.model) if render else None
+            record_demo(sc, dm, renderer=rr)
+            if rr:
+                rr.close()
+        rate = 60 * len(tasks) / (time.perf_counter() - t0)
+        print(f"demos: {rate:.1f} demos/min {'with' if render else 'without'} RGB 224x224 (one of each task)")
+
+
+if __name__ == "__main__":
+    main()
