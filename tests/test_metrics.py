@@ -244,9 +244,7 @@ def test_batched_accumulator_one_env_fails_early():
     np.testing.assert_array_equal(res["steps"], [19, 10, 15])
     np.testing.assert_array_equal(res["failed_at"], [-1, 9, -1])
     assert res["E_ft"][0] == pytest.approx(1.0)
-    assert res["E_ft"][1] == pytest.approx(
-        100 * (10 * 0.01 + (0.5 - 0.01) / 10) / 10
-    )  # includes failing step
+    assert res["E_ft"][1] == pytest.approx(100 * (10 * 0.01 + (0.5 - 0.01) / 10) / 10)  # includes failing step
     np.testing.assert_array_equal(np.isfinite(res["E_t"]), [True] * 3)
 
     rows = m.rows(ref_length=ref_length, task=["cut", "cut", "pour"])

@@ -65,9 +65,7 @@ def test_wxyz_xyzw_roundtrip(rng, shape):
     np.testing.assert_array_equal(wxyz[..., 0], q[..., 3])
     np.testing.assert_array_equal(wxyz[..., 1:], q[..., :3])
     np.testing.assert_array_equal(rot.wxyz_to_xyzw(wxyz), q)
-    np.testing.assert_allclose(
-        _flat(wxyz), Rotation.from_quat(_flat(q)).as_quat(scalar_first=True), atol=ATOL
-    )
+    np.testing.assert_allclose(_flat(wxyz), Rotation.from_quat(_flat(q)).as_quat(scalar_first=True), atol=ATOL)
 
 
 def test_quat_normalize(rng, shape):
@@ -212,9 +210,7 @@ def test_quat_angle(rng, shape):
     q = _random_quats(rng, shape)
     out = rot.quat_angle(q)
     assert out.shape == shape
-    np.testing.assert_allclose(
-        _flat(out[..., None])[:, 0], Rotation.from_quat(_flat(q)).magnitude(), atol=ATOL
-    )
+    np.testing.assert_allclose(_flat(out[..., None])[:, 0], Rotation.from_quat(_flat(q)).magnitude(), atol=ATOL)
     np.testing.assert_allclose(rot.quat_angle(-q), out, atol=1e-15)
 
 
@@ -297,9 +293,7 @@ def test_quat_from_two_vectors(rng):
         a, b = rng.normal(size=3), rng.normal(size=3)
         q = rot.quat_from_two_vectors(a, b)
         np.testing.assert_allclose(np.linalg.norm(q), 1.0, atol=1e-12)
-        np.testing.assert_allclose(
-            rot.quat_rotate(q, a / np.linalg.norm(a)), b / np.linalg.norm(b), atol=1e-9
-        )
+        np.testing.assert_allclose(rot.quat_rotate(q, a / np.linalg.norm(a)), b / np.linalg.norm(b), atol=1e-9)
         # shortest arc: the angle equals the angle between the vectors
         ang = np.arccos(np.clip(np.dot(a, b) / np.linalg.norm(a) / np.linalg.norm(b), -1, 1))
         np.testing.assert_allclose(Rotation.from_quat(q).magnitude(), ang, atol=1e-7)

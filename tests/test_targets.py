@@ -83,9 +83,7 @@ def test_layout_matches_design_table():
         assert target_slice(name, 1) == slice(450 + off, 450 + off + dim)
         assert target_slice(name, "left") == slice(450 + off, 450 + off + dim)
     # blocks tile [0, 900) without gaps, right hand then left
-    edges = sorted(
-        (target_slice(n, h).start, target_slice(n, h).stop) for h in (0, 1) for n, _ in TARGET_FIELDS
-    )
+    edges = sorted((target_slice(n, h).start, target_slice(n, h).stop) for h in (0, 1) for n, _ in TARGET_FIELDS)
     assert edges[0][0] == 0 and edges[-1][1] == 900
     assert all(a[1] == b[0] for a, b in zip(edges, edges[1:], strict=False))
     assert target_slice("entity_bps", 1).stop == 900
@@ -212,12 +210,9 @@ def test_delta_quat_convention_and_sign(builder, rng):
         assert np.all(q[..., 3] >= 0)
         np.testing.assert_allclose(np.linalg.norm(q, axis=-1), 1.0, atol=1e-6)
     expect = (
-        Rotation.from_quat(live.wrist_quat.reshape(-1, 4))
-        * Rotation.from_quat(ref.wrist_quat.reshape(-1, 4)).inv()
+        Rotation.from_quat(live.wrist_quat.reshape(-1, 4)) * Rotation.from_quat(ref.wrist_quat.reshape(-1, 4)).inv()
     )
-    np.testing.assert_allclose(
-        blocks["delta_wrist_quat"].reshape(-1, 4), expect.as_quat(canonical=True), atol=1e-6
-    )
+    np.testing.assert_allclose(blocks["delta_wrist_quat"].reshape(-1, 4), expect.as_quat(canonical=True), atol=1e-6)
 
 
 def test_identical_ref_and_live_gives_zero_deltas(builder, rng):
@@ -262,9 +257,7 @@ def test_split_target_round_trip(rng):
     assert blocks["delta_link_pos"].shape == (3, 2, 2, 27, 3)
     assert blocks["entity_bps"].shape == (3, 2, 2, 128)
     assert blocks["wrist_quat"].shape == (3, 2, 2, 4)
-    np.testing.assert_array_equal(
-        blocks["entity_link_dist"][..., 1, :], vec[..., target_slice("entity_link_dist", 1)]
-    )
+    np.testing.assert_array_equal(blocks["entity_link_dist"][..., 1, :], vec[..., target_slice("entity_link_dist", 1)])
     np.testing.assert_array_equal(join_target(blocks), vec)
     assert np.shares_memory(blocks["delta_link_pos"], vec)
     with pytest.raises(ValueError):
@@ -345,9 +338,7 @@ def test_interpolate_midpoint_linear_and_slerp():
     for name in Reference.fields():
         if name.endswith("_quat"):
             continue
-        np.testing.assert_allclose(
-            getattr(mid, name), 0.5 * (getattr(a, name) + getattr(b, name)), atol=1e-12
-        )
+        np.testing.assert_allclose(getattr(mid, name), 0.5 * (getattr(a, name) + getattr(b, name)), atol=1e-12)
     expect = Rotation.from_euler("z", [[30], [60]], degrees=True).as_quat()
     got = mid.wrist_quat[0]
     np.testing.assert_allclose(np.abs(np.sum(got * expect, axis=-1)), 1.0, atol=1e-12)

@@ -74,9 +74,7 @@ def tracking_errors(reference: Reference | LiveState, live: LiveState, hands: Se
     if len(hands) != 2:
         raise ValueError(f"hands must be (right, left), got {len(hands)}")
     f8 = np.float64
-    link_err = np.linalg.norm(
-        np.asarray(reference.link_pos, dtype=f8) - np.asarray(live.link_pos, dtype=f8), axis=-1
-    )
+    link_err = np.linalg.norm(np.asarray(reference.link_pos, dtype=f8) - np.asarray(live.link_pos, dtype=f8), axis=-1)
 
     def per_hand(fn) -> np.ndarray:
         return np.stack([fn(link_err[..., h, :], hand) for h, hand in enumerate(hands)], axis=-1)

@@ -100,8 +100,7 @@ class LiveState:
             trail = STATE_FIELD_SHAPES[name]
             if arr.ndim < len(trail) or arr.shape[arr.ndim - len(trail) :] != trail:
                 raise ValueError(
-                    f"{type(self).__name__}.{name}: expected shape (..., {', '.join(map(str, trail))}), "
-                    f"got {arr.shape}"
+                    f"{type(self).__name__}.{name}: expected shape (..., {', '.join(map(str, trail))}), got {arr.shape}"
                 )
             b = arr.shape[: arr.ndim - len(trail)]
             if batch is None:
@@ -335,9 +334,7 @@ class TargetBuilder:
                 )
         self.hands = (hand_right, hand_left)
 
-    def build_blocks(
-        self, reference: Reference, live: LiveState, entity_bps: np.ndarray
-    ) -> dict[str, np.ndarray]:
+    def build_blocks(self, reference: Reference, live: LiveState, entity_bps: np.ndarray) -> dict[str, np.ndarray]:
         """The target's named blocks, float64, ``{name: (..., 2, *TARGET_FIELD_SHAPES[name])}``.
 
         ``...`` is the broadcast of the reference's, the live state's and ``entity_bps``'s batch shapes.

@@ -117,9 +117,7 @@ def test_field_subset_and_extra_field(tmp_path):
     rng = np.random.default_rng(1)
     frames, ep_fields, meta = make_episode(rng, 12, None)
     frames["contact_force"] = rng.random((12, 2, 5)).astype(np.float32)
-    with DatasetWriter(
-        tmp_path / "ds", entity_slots=E, num_anchors=A, task_names=TASKS, extra_fields=[extra]
-    ) as w:
+    with DatasetWriter(tmp_path / "ds", entity_slots=E, num_anchors=A, task_names=TASKS, extra_fields=[extra]) as w:
         w.add_episode(frames, ep_fields, meta)
     ds = DemoDataset(tmp_path / "ds")
     got = ds.episode(0, fields=["contact_force", "entity_mass"])

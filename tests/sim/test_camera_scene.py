@@ -88,7 +88,9 @@ def test_state_extraction_velocities_match_finite_differences(scene):
     dt = scene.model.opt.timestep
     fd = (after["link_pos"] - before["link_pos"]) / dt
     np.testing.assert_allclose(vel["link_vel"], fd, atol=0.02)
-    np.testing.assert_allclose(vel["entity_lin_vel"][:2], (after["entity_pos"] - before["entity_pos"])[:2] / dt, atol=0.03)
+    np.testing.assert_allclose(
+        vel["entity_lin_vel"][:2], (after["entity_pos"] - before["entity_pos"])[:2] / dt, atol=0.03
+    )
     uv = scene.project(before["link_pos"])
     assert uv.shape == (2, 28, 2)
     # anchors follow the entity pose

@@ -366,9 +366,7 @@ class DatasetWriter:
             raise DatasetError(f"{where}: shape {tuple(a.shape)} but expected {shape}")
         target = np.dtype(spec.dtype)
         if a.dtype != target:
-            castable = (a.dtype == np.bool_) == (target == np.bool_) and np.can_cast(
-                a.dtype, target, "same_kind"
-            )
+            castable = (a.dtype == np.bool_) == (target == np.bool_) and np.can_cast(a.dtype, target, "same_kind")
             if not castable:
                 raise DatasetError(f"{where}: dtype {a.dtype} but expected {target}")
             with np.errstate(over="ignore", invalid="ignore"):
@@ -608,9 +606,7 @@ class DemoDataset:
             raise DatasetError(f"{where}: format {fmt!r} is not supported (expected {FORMAT_NAME!r})")
         version = info.get("schema_version")
         if version != SCHEMA_VERSION or isinstance(version, bool):
-            raise DatasetError(
-                f"{where}: schema_version {version} is not supported (expected {SCHEMA_VERSION})"
-            )
+            raise DatasetError(f"{where}: schema_version {version} is not supported (expected {SCHEMA_VERSION})")
         _require(info, "fps", (int, float), where)
         _require(info, "hand", (str,), where)
         num_episodes = _require(info, "num_episodes", (int,), where)
@@ -655,9 +651,7 @@ class DemoDataset:
                     f"but schema v{SCHEMA_VERSION} expects {spec.per} {spec.dtype}{list(want)}"
                 )
         if len(episodes) != num_episodes:
-            raise DatasetError(
-                f"{where}: episodes has {len(episodes)} entries but num_episodes is {num_episodes}"
-            )
+            raise DatasetError(f"{where}: episodes has {len(episodes)} entries but num_episodes is {num_episodes}")
         offset = 0
         for i, ep in enumerate(episodes):
             w = f"{where}: episodes[{i}]"
@@ -739,8 +733,7 @@ class DemoDataset:
                 raise DatasetError(f"{where}: {arr.shape[0]} {what} but info.json says {n} (truncated file?)")
             if tuple(arr.shape[1:]) != spec.shape:
                 raise DatasetError(
-                    f"{where}: per-{spec.per} shape {list(arr.shape[1:])} "
-                    f"but info.json says {list(spec.shape)}"
+                    f"{where}: per-{spec.per} shape {list(arr.shape[1:])} but info.json says {list(spec.shape)}"
                 )
             if np.dtype(arr.dtype) != np.dtype(spec.dtype):
                 found = np.dtype(arr.dtype).name
@@ -859,8 +852,7 @@ class DemoDataset:
         except Exception as e:
             span = f"{lo}:{hi}" if isinstance(rows, slice) else f"{rows.min()}:{rows.max() + 1}"
             raise DatasetError(
-                f"{self._zpath(name)}: cannot read rows {span} ({_one_line(e)}); "
-                "a chunk file is truncated or corrupted"
+                f"{self._zpath(name)}: cannot read rows {span} ({_one_line(e)}); a chunk file is truncated or corrupted"
             ) from e
 
     def _episode_field(self, name: str) -> np.ndarray:
@@ -922,9 +914,7 @@ class DemoDataset:
                 out[name] = self._episode_field(name)[i].copy()
         return out
 
-    def episode_indices(
-        self, split: str | None = None, tasks: str | Iterable[str] | None = None
-    ) -> list[int]:
+    def episode_indices(self, split: str | None = None, tasks: str | Iterable[str] | None = None) -> list[int]:
         """Indices of episodes in ``split`` (None = all) whose task is in ``tasks`` (None = all)."""
         if split is not None:
             known = set(SPLITS) | {ep["split"] for ep in self.episodes}
@@ -996,8 +986,7 @@ class DemoDataset:
                 chunks = ((ep, data[ep["index"]]) for ep in self.episodes)
             else:
                 chunks = (
-                    (ep, self._read_rows(name, slice(ep["start"], ep["start"] + ep["length"])))
-                    for ep in self.episodes
+                    (ep, self._read_rows(name, slice(ep["start"], ep["start"] + ep["length"]))) for ep in self.episodes
                 )
             for ep, block in chunks:
                 expected = ep.get("sha256", {}).get(name)
@@ -1059,9 +1048,7 @@ class WindowDataset(torch.utils.data.Dataset):
 
     def __getitem__(self, k: int) -> dict[str, torch.Tensor]:
         episode, t = self.locate(int(k))
-        window = self.dataset.window(
-            episode, t, history=self.history, horizons=self.horizons, fields=self.fields
-        )
+        window = self.dataset.window(episode, t, history=self.history, horizons=self.horizons, fields=self.fields)
         item = {key: torch.from_numpy(np.ascontiguousarray(v)) for key, v in window.items()}
         item["episode"] = torch.tensor(episode, dtype=torch.int64)
         item["t"] = torch.tensor(t, dtype=torch.int64)

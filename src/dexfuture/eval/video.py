@@ -45,7 +45,9 @@ def _use_frame(meta: dict, length: int) -> int:
     return int(idx[len(idx) // 2]) if len(idx) else length // 2
 
 
-def contact_sheet(dataset: DemoDataset, out: str | Path, *, episodes: Sequence[int] | None = None, scale: int = 1) -> Path:
+def contact_sheet(
+    dataset: DemoDataset, out: str | Path, *, episodes: Sequence[int] | None = None, scale: int = 1
+) -> Path:
     """One PNG: a tool-use frame of the first episode of every task (or of ``episodes``), labelled."""
     if not dataset.has_images:
         raise DatasetError(f"{dataset.path}: dataset has no rgb field (generated without images)")

@@ -82,7 +82,11 @@ def sync_kinematics(model: mujoco.MjModel, data: mujoco.MjData) -> None:
 
 def is_unstable(data: mujoco.MjData, max_speed: float = 50.0) -> bool:
     """True if the state has NaN/inf or absurd velocities (an exploded simulation)."""
-    return bool(not np.all(np.isfinite(data.qpos)) or not np.all(np.isfinite(data.qvel)) or np.abs(data.qvel).max() > max_speed * 10)
+    return bool(
+        not np.all(np.isfinite(data.qpos))
+        or not np.all(np.isfinite(data.qvel))
+        or np.abs(data.qvel).max() > max_speed * 10
+    )
 
 
 class BatchedSim:

@@ -151,7 +151,9 @@ class Scene:
         free = [m.joint(h.prefix + "wrist") for h in self.hands]
         self.wrist_qpos_adr = np.array([j.qposadr[0] for j in free])
         self.wrist_dof_adr = np.array([j.dofadr[0] for j in free])
-        self.joint_qpos_adr = np.array([[m.joint(h.joint(i)).qposadr[0] for i in range(h.num_dofs)] for h in self.hands])
+        self.joint_qpos_adr = np.array(
+            [[m.joint(h.joint(i)).qposadr[0] for i in range(h.num_dofs)] for h in self.hands]
+        )
         self.joint_dof_adr = np.array([[m.joint(h.joint(i)).dofadr[0] for i in range(h.num_dofs)] for h in self.hands])
         self.actuator_ids = np.array([[m.actuator(h.joint(i)).id for i in range(h.num_dofs)] for h in self.hands])
         self.hand_body_ids = [self._subtree(b) for b in self.wrist_body_ids]

@@ -16,10 +16,10 @@ import numpy as np
 
 from dexfuture.geometry.rotations import (
     angular_velocity_from_quats,
+    quat_angle,
     quat_conj,
     quat_mul,
     quat_rotate,
-    quat_angle,
 )
 from dexfuture.sim.scene import HAND_ENTITY_SLOT, Scene
 
@@ -178,7 +178,9 @@ def record_demo(
         "frame_index": np.arange(t_len, dtype=np.int32),
         "timestamp": (np.arange(t_len) * dt).astype(np.float32),
     }
-    frames = {k: (v.astype(np.float32) if v.dtype == np.float64 else np.ascontiguousarray(v)) for k, v in frames.items()}
+    frames = {
+        k: (v.astype(np.float32) if v.dtype == np.float64 else np.ascontiguousarray(v)) for k, v in frames.items()
+    }
     if rgb is not None:
         frames["rgb"] = np.stack(rgb).astype(np.uint8)
     episode = {

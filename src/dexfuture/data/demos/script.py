@@ -103,8 +103,16 @@ class DemoScript:
         self.grasps[hand] = g
         return g
 
-    def _clear_standoff(self, data: mujoco.MjData, hand: int, slot: int, wrist_in_entity: Pose,
-                        margin: float = 0.001, step: float = 0.002, max_back: float = 0.12) -> Pose:
+    def _clear_standoff(
+        self,
+        data: mujoco.MjData,
+        hand: int,
+        slot: int,
+        wrist_in_entity: Pose,
+        margin: float = 0.001,
+        step: float = 0.002,
+        max_back: float = 0.12,
+    ) -> Pose:
         """Back the open hand away along its palm normal until no hand geom penetrates the entity or the
         table: task scripts give an approximate placement, this makes it collision-free."""
         m = self.scene.model

@@ -9,12 +9,15 @@ above and slides it towards the knife before the cut.
 
 from __future__ import annotations
 
+import mujoco
 import numpy as np
 
 from dexfuture.data.demos.script import DemoScript, Pose
+from dexfuture.data.demos.trajectory import smooth_window
 from dexfuture.geometry.rotations import mat_to_quat, quat_mul, quat_rotate
 from dexfuture.sim.entities import EntitySpec, Primitive
 from dexfuture.sim.hands.mano import DOF_NAMES
+from dexfuture.sim.scene import HAND_ENTITY_SLOT
 from dexfuture.sim.tasks.base import TaskSpec, register_task
 from dexfuture.sim.tasks.common import (
     LEFT, RIGHT, grasp_and_hold, hand_frame, lift_away, preshape, rot, standard_timeline, uniform,
@@ -62,9 +65,65 @@ def with_joints(q: np.ndarray, **angles: float) -> np.ndarray:
     return q
 
 
+def hand_extent(script: DemoScript, hand: int, direction) -> tuple[float, float]:
+    """(min, max) of the closed grasping hand's surface projected on the world ``direction``, relative
+    to the origin of its entity at rest (m). Task scripts use it to keep the other hand's tool clear."""
+    scene = script.scene
+    m = scene.model
+    data = mujoco.MjData(m)
+    slot = HAND_ENTITY_SLOT[hand]
+    rest = script.entity_rest[slot]
+    g = script.grasps[hand]
+    wrist = rest.compose(g.wrist_in_entity)
+    a = scene.wrist_qpos_adr[hand]
+    data.qpos[a : a + 3] = wrist.pos
+    data.qpos[a + 3 : a + 7] = np.r_[wrist.quat[3], wrist.quat[:3]]
+    data.qpos[scene.joint_qpos_adr[hand]] = g.closed_joints
+    mujoco.mj_kinematics(m, data)
+    d = np.asarray(direction, float) / np.linalg.norm(direction)
+    geoms = np.flatnonzero(np.isin(m.geom_bodyid, scene.hand_body_ids[hand]) & (m.geom_contype > 0))
+    centre = data.geom_xpos[geoms] @ d
+    half = np.abs(data.geom_xmat[geoms].reshape(-1, 3, 3)[:, :, 2] @ d) * m.geom_size[geoms, 1]  # capsule axis
+    radius = m.geom_size[geoms, 0]
+    base = rest.pos @ d
+    return float((centre - half - radius).min() - base), float((centre + half + radius).max() - base)
+
+
+def footprint_gap(a: EntitySpec, pose_a: Pose, b: EntitySpec, pose_b: Pose) -> float:
+    """Smallest horizontal distance (m) between the surface samples of two entities at the given poses."""
+    pa = (quat_rotate(pose_a.quat, a.surface_vertices(512)) + pose_a.pos)[:, :2]
+    pb = (quat_rotate(pose_b.quat, b.surface_vertices(512)) + pose_b.pos)[:, :2]
+    return float(np.sqrt(((pa[:, None] - pb[None]) ** 2).sum(-1)).min())
+
+
 def _object_top(obj: EntitySpec) -> float:
     """Height of the object's top above its origin (m)."""
     return obj.meta["half_extents"][2] if "half_extents" in obj.meta else obj.meta["radius"]
+
+
+def _left_grasp(s: DemoScript, obj: EntitySpec, obj_rest: Pose, rng: np.random.Generator):
+    """Left hand holds the object on its far-left side, away from where the knife comes down."""
+    if "half_extents" in obj.meta:
+        # bread: palm flat on the top of its left (+y) end, fingers over the end face, thumb rolled so it
+        # curls down the far (+x) face instead of into the top
+        hx, hy, hz = obj.meta["half_extents"]
+        wrist = Pose.of(obj_rest.pos + [hx - 0.008, hy - uniform(rng, 0.072, 0.082), hz + 0.016],
+                        hand_frame([0.0, 1.0, 0.0], [0, 0, -1]))  # fmt: skip
+        mcp = uniform(rng, 0.3, 0.5)
+        shape = with_joints(preshape(curl=0.15, thumb_opposition=0.2), index1z=mcp, middle1z=mcp, ring1z=mcp,
+                            pinky1z=mcp, thumb1x=uniform(rng, -0.5, -0.3), thumb1y=uniform(rng, 0.0, 0.3))
+    else:
+        # apple: a claw from its upper left side, fingers curled over its left flank, thumb on the far side
+        r = obj.meta["radius"]
+        a = uniform(rng, 0.5, 0.6)  # palm tilt from horizontal
+        f = np.array([0.0, np.cos(a), -np.sin(a)])
+        v = np.array([0.0, -np.sin(a), -np.cos(a)])
+        touch = np.array([uniform(rng, 0.0, 0.01), r * np.sin(a), r * np.cos(a)])
+        wrist = Pose.of(obj_rest.pos + touch - 0.05 * f - 0.013 * v, hand_frame(f, v))
+        mcp = uniform(rng, 0.6, 0.8)
+        shape = with_joints(preshape(curl=0.5, thumb_opposition=0.3), index1z=mcp, middle1z=mcp, ring1z=mcp,
+                            pinky1z=mcp, thumb1x=uniform(rng, -0.5, -0.3))
+    s.grasp(LEFT, obj_rest.inverse().compose(wrist), shape)
 
 
 def generate_cut(scene, entities: list[EntitySpec], rng: np.random.Generator, *, task: str, seed: int):
@@ -84,32 +143,21 @@ def generate_cut(scene, entities: list[EntitySpec], rng: np.random.Generator, *,
     q_wrist = hand_frame(fingers_dir, [0, 0, -1])
     wrist_world = Pose.of(knife_rest.pos - fingers_dir * 0.075 + np.array([0, 0, hr + 0.0135]), q_wrist)
     s.grasp(RIGHT, knife_rest.inverse().compose(wrist_world), preshape(curl=0.1, thumb_opposition=0.9))
+    _left_grasp(s, obj, obj_rest, rng)
 
-    # Left grasp: the object is held away from the cut (far +y side), so knife and hand never meet.
+    # The blade comes down right of the left hand (−y), leaving a slice of 1.5–2.5 cm of bread or a
+    # cap of the apple, at least 1.5 cm from the hand.
     top = _object_top(obj)
-    if "half_extents" in obj.meta:  # bread: palm down on its left end, fingers over the end face
-        hx, hy, _ = obj.meta["half_extents"]
-        q_wl = hand_frame([0.0, 1.0, 0.0], [0, 0, -1])
-        wl = Pose.of(obj_rest.pos + np.array([hx - 0.008, hy - uniform(rng, 0.072, 0.082), top + 0.016]), q_wl)
-        # knuckles over the end edge; thumb rolled so that it curls down the far face, not into the top
-        shape = with_joints(preshape(curl=0.15, thumb_opposition=0.2), index1z=0.4, middle1z=0.4, ring1z=0.4,
-                            pinky1z=0.4, thumb1x=uniform(rng, -0.5, -0.3), thumb1y=uniform(rng, 0.0, 0.3))
-    else:  # apple: clawed from its upper left side, fingers curled over it
-        r = obj.meta["radius"]
-        a = uniform(rng, 0.8, 1.0)
-        f = np.array([0.0, np.cos(a), -np.sin(a)])
-        v = np.array([0.0, -np.sin(a), -np.cos(a)])
-        touch = np.array([0.0, r * np.sin(a), r * np.cos(a)])
-        wl = Pose.of(obj_rest.pos + touch - 0.05 * f - 0.013 * v, hand_frame(f, v))
-        shape = preshape(curl=0.45, thumb_opposition=0.3)
-    g_left = s.grasp(LEFT, obj_rest.inverse().compose(wl), shape)
-    heel_y = g_left.wrist_in_entity.pos[1]
+    hand_min_y, _ = hand_extent(s, LEFT, [0.0, 1.0, 0.0])
     if "half_extents" in obj.meta:
-        cut_offset_y = min(-hy + uniform(rng, 0.015, 0.025), heel_y - 0.025)
+        hy = obj.meta["half_extents"][1]
+        cut_offset_y = min(-hy + uniform(rng, 0.015, 0.025), hand_min_y - 0.02)
         surf = top
     else:
-        cut_offset_y = min(-uniform(rng, 0.4, 0.5) * r, heel_y - 0.03)
-        surf = np.sqrt(r**2 - cut_offset_y**2)
+        r = obj.meta["radius"]
+        cut_offset_y = min(-uniform(rng, 0.4, 0.5) * r, hand_min_y - 0.015)
+        surf = np.sqrt(r**2 - cut_offset_y**2)  # height of the sphere over the cut line
+
     n_strokes = int(rng.integers(2, 5))
     stroke_hz = uniform(rng, 0.9, 1.4)
     use_s = n_strokes / stroke_hz
@@ -117,8 +165,11 @@ def generate_cut(scene, entities: list[EntitySpec], rng: np.random.Generator, *,
     for h in (RIGHT, LEFT):
         grasp_and_hold(s, h, times)
 
-    # Object: slides a few cm towards the knife during the approach, held still during the cut.
+    # Object: slides a few cm towards the knife during the approach (never onto the knife lying on the
+    # table), held still during the cut.
     slide = np.array([0.0, -uniform(rng, 0.01, 0.04), 0.0])
+    while slide[1] < 0 and footprint_gap(knife, knife_rest, obj, Pose(obj_rest.pos + slide, obj_rest.quat)) < 0.02:
+        slide[1] = min(0.0, slide[1] + 0.005)
     obj_cut = Pose(obj_rest.pos + slide, obj_rest.quat)
     s.key_entity(LEFT, times["grasp"], obj_rest)
     s.key_entity(LEFT, times["approach"], obj_rest)
@@ -158,14 +209,16 @@ def generate_cut(scene, entities: list[EntitySpec], rng: np.random.Generator, *,
 
     amp = uniform(rng, 0.02, 0.035) * min(1.0, bl / 0.07)
     t0, t1 = times["use"], times["retreat"]
+    ramp = min(0.25, 0.3 * (t1 - t0))
 
     def saw(t: np.ndarray) -> np.ndarray:
         phase = np.clip((t - t0) / (t1 - t0), 0, 1)
-        active = (t >= t0) & (t <= t1)
-        return (amp * np.sin(2 * np.pi * n_strokes * phase) * active)[:, None] * cut_dir
+        envelope = smooth_window(t, t0, t1, ramp)
+        return (amp * np.sin(2 * np.pi * n_strokes * phase) * envelope)[:, None] * cut_dir
 
     s.add_wrist_offset(RIGHT, saw)
-    s.params.update(n_strokes=n_strokes, stroke_amplitude_m=amp, press_m=press, slide_m=float(-slide[1]))
+    s.params.update(n_strokes=n_strokes, stroke_amplitude_m=amp, press_m=press, slide_m=float(-slide[1]),
+                    cut_offset_m=float(cut_offset_y))  # fmt: skip
     return s.build(times["end"])
 
 
