@@ -108,6 +108,12 @@ class BatchedSim:
     def __len__(self) -> int:
         return len(self.scenes)
 
+    def replace(self, i: int, scene: Scene) -> mujoco.MjData:
+        """Put a (possibly different) scene into slot ``i`` with fresh MjData; returns the data."""
+        self.scenes[i] = scene
+        self.datas[i] = mujoco.MjData(scene.model)
+        return self.datas[i]
+
     def _step_chunk(self, idx: range, finger_targets: np.ndarray, wrist_wrench: np.ndarray) -> None:
         for i in idx:
             s, d = self.scenes[i], self.datas[i]

@@ -1,0 +1,294 @@
+"""Batched target-tracking env over recorded demos (one MuJoCo scene per env, threaded physics).
+
+Contract (rsl_rl / Playground style):
+
+- ``reset() -> obs``; ``step(action (N, 56)) -> (obs, reward (N,), terminated (N,), truncated (N,), info)``.
+  Envs that finish are reset automatically; ``info["final_obs"]`` holds the observation that ended a
+  *truncated* episode so the learner can bootstrap its value. ``terminated`` = failure or instability
+  (no bootstrap); ``truncated`` = success (end of the reference reached) or time-out.
+- Observations are named groups: ``proprio (N, 2·83)``, ``target (N, 900)``, ``privileged (N, 2·20)``.
+- Action per hand (28, in [−1, 1]): wrist force (3) and torque (3), scaled to N / N·m, then the 22 finger
+  joint position targets mapped onto the joint ranges; both EMA-smoothed. Full action = [right, left].
+- Reward: the named terms of :mod:`dexfuture.sim.reward` against the reference frame reached; every
+  term's mean is in ``info["reward_terms"]``.
+- No NaN leaves the env: an unstable episode (NaN, exploding velocities) is ended, reported in
+  ``info["unstable"]`` with zero reward, and reset.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+
+import mujoco
+import numpy as np
+
+from dexfuture.control.target_sources import DemoTargets, TargetSource
+from dexfuture.metrics import EpisodeMetrics, FailureThresholds, tracking_errors
+from dexfuture.sim.entities import EntitySpec
+from dexfuture.sim.physics import BatchedSim, is_unstable, sync_kinematics
+from dexfuture.sim.reward import RewardConfig, reward_terms
+from dexfuture.sim.scene import HAND_ENTITY_SLOT, TABLE_TOP_Z, Scene, SceneConfig
+from dexfuture.targets import TARGET_DIM, LiveState, Reference, TargetBuilder
+
+HAND_ACTION_DIM = 6 + 22
+ACTION_DIM = 2 * HAND_ACTION_DIM
+PROPRIO_DIM = 2 * (22 + 22 + 4 + 3 + 3 + 1 + HAND_ACTION_DIM)
+PRIVILEGED_DIM = 2 * (3 + 4 + 3 + 3 + 1 + 5 + 1)
+OBS_DIMS = {"proprio": PROPRIO_DIM, "target": TARGET_DIM, "privileged": PRIVILEGED_DIM}
+
+
+@dataclass(frozen=True)
+class EnvConfig:
+    num_envs: int = 8
+    random_start: bool = False  # training option: start at a random reference state
+    start_margin: int = 40  # a random start leaves at least this many frames of reference
+    lookahead: int = 1  # target = reference frame t + lookahead
+    ema: float = 0.6  # weight of the new action in the exponential moving average
+    wrist_force_scale: float = 15.0  # N at |a| = 1
+    wrist_torque_scale: float = 0.6  # N·m at |a| = 1
+    thresholds: str = "train"  # failure thresholds: "train" (looser) or "test"
+    num_threads: int = 0  # 0 = all cores
+    seed: int = 0
+    reward: RewardConfig = field(default_factory=RewardConfig)
+    scene: SceneConfig = field(default_factory=SceneConfig)
+
+
+@dataclass
+class EpisodeData:
+    """One reference episode: frames (no RGB), entity specs and the derived reference."""
+
+    index: int
+    task: str
+    frames: dict[str, np.ndarray]
+    entities: list[EntitySpec]
+    meta: dict
+
+    @property
+    def length(self) -> int:
+        return len(self.frames["wrist_pos"])
+
+    @staticmethod
+    def from_dataset(dataset, index: int) -> EpisodeData:
+        fields = [f for f in dataset.frame_fields if f != "rgb"]
+        meta = dataset.episodes[index]
+        frames = dataset.episode(index, fields=fields)
+        return EpisodeData(index, meta["task"], frames, [EntitySpec.from_json(e) for e in meta["entities"]], meta)
+
+
+def load_episodes(dataset, *, split: str | None = None, tasks: Sequence[str] | None = None) -> list[EpisodeData]:
+    idx = dataset.episode_indices(split=split, tasks=list(tasks) if tasks else None)
+    if not idx:
+        raise ValueError(f"{dataset.path}: no episodes for split={split!r}, tasks={tasks}")
+    return [EpisodeData.from_dataset(dataset, i) for i in idx]
+
+
+class TrackingEnv:
+    def __init__(
+        self,
+        episodes: Sequence[EpisodeData],
+        config: EnvConfig = EnvConfig(),
+        target_source: TargetSource | None = None,
+    ):
+        if not episodes:
+            raise ValueError("TrackingEnv needs at least one episode")
+        self.config = config
+        self.episodes = list(episodes)
+        self.target_source = target_source or DemoTargets()
+        self.num_envs = config.num_envs
+        self.rng = np.random.default_rng(config.seed)
+        self._scene_cache: dict[int, Scene] = {}
+        self._references: dict[int, Reference] = {}
+        n = self.num_envs
+        self.episode_of_env = self.rng.integers(0, len(self.episodes), size=n)
+        first = [self._scene(int(e)) for e in self.episode_of_env]
+        self.sim = BatchedSim(first, num_threads=config.num_threads or None)
+        self.hands = first[0].hands
+        self.builder = TargetBuilder(*self.hands)
+        self.thresholds = FailureThresholds.test() if config.thresholds == "test" else FailureThresholds.train()
+        self.metrics = EpisodeMetrics(n, self.thresholds)
+        self.frame = np.zeros(n, np.int64)  # reference frame the sim state corresponds to
+        self.start_frame = np.zeros(n, np.int64)
+        self.steps = np.zeros(n, np.int64)
+        self.smoothed = np.zeros((n, ACTION_DIM))
+        self.prev_action = np.zeros((n, ACTION_DIM))
+        self._lo = np.stack([h.dof_lower for h in self.hands])  # (2, 22)
+        self._hi = np.stack([h.dof_upper for h in self.hands])
+        self.completed: list[dict] = []  # metrics rows of finished episodes (drained by the caller)
+
+    # ---- episodes and scenes ------------------------------------------------------------------
+    def _scene(self, episode: int) -> Scene:
+        if episode not in self._scene_cache:
+            self._scene_cache[episode] = Scene(self.episodes[episode].entities, self.config.scene)
+        return self._scene_cache[episode]
+
+    def _reference(self, episode: int) -> Reference:
+        if episode not in self._references:
+            self._references[episode] = Reference.from_frames(self.episodes[episode].frames)
+        return self._references[episode]
+
+    def demo_reference(self, frame: np.ndarray) -> Reference:
+        """The demos' reference of every env at per-env frame indices (clamped to each episode)."""
+        refs = []
+        for i in range(self.num_envs):
+            ep = int(self.episode_of_env[i])
+            t = int(min(frame[i], self.episodes[ep].length - 1))
+            refs.append(self._reference(ep).index(t))
+        return Reference.stack(refs)
+
+    def _episode_lengths(self) -> np.ndarray:
+        return np.array([self.episodes[int(e)].length for e in self.episode_of_env])
+
+    # ---- reset --------------------------------------------------------------------------------
+    def reset(self) -> dict[str, np.ndarray]:
+        self._reset_envs(np.arange(self.num_envs), new_episode=False)
+        return self._observe()
+
+    def _reset_envs(self, ids: np.ndarray, new_episode: bool = True) -> None:
+        for i in ids:
+            if new_episode:
+                self.episode_of_env[i] = self.rng.integers(0, len(self.episodes))
+            ep = self.episodes[int(self.episode_of_env[i])]
+            scene = self._scene(int(self.episode_of_env[i]))
+            data = self.sim.replace(int(i), scene)
+            start = 0
+            if self.config.random_start and ep.length > self.config.start_margin + 1:
+                start = int(self.rng.integers(0, ep.length - self.config.start_margin))
+            self._set_reference_state(scene, data, ep.frames, start)
+            self.frame[i] = start
+            self.start_frame[i] = start
+            self.steps[i] = 0
+            joint_a = 2 * (ep.frames["joint_pos"][start] - self._lo) / (self._hi - self._lo) - 1  # (2, 22)
+            a = np.zeros((2, HAND_ACTION_DIM))
+            a[:, 6:] = joint_a
+            self.smoothed[i] = a.reshape(-1)
+            self.prev_action[i] = self.smoothed[i]
+        self.metrics.reset(np.isin(np.arange(self.num_envs), ids))
+        self.target_source.reset(self, np.asarray(ids))
+
+    @staticmethod
+    def _set_reference_state(scene: Scene, data: mujoco.MjData, frames: Mapping, t: int) -> None:
+        n = scene.num_entities
+        scene.set_configuration(
+            data, wrist_pos=frames["wrist_pos"][t], wrist_quat=frames["wrist_quat"][t],
+            joint_pos=frames["joint_pos"][t], entity_pos=frames["entity_pos"][t, :n],
+            entity_quat=frames["entity_quat"][t, :n], forward=False,
+        )  # fmt: skip
+        # start with the reference velocities (zero at frame 0 of a demo)
+        for h in range(2):
+            a = scene.wrist_dof_adr[h]
+            data.qvel[a : a + 3] = frames["wrist_lin_vel"][t, h]
+            rot = data.xmat[scene.wrist_body_ids[h]].reshape(3, 3)
+            data.qvel[a + 3 : a + 6] = rot.T @ frames["wrist_ang_vel"][t, h]
+            data.qvel[scene.joint_dof_adr[h]] = frames["joint_vel"][t, h]
+        for e in range(n):
+            a = scene.entity_dof_adr[e]
+            data.qvel[a : a + 3] = frames["entity_lin_vel"][t, e]
+            rot = data.xmat[scene.entity_body_ids[e]].reshape(3, 3)
+            data.qvel[a + 3 : a + 6] = rot.T @ frames["entity_ang_vel"][t, e]
+        data.ctrl[scene.actuator_ids.reshape(-1)] = frames["joint_pos"][t].reshape(-1)
+        mujoco.mj_forward(scene.model, data)
+
+    # ---- state --------------------------------------------------------------------------------
+    def live_state(self) -> LiveState:
+        states = []
+        for s, d in zip(self.sim.scenes, self.sim.datas):
+            states.append(LiveState.from_frames({**s.read_pose(d), **s.read_velocities(d)}))
+        return LiveState.stack(states)
+
+    def _observe(self, live: LiveState | None = None) -> dict[str, np.ndarray]:
+        live = live if live is not None else self.live_state()
+        n = self.num_envs
+        ref = self.target_source.reference(self, self.frame + self.config.lookahead)
+        bps = np.stack([s.hand_bps for s in self.sim.scenes])
+        target = np.zeros((n, TARGET_DIM), np.float32) if ref is None else self.builder.build(ref, live, bps)
+        proprio = np.zeros((n, 2, PROPRIO_DIM // 2))
+        priv = np.zeros((n, 2, PRIVILEGED_DIM // 2))
+        lengths = self._episode_lengths()
+        for i, (s, d) in enumerate(zip(self.sim.scenes, self.sim.datas)):
+            jp = d.qpos[s.joint_qpos_adr]
+            jv = d.qvel[s.joint_dof_adr]
+            tips = s.tip_entity_distances(d, max_dist=0.2)
+            progress = self.frame[i] / max(lengths[i] - 1, 1)
+            for h in range(2):
+                slot = HAND_ENTITY_SLOT[h]
+                proprio[i, h] = np.concatenate([
+                    2 * (jp[h] - self._lo[h]) / (self._hi[h] - self._lo[h]) - 1, 0.1 * jv[h],
+                    live.wrist_quat[i, h], live.wrist_lin_vel[i, h], 0.2 * live.wrist_ang_vel[i, h],
+                    [live.wrist_pos[i, h, 2] - TABLE_TOP_Z],
+                    self.prev_action[i].reshape(2, -1)[h],
+                ])  # fmt: skip
+                priv[i, h] = np.concatenate([
+                    live.entity_pos[i, h] - live.wrist_pos[i, h], live.entity_quat[i, h],
+                    live.entity_lin_vel[i, h], 0.2 * live.entity_ang_vel[i, h],
+                    [s.entity_mass[slot] if slot < s.num_entities else 0.0], tips[h], [progress],
+                ])  # fmt: skip
+        obs = {"proprio": proprio.reshape(n, -1), "target": target, "privileged": priv.reshape(n, -1)}
+        return {k: np.nan_to_num(v.astype(np.float32), nan=0.0, posinf=0.0, neginf=0.0) for k, v in obs.items()}
+
+    # ---- step ---------------------------------------------------------------------------------
+    def _controls(self, action: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        a = np.clip(np.nan_to_num(action, nan=0.0), -1.0, 1.0)
+        self.smoothed = self.config.ema * a + (1 - self.config.ema) * self.smoothed
+        self.prev_action = a
+        per_hand = self.smoothed.reshape(self.num_envs, 2, HAND_ACTION_DIM)
+        wrench = np.concatenate(
+            [per_hand[..., :3] * self.config.wrist_force_scale, per_hand[..., 3:6] * self.config.wrist_torque_scale], -1
+        )
+        fingers = self._lo + (per_hand[..., 6:] + 1) / 2 * (self._hi - self._lo)
+        return fingers, wrench
+
+    def step(self, action: np.ndarray):
+        action = np.asarray(action, dtype=np.float64).reshape(self.num_envs, ACTION_DIM)
+        fingers, wrench = self._controls(action)
+        self.sim.step(fingers, wrench)
+        self.frame += 1
+        self.steps += 1
+        n = self.num_envs
+        unstable = np.array([is_unstable(d) for d in self.sim.datas])
+        for i in np.flatnonzero(unstable):  # keep the numbers finite for the metrics below
+            d = self.sim.datas[i]
+            d.qpos[:] = np.nan_to_num(d.qpos)
+            d.qvel[:] = 0.0
+            sync_kinematics(self.sim.scenes[i].model, d)
+        live = self.live_state()
+        ref = self.demo_reference(self.frame)  # reward/metrics always against the demo
+        errors = tracking_errors(ref, live, self.hands)
+        finger_power = np.zeros((n, 2))
+        wrist_power = np.zeros((n, 2))
+        for i, (s, d) in enumerate(zip(self.sim.scenes, self.sim.datas)):
+            tau = d.actuator_force[s.actuator_ids]
+            finger_power[i] = np.abs(tau * d.qvel[s.joint_dof_adr]).sum(-1)
+            wrist_power[i] = np.abs(wrench[i, :, :3] * live.wrist_lin_vel[i]).sum(-1) + np.abs(
+                wrench[i, :, 3:] * live.wrist_ang_vel[i]
+            ).sum(-1)
+        terms = reward_terms(self.config.reward, ref, live, errors, finger_power, wrist_power)
+        reward = sum(terms.values())
+        failed = self.metrics.update(errors) | unstable
+        lengths = self._episode_lengths()
+        succeeded = ~failed & (self.frame >= lengths - 1 - 4)
+        timed_out = ~failed & ~succeeded & (self.frame >= lengths - 1)
+        reward = np.where(unstable, 0.0, reward)
+        terminated = failed
+        truncated = succeeded | timed_out
+        done = terminated | truncated
+        info = {
+            "reward_terms": {k: float(v.mean()) for k, v in terms.items()},
+            "failed": failed, "succeeded": succeeded, "timed_out": timed_out, "unstable": unstable,
+        }  # fmt: skip
+        obs = self._observe(live)
+        if np.any(done):
+            ids = np.flatnonzero(done)
+            info["final_obs"] = {k: v.copy() for k, v in obs.items()}
+            rows = self.metrics.rows(reached_step=self.frame - self.start_frame, ref_length=lengths - self.start_frame)
+            for i in ids:
+                row = dict(rows[i], task=self.episodes[int(self.episode_of_env[i])].task, unstable=bool(unstable[i]))
+                row["success"] = bool(succeeded[i])
+                self.completed.append(row)
+            self._reset_envs(ids)
+            fresh = self._observe()
+            obs = {k: np.where(done[:, None], fresh[k], v) for k, v in obs.items()}
+        return obs, reward.astype(np.float32), terminated, truncated, info
+
+    def close(self) -> None:
+        self.sim.close()

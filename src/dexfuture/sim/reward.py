@@ -1,0 +1,93 @@
+"""Tracking reward as named terms (DESIGN §6; paper appendix, PPO reward).
+
+Per hand, ``w · exp(−k · err)`` for the wrist position and rotation, each fingertip, the mean error of
+the level-1 and level-2 link groups, the hand's entity position and rotation, and the velocity terms
+(mean absolute error); plus low-power bonuses ``w · exp(−k · power)`` for fingers and wrist. The two
+hands' terms are summed. Every term is returned separately so it can be logged.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from dexfuture.targets import LiveState, Reference
+
+TIP_TERMS = ("thumb", "index", "middle", "ring", "pinky")  # order of errors["tip_err"][..., :]
+
+
+@dataclass(frozen=True)
+class RewardConfig:
+    """(weight, rate k) of each exponential term."""
+
+    wrist_pos: tuple[float, float] = (0.1, 40.0)
+    wrist_rot: tuple[float, float] = (0.6, 1.0)
+    tips: dict[str, tuple[float, float]] = field(
+        default_factory=lambda: {
+            "thumb": (0.9, 100.0), "index": (0.8, 90.0), "middle": (0.75, 80.0), "pinky": (0.6, 60.0),
+            "ring": (0.6, 60.0),
+        }
+    )  # fmt: skip
+    level1: tuple[float, float] = (0.5, 50.0)
+    level2: tuple[float, float] = (0.3, 40.0)
+    entity_pos: tuple[float, float] = (5.0, 80.0)
+    entity_rot: tuple[float, float] = (1.0, 3.0)
+    wrist_vel: tuple[float, float] = (0.1, 1.0)
+    wrist_ang_vel: tuple[float, float] = (0.05, 1.0)
+    link_vel: tuple[float, float] = (0.1, 1.0)
+    entity_vel: tuple[float, float] = (0.1, 1.0)
+    entity_ang_vel: tuple[float, float] = (0.1, 1.0)
+    finger_power: tuple[float, float] = (0.5, 10.0)
+    wrist_power: tuple[float, float] = (0.5, 2.0)
+
+    @property
+    def max_per_step(self) -> float:
+        """Reward of perfect tracking at zero power (both hands)."""
+        singles = [
+            self.wrist_pos, self.wrist_rot, self.level1, self.level2, self.entity_pos, self.entity_rot,
+            self.wrist_vel, self.wrist_ang_vel, self.link_vel, self.entity_vel, self.entity_ang_vel,
+            self.finger_power, self.wrist_power,
+        ]  # fmt: skip
+        return 2.0 * (sum(w for w, _ in singles) + sum(w for w, _ in self.tips.values()))
+
+
+def _term(cfg: tuple[float, float], err: np.ndarray) -> np.ndarray:
+    w, k = cfg
+    return (w * np.exp(-k * err)).sum(axis=-1)  # sum over the hand axis
+
+
+def reward_terms(
+    config: RewardConfig,
+    reference: Reference | LiveState,
+    live: LiveState,
+    errors: Mapping[str, np.ndarray],
+    finger_power: np.ndarray,
+    wrist_power: np.ndarray,
+) -> dict[str, np.ndarray]:
+    """Named reward terms, each ``(N,)``. ``errors`` from :func:`dexfuture.metrics.tracking_errors`;
+    ``finger_power`` / ``wrist_power`` ``(N, 2)`` in W (|τ·q̇| summed over a hand's joints / wrist)."""
+
+    def mae(name: str) -> np.ndarray:
+        d = np.abs(np.asarray(getattr(reference, name)) - np.asarray(getattr(live, name)))
+        return d.reshape(d.shape[:2] + (-1,)).mean(-1)  # (N, 2)
+
+    terms = {
+        "wrist_pos": _term(config.wrist_pos, errors["wrist_pos_err"]),
+        "wrist_rot": _term(config.wrist_rot, errors["wrist_rot_err"]),
+        "level1": _term(config.level1, errors["level1_err"]),
+        "level2": _term(config.level2, errors["level2_err"]),
+        "entity_pos": _term(config.entity_pos, errors["entity_pos_err"]),
+        "entity_rot": _term(config.entity_rot, errors["entity_rot_err"]),
+        "wrist_vel": _term(config.wrist_vel, mae("wrist_lin_vel")),
+        "wrist_ang_vel": _term(config.wrist_ang_vel, mae("wrist_ang_vel")),
+        "link_vel": _term(config.link_vel, mae("link_vel")),
+        "entity_vel": _term(config.entity_vel, mae("entity_lin_vel")),
+        "entity_ang_vel": _term(config.entity_ang_vel, mae("entity_ang_vel")),
+        "finger_power": _term(config.finger_power, finger_power),
+        "wrist_power": _term(config.wrist_power, wrist_power),
+    }
+    for k, finger in enumerate(TIP_TERMS):
+        terms[f"tip_{finger}"] = _term(config.tips[finger], errors["tip_err"][..., k])
+    return terms
