@@ -98,7 +98,7 @@ class TrackingEnv:
         self.num_envs = config.num_envs
         self.rng = np.random.default_rng(config.seed)
         self._scene_cache: dict[int, Scene] = {}
-        self._references: dict[int, Reference] = {}
+        self._references: dict[int, dict[str, np.ndarray]] = {}
         n = self.num_envs
         self.episode_of_env = self.rng.integers(0, len(self.episodes), size=n)
         first = [self._scene(int(e)) for e in self.episode_of_env]
@@ -122,19 +122,17 @@ class TrackingEnv:
             self._scene_cache[episode] = Scene(self.episodes[episode].entities, self.config.scene)
         return self._scene_cache[episode]
 
-    def _reference(self, episode: int) -> Reference:
+    def _reference(self, episode: int) -> dict[str, np.ndarray]:
+        """Reference fields of an episode, ``{name: (T, 2, ...)}`` (entity gathered per hand)."""
         if episode not in self._references:
-            self._references[episode] = Reference.from_frames(self.episodes[episode].frames)
+            self._references[episode] = Reference.from_frames(self.episodes[episode].frames).to_dict()
         return self._references[episode]
 
     def demo_reference(self, frame: np.ndarray) -> Reference:
         """The demos' reference of every env at per-env frame indices (clamped to each episode)."""
-        refs = []
-        for i in range(self.num_envs):
-            ep = int(self.episode_of_env[i])
-            t = int(min(frame[i], self.episodes[ep].length - 1))
-            refs.append(self._reference(ep).index(t))
-        return Reference.stack(refs)
+        per_env = [self._reference(int(e)) for e in self.episode_of_env]
+        t = np.minimum(frame, self._episode_lengths() - 1)
+        return Reference(**{k: np.stack([r[k][ti] for r, ti in zip(per_env, t)]) for k in Reference.fields()})
 
     def _episode_lengths(self) -> np.ndarray:
         return np.array([self.episodes[int(e)].length for e in self.episode_of_env])
@@ -191,10 +189,8 @@ class TrackingEnv:
 
     # ---- state --------------------------------------------------------------------------------
     def live_state(self) -> LiveState:
-        states = []
-        for s, d in zip(self.sim.scenes, self.sim.datas):
-            states.append(LiveState.from_frames({**s.read_pose(d), **s.read_velocities(d)}))
-        return LiveState.stack(states)
+        reads = [{**s.read_pose(d, anchors=False), **s.read_velocities(d)} for s, d in zip(self.sim.scenes, self.sim.datas)]
+        return LiveState.from_frames({k: np.stack([r[k] for r in reads]) for k in LiveState.fields()})
 
     def _observe(self, live: LiveState | None = None) -> dict[str, np.ndarray]:
         live = live if live is not None else self.live_state()

@@ -232,7 +232,7 @@ class Scene:
             mujoco.mj_kinematics(self.model, data)
 
     # ---- reading state ------------------------------------------------------------------------
-    def read_pose(self, data: mujoco.MjData) -> dict[str, np.ndarray]:
+    def read_pose(self, data: mujoco.MjData, anchors: bool = True) -> dict[str, np.ndarray]:
         """Positions/orientations after kinematics (no velocities) — the part that needs no history."""
         e_max = self.config.entity_slots
         n = self.num_entities
@@ -241,16 +241,17 @@ class Scene:
         entity_pos[:n] = data.xpos[self.entity_body_ids]
         entity_quat[:n] = wxyz_to_xyzw(data.xquat[self.entity_body_ids])
         link_pos = data.xpos[self.link_body_ids]  # (2, 28, 3)
-        anchor_pos = quat_rotate(entity_quat[:, None], self.entity_anchors_local) + entity_pos[:, None]
-        return {
+        out = {
             "wrist_pos": link_pos[:, 0].copy(),
             "wrist_quat": wxyz_to_xyzw(data.xquat[self.wrist_body_ids]),
             "joint_pos": data.qpos[self.joint_qpos_adr].copy(),
             "link_pos": link_pos.copy(),
             "entity_pos": entity_pos,
             "entity_quat": entity_quat,
-            "anchor_pos": anchor_pos,
         }
+        if anchors:
+            out["anchor_pos"] = quat_rotate(entity_quat[:, None], self.entity_anchors_local) + entity_pos[:, None]
+        return out
 
     def read_velocities(self, data: mujoco.MjData) -> dict[str, np.ndarray]:
         """Exact world-frame velocities from the simulator (links via the spatial velocity ``cvel``)."""
@@ -283,49 +284,44 @@ class Scene:
     def tip_entity_distances(self, data: mujoco.MjData, max_dist: float = 0.5) -> np.ndarray:
         """Distance (m) from each fingertip (thumb..pinky) to the surface of its hand's entity → (2, 5).
 
-        Uses MuJoCo's signed geom distance from the distal phalanx capsule's end point proxy: the tip
-        site position against every primitive of the entity (negative inside → clipped at 0)."""
+        Analytic point–primitive distances (negative inside → clipped at 0), vectorised over tips."""
         out = np.full((2, 5), max_dist)
         for h, hand in enumerate(self.hands):
             slot = HAND_ENTITY_SLOT[h]
             if slot >= self.num_entities:
                 continue
             tips = data.xpos[self.link_body_ids[h, list(hand.tip_indices)]]
-            for k, p in enumerate(tips):
-                out[h, k] = min(max_dist, self._point_entity_distance(data, p, slot))
+            best = np.full(5, np.inf)
+            for g in self.entity_geom_ids[slot]:
+                best = np.minimum(best, points_geom_distance(self.model, data, int(g), tips))
+            out[h] = np.clip(best, 0.0, max_dist)
         return out
-
-    def _point_entity_distance(self, data: mujoco.MjData, point: np.ndarray, slot: int) -> float:
-        best = np.inf
-        for g in self.entity_geom_ids[slot]:
-            best = min(best, _point_geom_distance(self.model, data, g, point))
-        return max(best, 0.0)
 
     def render_camera(self) -> str:
         return "ego"
 
 
-def _point_geom_distance(model: mujoco.MjModel, data: mujoco.MjData, geom: int, point: np.ndarray) -> float:
-    """Signed distance from a world point to a primitive geom's surface (analytic)."""
+def points_geom_distance(model: mujoco.MjModel, data: mujoco.MjData, geom: int, points: np.ndarray) -> np.ndarray:
+    """Signed distance (m) from world points (K, 3) to a primitive geom's surface (analytic) → (K,)."""
     r = data.geom_xmat[geom].reshape(3, 3)
-    local = r.T @ (point - data.geom_xpos[geom])
+    local = (np.asarray(points) - data.geom_xpos[geom]) @ r  # rows: R^T (p − c)
     size = model.geom_size[geom]
     t = model.geom_type[geom]
     if t == mujoco.mjtGeom.mjGEOM_SPHERE:
-        return float(np.linalg.norm(local) - size[0])
+        return np.linalg.norm(local, axis=-1) - size[0]
     if t == mujoco.mjtGeom.mjGEOM_CAPSULE:
-        z = np.clip(local[2], -size[1], size[1])
-        return float(np.linalg.norm(local - [0, 0, z]) - size[0])
+        z = np.clip(local[:, 2], -size[1], size[1])
+        return np.linalg.norm(local - np.stack([0 * z, 0 * z, z], -1), axis=-1) - size[0]
     if t == mujoco.mjtGeom.mjGEOM_CYLINDER:
-        dr = np.hypot(local[0], local[1]) - size[0]
-        dz = abs(local[2]) - size[1]
-        return float(min(max(dr, dz), 0.0) + np.hypot(max(dr, 0.0), max(dz, 0.0)))
+        dr = np.hypot(local[:, 0], local[:, 1]) - size[0]
+        dz = np.abs(local[:, 2]) - size[1]
+        return np.minimum(np.maximum(dr, dz), 0.0) + np.hypot(np.maximum(dr, 0.0), np.maximum(dz, 0.0))
     if t == mujoco.mjtGeom.mjGEOM_BOX:
         q = np.abs(local) - size[:3]
-        return float(np.linalg.norm(np.maximum(q, 0.0)) + min(q.max(), 0.0))
+        return np.linalg.norm(np.maximum(q, 0.0), axis=-1) + np.minimum(q.max(-1), 0.0)
     if t == mujoco.mjtGeom.mjGEOM_ELLIPSOID:
         # first-order approximation of the ellipsoid SDF (exact on the axes)
-        k0 = np.linalg.norm(local / size[:3])
-        k1 = np.linalg.norm(local / size[:3] ** 2)
-        return float(k0 * (k0 - 1.0) / max(k1, 1e-9))
+        k0 = np.linalg.norm(local / size[:3], axis=-1)
+        k1 = np.linalg.norm(local / size[:3] ** 2, axis=-1)
+        return k0 * (k0 - 1.0) / np.maximum(k1, 1e-9)
     raise ValueError(f"unsupported geom type {t} for distance queries")
