@@ -53,6 +53,31 @@ def build_parser() -> argparse.ArgumentParser:
     f.add_argument("--csv", default=None, help="write per-episode rows here")
     f.add_argument("--markdown", default=None, help="write the per-task table here")
 
+    tr = sub.add_parser("train", help="training").add_subparsers(dest="train_cmd", required=True)
+    tp = tr.add_parser("policy", help="PPO on the tracking env (resumes from --out if a checkpoint exists)")
+    tp.add_argument("--data", required=True, help="dataset of demos (references)")
+    tp.add_argument("--target", default="demo", choices=["demo", "none"])
+    tp.add_argument("--arch", default="linktf", choices=["linktf", "mlp"])
+    _add_tasks_arg(tp)
+    tp.add_argument("--out", required=True, help="run folder")
+    tp.add_argument("--iterations", type=int, default=100)
+    tp.add_argument("--num-envs", type=int, default=32)
+    tp.add_argument("--horizon", type=int, default=32)
+    tp.add_argument("--minibatch", type=int, default=1024)
+    tp.add_argument("--seed", type=int, default=0)
+    tp.add_argument("--checkpoint-every", type=int, default=10)
+    tp.add_argument("--no-resume", action="store_true")
+
+    ev = sub.add_parser("eval", help="evaluation").add_subparsers(dest="eval_cmd", required=True)
+    ep = ev.add_parser("policy", help="SR, E_t, E_r, E_j, E_ft per task on held-out demos")
+    ep.add_argument("--ckpt", required=True, help="policy folder, checkpoint folder, or run folder (uses latest)")
+    ep.add_argument("--data", required=True)
+    ep.add_argument("--target", default=None, choices=["demo", "none"], help="default: the one it was trained with")
+    _add_tasks_arg(ep)
+    ep.add_argument("--split", default="heldout", choices=["train", "heldout", "all"])
+    ep.add_argument("--episodes", type=int, default=5, help="episodes per task")
+    ep.add_argument("--out", default=None, help="folder for eval.csv and one mp4 per task")
+
     r = sub.add_parser("run", help="main job: demos of every task, contact sheet, video, tracking floor")
     r.add_argument("--out", default="runs/main", help="output directory")
     r.add_argument("--per-task", type=int, default=2)
@@ -154,6 +179,69 @@ def _cmd_floor(args) -> list[dict]:
     return rows
 
 
+def _cmd_train_policy(args) -> None:
+    from dexfuture.data.demos.generate import resolve_tasks
+    from dexfuture.train.ppo.algorithm import PPOHyperParams
+    from dexfuture.train.ppo.runner import PPORunner, TrainConfig
+
+    for name in ("iterations", "num_envs", "horizon", "minibatch"):
+        if getattr(args, name) < 1:
+            raise ValueError(f"--{name.replace('_', '-')} must be ≥ 1, got {getattr(args, name)}")
+    cfg = TrainConfig(
+        data=args.data, out=args.out, target=args.target, arch=args.arch,
+        tasks=tuple(resolve_tasks(args.tasks)) if args.tasks != "all" else (), iterations=args.iterations,
+        horizon=args.horizon, num_envs=args.num_envs, seed=args.seed, checkpoint_every=args.checkpoint_every,
+        ppo=PPOHyperParams(minibatch=args.minibatch),
+    )  # fmt: skip
+    runner = PPORunner(cfg, resume=not args.no_resume)
+    rows = runner.train()
+    if rows:
+        last = rows[-1]
+        print(f"iteration {last['iteration']}: reward {last['reward/total']:.2f}, "
+              f"SR {last.get('episode/SR', float('nan')):.1f} %, {last['steps_per_s']:.0f} env steps/s")  # fmt: skip
+    print(f"checkpoints in {args.out}/checkpoints (latest: {(Path(args.out) / 'latest').read_text().strip()})")
+
+
+def resolve_policy_dir(path: str) -> Path:
+    p = Path(path)
+    if (p / "config.json").is_file() and (p / "model.safetensors").is_file():
+        return p
+    if (p / "policy").is_dir():
+        return p / "policy"
+    if (p / "latest").is_file():
+        return p / (p / "latest").read_text().strip() / "policy"
+    raise FileNotFoundError(f"{path}: not a policy, checkpoint or run folder (no config.json/model.safetensors)")
+
+
+def _cmd_eval_policy(args) -> list[dict]:
+    import json
+
+    from dexfuture.data.dataset import DemoDataset
+    from dexfuture.eval.rollout import EvalConfig, evaluate_policy
+    from dexfuture.eval.tables import floor_markdown, write_rows_csv
+    from dexfuture.metrics import group_by_task
+    from dexfuture.models.policy import load_policy
+    from dexfuture.sim.env import load_episodes
+
+    pdir = resolve_policy_dir(args.ckpt)
+    policy = load_policy(pdir)
+    target = args.target
+    if target is None:
+        run_cfg = pdir.parents[2] / "config.json" if len(pdir.parents) > 2 else None
+        target = json.loads(run_cfg.read_text()).get("target", "demo") if run_cfg and run_cfg.is_file() else "demo"
+    ds = DemoDataset(args.data)
+    tasks = None if args.tasks == "all" else args.tasks.split(",")
+    episodes = load_episodes(ds, split=None if args.split == "all" else args.split, tasks=tasks)
+    cfg = EvalConfig(episodes_per_task=args.episodes, target=target,
+                     video_dir=str(Path(args.out) / "videos") if args.out else None)  # fmt: skip
+    rows = evaluate_policy(policy, episodes, cfg)
+    print(f"policy {pdir} (target={target}), {len(rows)} episodes")
+    print(floor_markdown(group_by_task(rows), rows))
+    if args.out:
+        write_rows_csv(rows, Path(args.out) / "eval.csv")
+    return rows
+
+
 def _cmd_run(args) -> None:
     out = Path(args.out)
     data = out / "demos"
@@ -171,6 +259,7 @@ COMMANDS = {
     "tasks": _cmd_tasks, "floor": _cmd_floor, "run": _cmd_run,
     ("demos", "generate"): _cmd_generate, ("demos", "video"): _cmd_video,
     ("demos", "sheet"): _cmd_sheet, ("demos", "check"): _cmd_check,
+    ("train", "policy"): _cmd_train_policy, ("eval", "policy"): _cmd_eval_policy,
 }  # fmt: skip
 
 
@@ -178,7 +267,8 @@ def main(argv: list[str] | None = None) -> int:
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
     log.setLevel(logging.INFO)
     args = build_parser().parse_args(argv)
-    key = (args.command, args.demos_cmd) if args.command == "demos" else args.command
+    sub = {"demos": "demos_cmd", "train": "train_cmd", "eval": "eval_cmd"}.get(args.command)
+    key = (args.command, getattr(args, sub)) if sub else args.command
     try:
         COMMANDS[key](args)
     except (ValueError, KeyError, FileNotFoundError, FileExistsError, RuntimeError) as e:

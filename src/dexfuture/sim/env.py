@@ -7,8 +7,10 @@ Contract (rsl_rl / Playground style):
   *truncated* episode so the learner can bootstrap its value. ``terminated`` = failure or instability
   (no bootstrap); ``truncated`` = success (end of the reference reached) or time-out.
 - Observations are named groups: ``proprio (N, 2·83)``, ``target (N, 900)``, ``privileged (N, 2·20)``.
-- Action per hand (28, in [−1, 1]): wrist force (3) and torque (3), scaled to N / N·m, then the 22 finger
-  joint position targets mapped onto the joint ranges; both EMA-smoothed. Full action = [right, left].
+- Action per hand (28, in [−1, 1]): wrist force (3) and torque (3), scaled to N / N·m, then 22 finger
+  joint position-target commands, EMA-smoothed. Full action = [right, left]. Joint commands are
+  *deltas* on the previous targets by default (a = 0 holds the grasp the episode starts in), or, with
+  ``joint_action="absolute"``, positions mapped onto the joint ranges (ManipTrans' parametrisation).
 - Reward: the named terms of :mod:`dexfuture.sim.reward` against the reference frame reached; every
   term's mean is in ``info["reward_terms"]``.
 - No NaN leaves the env: an unstable episode (NaN, exploding velocities) is ended, reported in
@@ -45,6 +47,8 @@ class EnvConfig:
     start_margin: int = 40  # a random start leaves at least this many frames of reference
     lookahead: int = 1  # target = reference frame t + lookahead
     ema: float = 0.6  # weight of the new action in the exponential moving average
+    joint_action: str = "delta"  # "delta": targets move by a·joint_delta_scale per step; "absolute": a ↦ range
+    joint_delta_scale: float = 0.08  # rad per control step at |a| = 1 (delta mode)
     wrist_force_scale: float = 15.0  # N at |a| = 1
     wrist_torque_scale: float = 0.6  # N·m at |a| = 1
     thresholds: str = "train"  # failure thresholds: "train" (looser) or "test"
@@ -92,6 +96,8 @@ class TrackingEnv:
     ):
         if not episodes:
             raise ValueError("TrackingEnv needs at least one episode")
+        if config.joint_action not in ("delta", "absolute"):
+            raise ValueError(f"joint_action must be 'delta' or 'absolute', got {config.joint_action!r}")
         self.config = config
         self.episodes = list(episodes)
         self.target_source = target_source or DemoTargets()
@@ -112,6 +118,7 @@ class TrackingEnv:
         self.steps = np.zeros(n, np.int64)
         self.smoothed = np.zeros((n, ACTION_DIM))
         self.prev_action = np.zeros((n, ACTION_DIM))
+        self.joint_targets = np.zeros((n, 2, 22))  # current finger position targets (rad)
         self._lo = np.stack([h.dof_lower for h in self.hands])  # (2, 22)
         self._hi = np.stack([h.dof_upper for h in self.hands])
         self.completed: list[dict] = []  # metrics rows of finished episodes (drained by the caller)
@@ -156,11 +163,12 @@ class TrackingEnv:
             self.frame[i] = start
             self.start_frame[i] = start
             self.steps[i] = 0
-            joint_a = 2 * (ep.frames["joint_pos"][start] - self._lo) / (self._hi - self._lo) - 1  # (2, 22)
             a = np.zeros((2, HAND_ACTION_DIM))
-            a[:, 6:] = joint_a
+            if self.config.joint_action == "absolute":
+                a[:, 6:] = 2 * (ep.frames["joint_pos"][start] - self._lo) / (self._hi - self._lo) - 1
             self.smoothed[i] = a.reshape(-1)
             self.prev_action[i] = self.smoothed[i]
+            self.joint_targets[i] = ep.frames["joint_pos"][start]
         self.metrics.reset(np.isin(np.arange(self.num_envs), ids))
         self.target_source.reset(self, np.asarray(ids))
 
@@ -189,7 +197,9 @@ class TrackingEnv:
 
     # ---- state --------------------------------------------------------------------------------
     def live_state(self) -> LiveState:
-        reads = [{**s.read_pose(d, anchors=False), **s.read_velocities(d)} for s, d in zip(self.sim.scenes, self.sim.datas)]
+        reads = [
+            {**s.read_pose(d, anchors=False), **s.read_velocities(d)} for s, d in zip(self.sim.scenes, self.sim.datas)
+        ]
         return LiveState.from_frames({k: np.stack([r[k] for r in reads]) for k in LiveState.fields()})
 
     def _observe(self, live: LiveState | None = None) -> dict[str, np.ndarray]:
@@ -231,8 +241,13 @@ class TrackingEnv:
         wrench = np.concatenate(
             [per_hand[..., :3] * self.config.wrist_force_scale, per_hand[..., 3:6] * self.config.wrist_torque_scale], -1
         )
-        fingers = self._lo + (per_hand[..., 6:] + 1) / 2 * (self._hi - self._lo)
-        return fingers, wrench
+        if self.config.joint_action == "absolute":
+            self.joint_targets = self._lo + (per_hand[..., 6:] + 1) / 2 * (self._hi - self._lo)
+        else:
+            self.joint_targets = np.clip(
+                self.joint_targets + per_hand[..., 6:] * self.config.joint_delta_scale, self._lo, self._hi
+            )
+        return self.joint_targets, wrench
 
     def step(self, action: np.ndarray):
         action = np.asarray(action, dtype=np.float64).reshape(self.num_envs, ACTION_DIM)
@@ -278,13 +293,51 @@ class TrackingEnv:
             info["final_obs"] = {k: v.copy() for k, v in obs.items()}
             rows = self.metrics.rows(reached_step=self.frame - self.start_frame, ref_length=lengths - self.start_frame)
             for i in ids:
-                row = dict(rows[i], task=self.episodes[int(self.episode_of_env[i])].task, unstable=bool(unstable[i]))
+                ep = self.episodes[int(self.episode_of_env[i])]
+                row = dict(rows[i], task=ep.task, episode=ep.index, env=int(i), unstable=bool(unstable[i]))
                 row["success"] = bool(succeeded[i])
                 self.completed.append(row)
             self._reset_envs(ids)
             fresh = self._observe()
             obs = {k: np.where(done[:, None], fresh[k], v) for k, v in obs.items()}
         return obs, reward.astype(np.float32), terminated, truncated, info
+
+    # ---- exact save / restore (for resumable training) -----------------------------------------
+    _STATE_SPEC = mujoco.mjtState.mjSTATE_INTEGRATION
+
+    def get_state(self) -> dict:
+        """Everything needed to continue bit-identically: RNG, episode bookkeeping, physics states."""
+        physics = []
+        for s, d in zip(self.sim.scenes, self.sim.datas):
+            buf = np.empty(mujoco.mj_stateSize(s.model, self._STATE_SPEC))
+            mujoco.mj_getState(s.model, d, buf, self._STATE_SPEC)
+            physics.append(buf)
+        m = self.metrics
+        return {
+            "rng": self.rng.bit_generator.state,
+            "episode_of_env": self.episode_of_env.copy(), "frame": self.frame.copy(),
+            "start_frame": self.start_frame.copy(), "steps": self.steps.copy(),
+            "smoothed": self.smoothed.copy(), "prev_action": self.prev_action.copy(),
+            "joint_targets": self.joint_targets.copy(),
+            "metrics": {"steps": m.steps.copy(), "failed_at": m.failed_at.copy(),
+                        "sums": {k: v.copy() for k, v in m._sums.items()}},
+            "physics": physics,
+        }  # fmt: skip
+
+    def set_state(self, state: dict) -> None:
+        if len(state["physics"]) != self.num_envs:
+            raise ValueError(f"env state holds {len(state['physics'])} envs, this env has {self.num_envs}")
+        self.rng.bit_generator.state = state["rng"]
+        for name in ("episode_of_env", "frame", "start_frame", "steps", "smoothed", "prev_action", "joint_targets"):
+            setattr(self, name, np.array(state[name], copy=True))
+        self.metrics.steps = np.array(state["metrics"]["steps"], copy=True)
+        self.metrics.failed_at = np.array(state["metrics"]["failed_at"], copy=True)
+        self.metrics._sums = {k: np.array(v, copy=True) for k, v in state["metrics"]["sums"].items()}
+        for i, buf in enumerate(state["physics"]):
+            scene = self._scene(int(self.episode_of_env[i]))
+            data = self.sim.replace(i, scene)
+            mujoco.mj_setState(scene.model, data, np.asarray(buf), self._STATE_SPEC)
+            mujoco.mj_forward(scene.model, data)
 
     def close(self) -> None:
         self.sim.close()

@@ -1,0 +1,90 @@
+"""Policy evaluation: deterministic rollouts from frame 0 of held-out demos, test-mode failure rule.
+
+Each episode is tracked to its end (success), its failure, or the reference's end; metrics are the
+episode averages of DESIGN §6. Optionally the first episode of every task is rendered to mp4.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass, replace
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from dexfuture.control.target_sources import TargetSource, make_target_source
+from dexfuture.eval.video import write_mp4
+from dexfuture.models.policy.base import ActorCritic
+from dexfuture.sim.env import EnvConfig, EpisodeData, TrackingEnv
+
+
+@dataclass(frozen=True)
+class EvalConfig:
+    episodes_per_task: int = 5
+    target: str = "demo"
+    video_dir: str | None = None
+    num_envs: int = 8
+
+
+def evaluate_policy(
+    policy: ActorCritic,
+    episodes: Sequence[EpisodeData],
+    config: EvalConfig = EvalConfig(),
+    target_source: TargetSource | None = None,
+    env_config: EnvConfig | None = None,
+) -> list[dict]:
+    """→ one metrics row per evaluated episode (task, seed, success, E_t, E_r, E_j, E_ft, steps)."""
+    by_task: dict[str, list[EpisodeData]] = {}
+    for ep in episodes:
+        by_task.setdefault(ep.task, []).append(ep)
+    chosen = [ep for task in sorted(by_task) for ep in by_task[task][: config.episodes_per_task]]
+    if not chosen:
+        raise ValueError("no episodes to evaluate")
+    rows: list[dict] = []
+    base = env_config or EnvConfig()
+    source = target_source or make_target_source(config.target)
+    videos_done: set[str] = set()
+    for start in range(0, len(chosen), config.num_envs):
+        group = chosen[start : start + config.num_envs]
+        cfg = replace(base, num_envs=len(group), random_start=False, thresholds="test")
+        env = TrackingEnv(group, cfg, source)
+        env.episode_of_env = np.arange(len(group))  # one env per chosen episode, no resampling
+        obs = env.reset()
+        render = [config.video_dir is not None and ep.task not in videos_done for ep in group]
+        for ep, r in zip(group, render):
+            if r:
+                videos_done.add(ep.task)
+        frames = {i: [] for i in range(len(group)) if render[i]}
+        renderers = {}
+        if frames:
+            from dexfuture.sim.render import EgoRenderer
+
+            renderers = {i: EgoRenderer(env.sim.scenes[i].model) for i in frames}
+        active = np.ones(len(group), bool)
+        while active.any():
+            with torch.no_grad():
+                action = policy.act({k: torch.from_numpy(v) for k, v in obs.items()}, deterministic=True).numpy()
+            for i in frames:
+                if active[i]:
+                    frames[i].append(renderers[i].render(env.sim.datas[i]))
+            obs, _, term, trunc, _ = env.step(action)
+            for row_i in np.flatnonzero((term | trunc) & active):
+                active[row_i] = False
+        # env.completed holds rows in completion order; match them back to episodes
+        done = env.completed
+        for row, ep in zip(_order(done, group), group):
+            rows.append(dict(row, task=ep.task, seed=int(ep.meta.get("seed", -1)), episode=ep.index))
+        for i, r in renderers.items():
+            r.close()
+            write_mp4(np.stack(frames[i]), Path(config.video_dir) / f"{group[i].task}.mp4")
+        env.close()
+    return rows
+
+
+def _order(done: list[dict], group: Sequence[EpisodeData]) -> list[dict]:
+    """Rows come out in completion order; each carries its env index (added by the env)."""
+    by_env: dict[int, dict] = {}
+    for row in done:  # the first completion of each env is its evaluation episode
+        by_env.setdefault(row["env"], row)
+    return [by_env[i] for i in range(len(group))]

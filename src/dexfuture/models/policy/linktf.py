@@ -1,0 +1,98 @@
+"""Target-conditioned per-link transformer policy (PhysGraph-style tokens, DESIGN §7).
+
+61 tokens: 1 policy token; per hand a hand token (proprioception + privileged), a "current" token
+(wrist and entity target terms, entity→link distances, reference tip distances) and 27 link tokens
+(Δ position, reference velocity, Δ velocity of each non-wrist link); a tool and an object token
+(BPS + mass). Pre-norm transformer encoder (d 64, 4 layers, 8 heads, FF 512); the policy token's
+output gives the Gaussian mean, and the value head reads it together with the privileged features.
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import nn
+
+from dexfuture.models.layers.blocks import PreNormBlock
+from dexfuture.models.policy.base import ActorCritic, PolicyConfig, register_arch
+from dexfuture.sim.env import PRIVILEGED_DIM, PROPRIO_DIM
+from dexfuture.targets import target_slice
+
+CURRENT_BLOCKS = (
+    "delta_wrist_pos", "wrist_lin_vel", "delta_wrist_lin_vel", "wrist_quat", "delta_wrist_quat", "wrist_ang_vel",
+    "delta_wrist_ang_vel", "delta_entity_pos", "entity_lin_vel", "delta_entity_lin_vel", "entity_quat",
+    "delta_entity_quat", "entity_ang_vel", "delta_entity_ang_vel", "entity_link_dist", "tip_entity_dist",
+)  # fmt: skip
+LINK_BLOCKS = ("delta_link_pos", "link_vel", "delta_link_vel")
+NUM_LINK_TOKENS = 27
+MASS_INDEX = 13  # entity mass inside each hand's privileged block (see TrackingEnv._observe)
+
+
+def _indices(hand: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    cur = torch.cat([torch.arange(target_slice(b, hand).start, target_slice(b, hand).stop) for b in CURRENT_BLOCKS])
+    links = torch.stack(
+        [
+            torch.arange(target_slice(b, hand).start, target_slice(b, hand).stop).reshape(NUM_LINK_TOKENS, 3)
+            for b in LINK_BLOCKS
+        ],
+        dim=1,
+    ).reshape(NUM_LINK_TOKENS, 9)
+    bps = torch.arange(target_slice("entity_bps", hand).start, target_slice("entity_bps", hand).stop)
+    return cur, links, bps
+
+
+@register_arch("linktf")
+class LinkTransformerPolicy(ActorCritic):
+    def __init__(self, config: PolicyConfig):
+        super().__init__(config)
+        d = config.d_model
+        idx = [_indices(h) for h in range(2)]
+        self.register_buffer("cur_idx", torch.stack([i[0] for i in idx]), persistent=False)  # (2, 79)
+        self.register_buffer("link_idx", torch.stack([i[1] for i in idx]), persistent=False)  # (2, 27, 9)
+        self.register_buffer("bps_idx", torch.stack([i[2] for i in idx]), persistent=False)  # (2, 128)
+        hand_in = PROPRIO_DIM // 2 + PRIVILEGED_DIM // 2
+        self.hand_proj = nn.Linear(hand_in, d)
+        self.cur_proj = nn.Linear(self.cur_idx.shape[1], d)
+        self.link_proj = nn.Linear(9, d)
+        self.entity_proj = nn.Linear(129, d)
+        self.policy_token = nn.Parameter(torch.zeros(1, 1, d))
+        n_tokens = 1 + 2 * (2 + NUM_LINK_TOKENS) + 2
+        self.token_embed = nn.Parameter(torch.randn(1, n_tokens, d) * 0.02)  # identity of every token slot
+        self.blocks = nn.ModuleList(PreNormBlock(d, config.num_heads, config.ff_dim) for _ in range(config.num_layers))
+        self.out_norm = nn.LayerNorm(d)
+        self.mean_head = nn.Linear(d, config.action_dim)
+        nn.init.orthogonal_(self.mean_head.weight, gain=0.01)
+        nn.init.zeros_(self.mean_head.bias)
+        layers, width = [], d + PRIVILEGED_DIM + PROPRIO_DIM
+        for h in config.value_hidden:
+            layers += [nn.Linear(width, h), nn.ELU()]
+            width = h
+        self.value_head = nn.Sequential(*layers, nn.Linear(width, 1))
+
+    @property
+    def num_tokens(self) -> int:
+        return self.token_embed.shape[1]
+
+    def tokens(self, obs: dict[str, torch.Tensor]) -> torch.Tensor:
+        """Normalised obs → token sequence (B, 61, d)."""
+        target, proprio, priv = obs["target"], obs["proprio"], obs["privileged"]
+        b = target.shape[0]
+        proprio = proprio.reshape(b, 2, -1)
+        priv = priv.reshape(b, 2, -1)
+        seq = [self.policy_token.expand(b, -1, -1)]
+        for h in range(2):
+            seq.append(self.hand_proj(torch.cat([proprio[:, h], priv[:, h]], -1))[:, None])
+            seq.append(self.cur_proj(target[:, self.cur_idx[h]])[:, None])
+            seq.append(self.link_proj(target[:, self.link_idx[h]]))  # (B, 27, d)
+        for h in range(2):  # tool (right hand's entity), object (left hand's)
+            ent = torch.cat([target[:, self.bps_idx[h]], priv[:, h, MASS_INDEX : MASS_INDEX + 1]], -1)
+            seq.append(self.entity_proj(ent)[:, None])
+        return torch.cat(seq, 1) + self.token_embed
+
+    def trunk(self, obs: dict[str, torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor]:
+        x = self.tokens(obs)
+        for block in self.blocks:
+            x = block(x)
+        h = self.out_norm(x)[:, 0]
+        mean = self.mean_head(h)
+        value = self.value_head(torch.cat([h, obs["privileged"], obs["proprio"]], -1)).squeeze(-1)
+        return mean, value

@@ -1,0 +1,112 @@
+"""PPO update (clipped objective, value/advantage normalisation, KL-adaptive learning rate)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+from torch import nn
+
+from dexfuture.models.normalizer import RunningNorm
+from dexfuture.models.policy.base import ActorCritic
+
+
+@dataclass(frozen=True)
+class PPOHyperParams:
+    gamma: float = 0.99
+    lam: float = 0.95
+    clip: float = 0.2
+    epochs: int = 5
+    minibatch: int = 1024
+    value_coef: float = 4.0
+    entropy_coef: float = 0.0
+    max_grad_norm: float = 1.0
+    lr: float = 3e-4
+    lr_min: float = 1e-5
+    lr_max: float = 1e-3
+    kl_target: float = 0.008  # KL-adaptive schedule: lr ÷1.5 above 2×target, ×1.5 below target/2
+
+
+class PPO:
+    def __init__(self, policy: ActorCritic, hp: PPOHyperParams):
+        self.policy = policy
+        self.hp = hp
+        self.lr = hp.lr
+        self.optimizer = torch.optim.Adam(policy.parameters(), lr=hp.lr)
+        self.value_norm = RunningNorm(1, clip=1e6)
+
+    def state_dict(self) -> dict:
+        return {"optimizer": self.optimizer.state_dict(), "value_norm": self.value_norm.state_dict(), "lr": self.lr}
+
+    def load_state_dict(self, state: dict) -> None:
+        self.optimizer.load_state_dict(state["optimizer"])
+        self.value_norm.load_state_dict(state["value_norm"])
+        self.lr = float(state["lr"])
+        self._set_lr()
+
+    def _set_lr(self) -> None:
+        for g in self.optimizer.param_groups:
+            g["lr"] = self.lr
+
+    def denorm_value(self, v: torch.Tensor) -> torch.Tensor:
+        """Critic outputs live in normalised return units; this maps them back."""
+        return self.value_norm.denormalize(v[..., None])[..., 0]
+
+    def update(self, batch: dict, generator: torch.Generator) -> dict[str, float]:
+        """One PPO update over a flattened rollout ``batch`` (obs dict, actions, log_probs, advantages,
+        returns, values — all with leading dim B)."""
+        hp = self.hp
+        adv = batch["advantages"]
+        adv = (adv - adv.mean()) / (adv.std() + 1e-8)
+        self.value_norm.update(batch["returns"][:, None])
+        ret_n = self.value_norm(batch["returns"][:, None])[:, 0]
+        b = adv.shape[0]
+        stats = {"policy_loss": 0.0, "value_loss": 0.0, "entropy": 0.0, "approx_kl": 0.0, "clip_frac": 0.0}
+        n_mb = 0
+        for _ in range(hp.epochs):
+            perm = torch.randperm(b, generator=generator)
+            kls = []
+            for start in range(0, b, hp.minibatch):
+                idx = perm[start : start + hp.minibatch]
+                obs = {k: v[idx] for k, v in batch["obs"].items()}
+                dist, value = self.policy.distribution(obs)
+                logp = dist.log_prob(batch["actions"][idx]).sum(-1)
+                ratio = torch.exp(logp - batch["log_probs"][idx])
+                a = adv[idx]
+                pg = -torch.min(ratio * a, torch.clamp(ratio, 1 - hp.clip, 1 + hp.clip) * a).mean()
+                v_loss = 0.5 * (value - ret_n[idx]).pow(2).mean()
+                ent = dist.entropy().sum(-1).mean()
+                loss = pg + hp.value_coef * v_loss - hp.entropy_coef * ent
+                self.optimizer.zero_grad()
+                loss.backward()
+                nn.utils.clip_grad_norm_(self.policy.parameters(), hp.max_grad_norm)
+                self.optimizer.step()
+                with torch.no_grad():
+                    log_ratio = logp - batch["log_probs"][idx]
+                    kl = ((ratio - 1) - log_ratio).mean().item()
+                    kls.append(kl)
+                    stats["clip_frac"] += ((ratio - 1).abs() > hp.clip).float().mean().item()
+                stats["policy_loss"] += pg.item()
+                stats["value_loss"] += v_loss.item()
+                stats["entropy"] += ent.item()
+                stats["approx_kl"] += kl
+                n_mb += 1
+            mean_kl = sum(kls) / len(kls)
+            if mean_kl > 2 * hp.kl_target:
+                self.lr = max(hp.lr_min, self.lr / 1.5)
+            elif mean_kl < hp.kl_target / 2:
+                self.lr = min(hp.lr_max, self.lr * 1.5)
+            self._set_lr()
+        out = {k: v / max(n_mb, 1) for k, v in stats.items()}
+        with torch.no_grad():
+            pred = self.denorm_value(self._values(batch["obs"]))
+            var = batch["returns"].var()
+            out["explained_variance"] = float(1 - (batch["returns"] - pred).var() / (var + 1e-8))
+        out["lr"] = self.lr
+        out["action_std"] = float(self.policy.log_std.exp().mean())
+        return out
+
+    @torch.no_grad()
+    def _values(self, obs: dict[str, torch.Tensor], chunk: int = 4096) -> torch.Tensor:
+        b = next(iter(obs.values())).shape[0]
+        return torch.cat([self.policy({k: v[s : s + chunk] for k, v in obs.items()})[2] for s in range(0, b, chunk)])

@@ -1,0 +1,233 @@
+"""PPO training loop: rollouts → GAE → update → logs → checkpoints that resume exactly.
+
+Run folder layout::
+
+    run/
+      config.json            resolved TrainConfig (+ git commit)
+      metrics.jsonl          one line per iteration (every reward term, SR, KL, clip fraction, ...)
+      tb/                    TensorBoard events (if tensorboard is installed)
+      checkpoints/iter_000010/   policy (config.json + model.safetensors) + training_state.pt
+      latest -> checkpoints/iter_XXXXXX (a text file naming it)
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+import subprocess
+import tempfile
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from dexfuture.control.target_sources import make_target_source
+from dexfuture.data.dataset import DemoDataset
+from dexfuture.metrics import summarize
+from dexfuture.models.policy import PolicyConfig, load_policy, make_policy
+from dexfuture.sim.env import ACTION_DIM, EnvConfig, TrackingEnv, load_episodes
+from dexfuture.train.ppo.algorithm import PPO, PPOHyperParams
+from dexfuture.train.ppo.gae import compute_gae
+
+log = logging.getLogger(__name__)
+
+
+@dataclass
+class TrainConfig:
+    data: str = ""
+    out: str = "runs/policy"
+    target: str = "demo"  # demo | none
+    arch: str = "linktf"  # linktf | mlp
+    tasks: tuple[str, ...] = ()
+    split: str = "train"
+    iterations: int = 100
+    horizon: int = 32
+    num_envs: int = 32
+    seed: int = 0
+    checkpoint_every: int = 10
+    random_start: bool = True
+    ppo: PPOHyperParams = field(default_factory=PPOHyperParams)
+    policy: dict = field(default_factory=dict)  # PolicyConfig overrides (e.g. ff_dim)
+    torch_threads: int = 0
+
+
+def _git_commit() -> str:
+    try:
+        return subprocess.check_output(["git", "rev-parse", "HEAD"], stderr=subprocess.DEVNULL, text=True).strip()
+    except (OSError, subprocess.CalledProcessError):
+        return "unknown"
+
+
+def _to_torch(obs: dict[str, np.ndarray]) -> dict[str, torch.Tensor]:
+    return {k: torch.from_numpy(np.ascontiguousarray(v)) for k, v in obs.items()}
+
+
+class _Logger:
+    def __init__(self, run: Path):
+        self.jsonl = open(run / "metrics.jsonl", "a")
+        try:
+            from torch.utils.tensorboard import SummaryWriter
+
+            self.tb = SummaryWriter(str(run / "tb"))
+        except ImportError:  # tensorboard is optional
+            self.tb = None
+
+    def log(self, step: int, row: dict) -> None:
+        self.jsonl.write(json.dumps(row) + "\n")
+        self.jsonl.flush()
+        if self.tb is not None:
+            for k, v in row.items():
+                if isinstance(v, (int, float)) and k != "iteration":
+                    self.tb.add_scalar(k, v, step)
+
+    def close(self) -> None:
+        self.jsonl.close()
+        if self.tb is not None:
+            self.tb.close()
+
+
+class PPORunner:
+    def __init__(self, config: TrainConfig, *, resume: bool = True):
+        self.config = config
+        if config.torch_threads:
+            torch.set_num_threads(config.torch_threads)
+        self.run = Path(config.out)
+        dataset = DemoDataset(config.data)
+        episodes = load_episodes(dataset, split=config.split, tasks=config.tasks or None)
+        env_cfg = EnvConfig(num_envs=config.num_envs, random_start=config.random_start, seed=config.seed)
+        self.env = TrackingEnv(episodes, env_cfg, make_target_source(config.target))
+        torch.manual_seed(config.seed)
+        self.generator = torch.Generator().manual_seed(config.seed)
+        self.policy = make_policy(PolicyConfig(arch=config.arch, **config.policy))
+        self.ppo = PPO(self.policy, config.ppo)
+        self.iteration = 0
+        self.env_steps = 0
+        self.obs = None
+        latest = self.run / "latest"
+        if resume and latest.exists():
+            self._load(self.run / latest.read_text().strip())
+        else:
+            self.run.mkdir(parents=True, exist_ok=True)
+            cfg = asdict(config)
+            cfg["git_commit"] = _git_commit()
+            (self.run / "config.json").write_text(json.dumps(cfg, indent=1, default=list))
+            self.obs = self.env.reset()
+
+    # ---- checkpoints --------------------------------------------------------------------------
+    def save(self) -> Path:
+        ckpt = self.run / "checkpoints" / f"iter_{self.iteration:06d}"
+        self.policy.save(ckpt / "policy")
+        state = {
+            "iteration": self.iteration, "env_steps": self.env_steps, "ppo": self.ppo.state_dict(),
+            "torch_rng": torch.get_rng_state(), "generator": self.generator.get_state(),
+            "env": self.env.get_state(), "obs": self.obs,
+        }  # fmt: skip
+        fd, tmp = tempfile.mkstemp(dir=ckpt, suffix=".pt")
+        os.close(fd)
+        torch.save(state, tmp)
+        os.replace(tmp, ckpt / "training_state.pt")
+        fd, tmp = tempfile.mkstemp(dir=self.run)
+        with os.fdopen(fd, "w") as f:
+            f.write(str(ckpt.relative_to(self.run)))
+        os.replace(tmp, self.run / "latest")
+        return ckpt
+
+    def _load(self, ckpt: Path) -> None:
+        state_path = ckpt / "training_state.pt"
+        if not state_path.is_file():
+            raise FileNotFoundError(f"{state_path}: missing (checkpoint incomplete?)")
+        self.policy = load_policy(ckpt / "policy")
+        self.ppo = PPO(self.policy, self.config.ppo)
+        state = torch.load(state_path, weights_only=False)
+        self.ppo.load_state_dict(state["ppo"])
+        torch.set_rng_state(state["torch_rng"])
+        self.generator.set_state(state["generator"])
+        self.env.set_state(state["env"])
+        self.obs = state["obs"]
+        self.iteration = int(state["iteration"])
+        self.env_steps = int(state["env_steps"])
+        log.info("resumed from %s (iteration %d)", ckpt, self.iteration)
+
+    # ---- one iteration -------------------------------------------------------------------------
+    def rollout(self) -> tuple[dict, dict]:
+        cfg, env = self.config, self.env
+        t_len, n = cfg.horizon, env.num_envs
+        obs_buf = {k: torch.zeros((t_len, n, v.shape[1])) for k, v in self.obs.items()}
+        actions = torch.zeros((t_len, n, ACTION_DIM))
+        log_probs, values, rewards = (torch.zeros((t_len, n)) for _ in range(3))
+        terminated, truncated = (torch.zeros((t_len, n), dtype=torch.bool) for _ in range(2))
+        next_values = torch.zeros((t_len, n))
+        term_sums: dict[str, float] = {}
+        for t in range(t_len):
+            obs_t = _to_torch(self.obs)
+            self.policy.update_normalizers(obs_t)
+            with torch.no_grad():
+                mean, log_std, value = self.policy(obs_t)
+                noise = torch.randn(mean.shape, generator=self.generator)
+                action = mean + noise * log_std.exp()
+                logp = torch.distributions.Normal(mean, log_std.exp()).log_prob(action).sum(-1)
+            self.obs, rew, term, trunc, info = env.step(action.numpy())
+            for k in obs_buf:
+                obs_buf[k][t] = obs_t[k]
+            actions[t], log_probs[t], values[t] = action, logp, self.ppo.denorm_value(value)
+            rewards[t] = torch.from_numpy(rew)
+            terminated[t], truncated[t] = torch.from_numpy(term), torch.from_numpy(trunc)
+            if trunc.any():
+                with torch.no_grad():
+                    v_final = self.ppo.denorm_value(self.policy(_to_torch(info["final_obs"]))[2])
+                next_values[t] = torch.where(torch.from_numpy(trunc), v_final, 0.0)
+            for k, v in info["reward_terms"].items():
+                term_sums[k] = term_sums.get(k, 0.0) + v / t_len
+        with torch.no_grad():
+            last_value = self.ppo.denorm_value(self.policy(_to_torch(self.obs))[2])
+        adv, ret = compute_gae(
+            rewards, values, terminated, truncated, next_values, last_value, gamma=cfg.ppo.gamma, lam=cfg.ppo.lam
+        )
+        batch = {
+            "obs": {k: v.reshape(t_len * n, -1) for k, v in obs_buf.items()},
+            "actions": actions.reshape(t_len * n, -1), "log_probs": log_probs.reshape(-1),
+            "advantages": adv.reshape(-1), "returns": ret.reshape(-1), "values": values.reshape(-1),
+        }  # fmt: skip
+        stats = {f"reward/{k}": v for k, v in term_sums.items()}
+        stats["reward/total"] = float(rewards.mean())
+        stats["episodes/failed"] = float(terminated.sum())
+        stats["episodes/truncated"] = float(truncated.sum())
+        return batch, stats
+
+    def train(self, iterations: int | None = None, progress: bool = True) -> list[dict]:
+        total = iterations if iterations is not None else self.config.iterations
+        logger = _Logger(self.run)
+        rows = []
+        bar = tqdm(total=total, initial=self.iteration, desc="ppo", unit="it", disable=not progress)
+        try:
+            while self.iteration < total:
+                t0 = time.perf_counter()
+                batch, stats = self.rollout()
+                t_roll = time.perf_counter() - t0
+                stats.update(self.ppo.update(batch, self.generator))
+                self.iteration += 1
+                self.env_steps += self.config.horizon * self.env.num_envs
+                done = self.env.completed
+                self.env.completed = []
+                if done:
+                    s = summarize(done)
+                    stats.update({f"episode/{k}": v for k, v in s.items()})
+                dt = time.perf_counter() - t0
+                stats.update(iteration=self.iteration, env_steps=self.env_steps,
+                             steps_per_s=self.config.horizon * self.env.num_envs / dt,
+                             rollout_steps_per_s=self.config.horizon * self.env.num_envs / t_roll)  # fmt: skip
+                logger.log(self.env_steps, stats)
+                rows.append(stats)
+                bar.set_postfix(r=f"{stats['reward/total']:.2f}", sr=f"{stats.get('episode/SR', float('nan')):.0f}",
+                                kl=f"{stats['approx_kl']:.4f}")  # fmt: skip
+                bar.update()
+                if self.iteration % self.config.checkpoint_every == 0 or self.iteration == total:
+                    self.save()
+        finally:
+            bar.close()
+            logger.close()
+        return rows
