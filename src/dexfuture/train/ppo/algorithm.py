@@ -103,7 +103,7 @@ class PPO:
             var = batch["returns"].var()
             out["explained_variance"] = float(1 - (batch["returns"] - pred).var() / (var + 1e-8))
         out["lr"] = self.lr
-        out["action_std"] = float(self.policy.log_std.exp().mean())
+        out["action_std"] = float(self.policy.log_std.detach().exp().mean())
         return out
 
     @torch.no_grad()

@@ -97,7 +97,9 @@ class PPORunner:
             torch.set_num_threads(config.torch_threads)
         self.run = Path(config.out)
         dataset = DemoDataset(config.data)
-        episodes = load_episodes(dataset, split=config.split, tasks=config.tasks or None)
+        episodes = load_episodes(
+            dataset, split=None if config.split in (None, "all") else config.split, tasks=config.tasks or None
+        )
         env_cfg = EnvConfig(num_envs=config.num_envs, random_start=config.random_start, seed=config.seed)
         self.env = TrackingEnv(episodes, env_cfg, make_target_source(config.target))
         torch.manual_seed(config.seed)

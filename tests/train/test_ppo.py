@@ -1,0 +1,72 @@
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from dexfuture.models.policy import PolicyConfig, load_policy, make_policy
+from dexfuture.sim.env import OBS_DIMS
+from dexfuture.train.ppo.gae import compute_gae
+
+
+def test_gae_hand_computed():
+    # one env, 3 steps, no episode end; γ = 0.5, λ = 0.5
+    r = torch.tensor([[1.0], [2.0], [3.0]])
+    v = torch.tensor([[0.5], [1.0], [1.5]])
+    f = torch.zeros((3, 1), dtype=torch.bool)
+    last = torch.tensor([2.0])
+    adv, ret = compute_gae(r, v, f, f, torch.zeros((3, 1)), last, gamma=0.5, lam=0.5)
+    d2 = 3 + 0.5 * 2.0 - 1.5  # 2.5
+    d1 = 2 + 0.5 * 1.5 - 1.0  # 1.75
+    d0 = 1 + 0.5 * 1.0 - 0.5  # 1.0
+    a2, a1 = d2, d1 + 0.25 * d2
+    a0 = d0 + 0.25 * a1
+    torch.testing.assert_close(adv[:, 0], torch.tensor([a0, a1, a2]))
+    torch.testing.assert_close(ret, adv + v)
+
+
+def test_gae_termination_vs_timeout_bootstrap():
+    r = torch.tensor([[1.0, 1.0], [1.0, 1.0]])
+    v = torch.tensor([[0.0, 0.0], [5.0, 5.0]])
+    term = torch.tensor([[True, False], [False, False]])
+    trunc = torch.tensor([[False, True], [False, False]])
+    final_v = torch.tensor([[0.0, 10.0], [0.0, 0.0]])  # V(final obs) of env 1's truncated episode
+    adv, _ = compute_gae(r, v, term, trunc, final_v, torch.tensor([0.0, 0.0]), gamma=0.9, lam=0.95)
+    assert adv[0, 0] == pytest.approx(1.0)  # terminal: r − V, nothing bootstrapped, no flow from t=1
+    assert adv[0, 1] == pytest.approx(1.0 + 0.9 * 10.0)  # time-out: bootstrap V(final), not V(s_{t+1}) = 5
+    assert adv[1, 0] == pytest.approx(1.0 - 5.0)
+
+
+@pytest.mark.parametrize("arch", ["linktf", "mlp"])
+def test_policy_save_load_identical(arch, tmp_path):
+    torch.manual_seed(0)
+    policy = make_policy(PolicyConfig(arch=arch))
+    obs = {k: torch.randn(7, v) * 3 + 1 for k, v in OBS_DIMS.items()}
+    policy.update_normalizers(obs)
+    if arch == "linktf":
+        assert policy.num_tokens == 61
+    path = policy.save(tmp_path / "p")
+    again = load_policy(path)
+    for k in policy.norms:
+        torch.testing.assert_close(again.norms[k].mean, policy.norms[k].mean, rtol=0, atol=0)
+        torch.testing.assert_close(again.norms[k].var, policy.norms[k].var, rtol=0, atol=0)
+    a1 = policy.act(obs, deterministic=True)
+    a2 = again.act(obs, deterministic=True)
+    torch.testing.assert_close(a1, a2, rtol=0, atol=0)
+    assert torch.all(policy.log_std == -1.0)
+    cfg = json.loads((path / "config.json").read_text())
+    cfg["schema_version"] = 99
+    (path / "config.json").write_text(json.dumps(cfg))
+    with pytest.raises(ValueError, match="schema_version 99"):
+        load_policy(path)
+
+
+def test_normalizer_matches_numpy():
+    from dexfuture.models.normalizer import RunningNorm
+
+    x = np.random.default_rng(0).normal(3.0, 2.0, size=(500, 4))
+    n = RunningNorm(4)
+    for chunk in np.array_split(x, 7):
+        n.update(torch.from_numpy(chunk))
+    np.testing.assert_allclose(n.mean.numpy(), x.mean(0), atol=1e-3)
+    np.testing.assert_allclose(n.var.numpy(), x.var(0), rtol=1e-3)
