@@ -35,6 +35,7 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--no-rgb", action="store_true", help="skip rendering egocentric RGB")
     g.add_argument("--image-size", type=int, default=224)
     g.add_argument("--overwrite", action="store_true")
+    g.add_argument("--workers", type=int, default=1, help="processes generating demos in parallel")
     v = demos.add_parser("video", help="mp4 of one episode from the egocentric camera")
     v.add_argument("--data", required=True)
     v.add_argument("--episode", type=int, default=0)
@@ -104,6 +105,7 @@ def _cmd_generate(args) -> Path:
     cfg = GenerateConfig(
         tasks=tuple(resolve_tasks(args.tasks)), per_task=args.per_task, seed=args.seed,
         render=not args.no_rgb, image_size=args.image_size, overwrite=args.overwrite,
+        workers=max(1, getattr(args, "workers", 1)),
     )  # fmt: skip
     t0 = time.time()
     out = generate_dataset(args.out, cfg)
@@ -247,7 +249,7 @@ def _cmd_run(args) -> None:
     data = out / "demos"
     ns = argparse.Namespace
     _cmd_generate(ns(tasks="all", per_task=args.per_task, seed=0, out=str(data), no_rgb=False,
-                     image_size=args.image_size, overwrite=True))  # fmt: skip
+                     image_size=args.image_size, overwrite=True, workers=os.cpu_count() or 1))  # fmt: skip
     _cmd_sheet(ns(data=str(data), out=str(out / "contact_sheet.png")))
     _cmd_video(ns(data=str(data), episode=0, out=str(out / "episode0.mp4")))
     _cmd_floor(ns(data=str(data), split="all", max_episodes_per_task=0, csv=str(out / "floor.csv"),

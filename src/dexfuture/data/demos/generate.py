@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import logging
+import multiprocessing
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass, replace
 from pathlib import Path
@@ -27,6 +28,7 @@ class GenerateConfig:
     render: bool = True
     image_size: int = 224
     overwrite: bool = False
+    workers: int = 1
 
 
 def resolve_tasks(names: Sequence[str] | str | None) -> list[str]:
@@ -58,37 +60,53 @@ def _task_seed(task_name: str, seed: int) -> np.random.SeedSequence:
     return np.random.SeedSequence([seed, *task_name.encode()])
 
 
-def iter_demos(
-    tasks: Sequence[str], per_task: int, *, seed: int = 0, render: bool = True, image_size: int = 224
-) -> Iterator[tuple[dict, dict, dict, PlausibilityReport]]:
-    """Yield (frames, episode_fields, meta, report) for every (task, seed)."""
+def _one_demo(job: tuple[str, int, int, bool, int]) -> tuple[dict, dict, dict, PlausibilityReport]:
+    """Generate and record one demo (module-level so worker processes can run it)."""
     from dexfuture.sim.render import EgoRenderer
 
-    config = scene_config(image_size)
-    for task_index, name in enumerate(tasks):
-        task = get_task(name)
-        for i in range(per_task):
-            s = seed + i
-            scene, demo = make_demo(name, s, config)
-            renderer = EgoRenderer(scene.model, height=image_size, width=image_size) if render else None
-            try:
-                frames, episode, report = record_demo(scene, demo, task_index=task_index, renderer=renderer)
-            finally:
-                if renderer is not None:
-                    renderer.close()
-            meta = {
-                "task": name,
-                "split": demo_split(s),
-                "seed": s,
-                "entities": [e.to_json() for e in scene.entities],
-                "task_split": task.split,
-                "paper_id": task.paper_id,
-                "verb": task.verb,
-                "params": demo.params,
-                "phase": demo.phase.tolist(),
-                "plausibility": report.as_dict(),
-            }
-            yield frames, episode, meta, report
+    name, task_index, seed, render, image_size = job
+    task = get_task(name)
+    scene, demo = make_demo(name, seed, scene_config(image_size))
+    renderer = EgoRenderer(scene.model, height=image_size, width=image_size) if render else None
+    try:
+        frames, episode, report = record_demo(scene, demo, task_index=task_index, renderer=renderer)
+    finally:
+        if renderer is not None:
+            renderer.close()
+    meta = {
+        "task": name,
+        "split": demo_split(seed),
+        "seed": seed,
+        "entities": [e.to_json() for e in scene.entities],
+        "task_split": task.split,
+        "paper_id": task.paper_id,
+        "verb": task.verb,
+        "params": demo.params,
+        "phase": demo.phase.tolist(),
+        "plausibility": report.as_dict(),
+    }
+    return frames, episode, meta, report
+
+
+def iter_demos(
+    tasks: Sequence[str],
+    per_task: int,
+    *,
+    seed: int = 0,
+    render: bool = True,
+    image_size: int = 224,
+    workers: int = 1,
+) -> Iterator[tuple[dict, dict, dict, PlausibilityReport]]:
+    """Yield (frames, episode_fields, meta, report) for every (task, seed), in order.
+
+    ``workers > 1`` generates in that many processes (each with its own GL context)."""
+    jobs = [(name, ti, seed + i, render, image_size) for ti, name in enumerate(tasks) for i in range(per_task)]
+    if workers <= 1:
+        yield from map(_one_demo, jobs)
+        return
+    ctx = multiprocessing.get_context("spawn")  # a fresh interpreter per worker: no inherited GL state
+    with ctx.Pool(workers) as pool:
+        yield from pool.imap(_one_demo, jobs)
 
 
 def generate_dataset(out: str | Path, config: GenerateConfig, *, progress: bool = True) -> Path:
@@ -108,7 +126,8 @@ def generate_dataset(out: str | Path, config: GenerateConfig, *, progress: bool 
     ) as writer:
         bar = tqdm(total=total, desc="demos", unit="demo", disable=not progress)
         for frames, episode, meta, report in iter_demos(
-            tasks, config.per_task, seed=config.seed, render=config.render, image_size=config.image_size
+            tasks, config.per_task, seed=config.seed, render=config.render, image_size=config.image_size,
+            workers=config.workers,
         ):
             writer.add_episode(frames, episode, meta)
             bar.set_postfix(task=meta["task"], pen_mm=f"{1000 * report.max_penetration_m:.1f}")
