@@ -3,8 +3,18 @@
 Counterparts of OakInk2 ``083f7@0`` (chop knife / bread) and ``9fc3e@0`` (fruit knife / apple).
 The knife lies flat on the table with its handle gripped from above; it is lifted, rolled so the blade
 stands vertical over the object, sawn back and forth along the blade with the edge on the object's
-top surface (a few mm of pressure), then put back and released. The left hand holds the object from
-above and slides it towards the knife before the cut.
+top surface (a few mm of pressure), then put back and released. The left hand holds the object on its
+far-left side and slides it towards the knife before the cut:
+
+* bread: palm flat on the top of the loaf's left end, fingers hooked over the end face, thumb rolled
+  outwards so that it curls down the far face (with the default opposition it would point down into the
+  loaf); the knife cuts a 1.5–2.5 cm slice off the right end;
+* apple: a claw from the apple's upper left side, fingers curled over its left flank, thumb on the far
+  side; the knife cuts a cap off its right side.
+
+The cut line is placed from the left hand's actual extent (:func:`hand_extent`), at least 1.5–2 cm to
+its right, and the stroke is centred a little behind the object so the knife hand stays clear too.
+:func:`with_joints`, :func:`hand_extent` and :func:`footprint_gap` are shared with the pour and stir tasks.
 """
 
 from __future__ import annotations
@@ -20,7 +30,15 @@ from dexfuture.sim.hands.mano import DOF_NAMES
 from dexfuture.sim.scene import HAND_ENTITY_SLOT
 from dexfuture.sim.tasks.base import TaskSpec, register_task
 from dexfuture.sim.tasks.common import (
-    LEFT, RIGHT, grasp_and_hold, hand_frame, lift_away, preshape, rot, standard_timeline, uniform,
+    LEFT,
+    RIGHT,
+    grasp_and_hold,
+    hand_frame,
+    lift_away,
+    preshape,
+    rot,
+    standard_timeline,
+    uniform,
 )  # fmt: skip
 
 WOOD = (0.35, 0.22, 0.12, 1.0)
@@ -40,8 +58,9 @@ def _knife(rng: np.random.Generator, *, kind: str) -> EntitySpec:
     blade = Primitive("box", (bl, 0.0015, bh / 2), pos=(hl + hr + bl, 0.0, -(bh / 2 - hr * 0.6)), rgba=STEEL,
                       role="blade")  # fmt: skip
     name = "chop_knife" if kind == "chop" else "fruit_knife"
-    return EntitySpec(name, "tool", (handle, blade), mass=0.18 if kind == "chop" else 0.09, friction=1.0,
-                      meta={"handle_half_length": hl, "handle_radius": hr, "blade_half_length": bl, "blade_height": bh})  # fmt: skip
+    meta = {"handle_half_length": hl, "handle_radius": hr, "blade_half_length": bl, "blade_height": bh}
+    mass = 0.18 if kind == "chop" else 0.09
+    return EntitySpec(name, "tool", (handle, blade), mass=mass, friction=1.0, meta=meta)
 
 
 def _bread(rng: np.random.Generator) -> EntitySpec:
@@ -110,19 +129,32 @@ def _left_grasp(s: DemoScript, obj: EntitySpec, obj_rest: Pose, rng: np.random.G
         wrist = Pose.of(obj_rest.pos + [hx - 0.008, hy - uniform(rng, 0.072, 0.082), hz + 0.016],
                         hand_frame([0.0, 1.0, 0.0], [0, 0, -1]))  # fmt: skip
         mcp = uniform(rng, 0.3, 0.5)
-        shape = with_joints(preshape(curl=0.15, thumb_opposition=0.2), index1z=mcp, middle1z=mcp, ring1z=mcp,
-                            pinky1z=mcp, thumb1x=uniform(rng, -0.5, -0.3), thumb1y=uniform(rng, 0.0, 0.3))
+        shape = with_joints(
+            preshape(curl=0.15, thumb_opposition=0.2),
+            index1z=mcp,
+            middle1z=mcp,
+            ring1z=mcp,
+            pinky1z=mcp,
+            thumb1x=uniform(rng, -0.5, -0.3),
+            thumb1y=uniform(rng, 0.0, 0.3),
+        )
     else:
         # apple: a claw from its upper left side, fingers curled over its left flank, thumb on the far side
         r = obj.meta["radius"]
         a = uniform(rng, 0.5, 0.6)  # palm tilt from horizontal
         f = np.array([0.0, np.cos(a), -np.sin(a)])
         v = np.array([0.0, -np.sin(a), -np.cos(a)])
-        touch = np.array([uniform(rng, 0.0, 0.01), r * np.sin(a), r * np.cos(a)])
+        touch = np.array([uniform(rng, 0.005, 0.015), r * np.sin(a), r * np.cos(a)])
         wrist = Pose.of(obj_rest.pos + touch - 0.05 * f - 0.013 * v, hand_frame(f, v))
         mcp = uniform(rng, 0.6, 0.8)
-        shape = with_joints(preshape(curl=0.5, thumb_opposition=0.3), index1z=mcp, middle1z=mcp, ring1z=mcp,
-                            pinky1z=mcp, thumb1x=uniform(rng, -0.5, -0.3))
+        shape = with_joints(
+            preshape(curl=0.5, thumb_opposition=0.3),
+            index1z=mcp,
+            middle1z=mcp,
+            ring1z=mcp,
+            pinky1z=mcp,
+            thumb1x=uniform(rng, -0.5, -0.3),
+        )
     s.grasp(LEFT, obj_rest.inverse().compose(wrist), shape)
 
 
@@ -130,11 +162,15 @@ def generate_cut(scene, entities: list[EntitySpec], rng: np.random.Generator, *,
     knife, obj = entities[0], entities[1]
     s = DemoScript(scene, entities, task=task, seed=seed)
     # Knife flat on the table, pointing forward (+x), to the right; object ahead-left.
-    knife_yaw = uniform(rng, -0.25, 0.25)
+    knife_yaw = uniform(rng, -0.25, 0.1)
     q_flat = rot([1, 0, 0], np.pi / 2)  # blade plane horizontal
     q_knife = quat_mul(rot([0, 0, 1], knife_yaw), q_flat)
-    knife_rest = s.place(0, (uniform(rng, -0.06, 0.0), uniform(rng, -0.24, -0.18)), q_knife)
-    obj_rest = s.place(1, (uniform(rng, 0.10, 0.16), uniform(rng, -0.02, 0.05)))
+    knife_rest = s.place(0, (uniform(rng, -0.06, 0.0), uniform(rng, -0.16, -0.12)), q_knife)
+    obj_xy = np.array([uniform(rng, 0.10, 0.16), uniform(rng, 0.01, 0.06)])
+    obj_rest = s.place(1, obj_xy)
+    while footprint_gap(knife, knife_rest, obj, obj_rest) < 0.02:  # keep 2 cm between them on the table
+        obj_xy[1] += 0.005
+        obj_rest = s.place(1, obj_xy)
 
     # Right grasp: palm down over the handle, fingers across it (towards +y of the world), thumb back.
     hr = knife.meta["handle_radius"]
@@ -152,11 +188,9 @@ def generate_cut(scene, entities: list[EntitySpec], rng: np.random.Generator, *,
     if "half_extents" in obj.meta:
         hy = obj.meta["half_extents"][1]
         cut_offset_y = min(-hy + uniform(rng, 0.015, 0.025), hand_min_y - 0.02)
-        surf = top
     else:
         r = obj.meta["radius"]
         cut_offset_y = min(-uniform(rng, 0.4, 0.5) * r, hand_min_y - 0.015)
-        surf = np.sqrt(r**2 - cut_offset_y**2)  # height of the sphere over the cut line
 
     n_strokes = int(rng.integers(2, 5))
     stroke_hz = uniform(rng, 0.9, 1.4)
@@ -168,7 +202,7 @@ def generate_cut(scene, entities: list[EntitySpec], rng: np.random.Generator, *,
     # Object: slides a few cm towards the knife during the approach (never onto the knife lying on the
     # table), held still during the cut.
     slide = np.array([0.0, -uniform(rng, 0.01, 0.04), 0.0])
-    while slide[1] < 0 and footprint_gap(knife, knife_rest, obj, Pose(obj_rest.pos + slide, obj_rest.quat)) < 0.02:
+    while slide[1] < 0 and footprint_gap(knife, knife_rest, obj, Pose(obj_rest.pos + slide, obj_rest.quat)) < 0.015:
         slide[1] = min(0.0, slide[1] + 0.005)
     obj_cut = Pose(obj_rest.pos + slide, obj_rest.quat)
     s.key_entity(LEFT, times["grasp"], obj_rest)
@@ -184,11 +218,17 @@ def generate_cut(scene, entities: list[EntitySpec], rng: np.random.Generator, *,
     blade_center_x = knife.meta["handle_half_length"] + hr + bl
     cut_dir = np.array([1.0, uniform(rng, -0.1, 0.1), 0.0])
     cut_dir /= np.linalg.norm(cut_dir)
+    surf = top  # height of the object's surface under the edge
+    if "radius" in obj.meta:  # highest point of the sphere under the (slanted, 3 mm thick) blade
+        surf = np.sqrt(obj.meta["radius"] ** 2 - ((abs(cut_offset_y) - 0.0015) * cut_dir[0]) ** 2)
     q_cut = _knife_upright(cut_dir)  # knife x along cut_dir, edge (−z_knife) down
     edge_depth = bh - hr * 0.6  # edge below the knife origin in the upright pose
     press = uniform(rng, 0.001, 0.003)
+    amp = uniform(rng, 0.02, 0.035) * min(1.0, bl / 0.07)
+    # stroke centre a little behind the object's centre: the knife hand stays clear of the left hand
+    behind = min(uniform(rng, 0.01, 0.02), bl - amp - 0.015)
     knife_origin_cut = (obj_cut.pos + np.array([0, cut_offset_y, surf + edge_depth - press])
-                        - cut_dir * blade_center_x)  # fmt: skip
+                        - cut_dir * (blade_center_x + behind))  # fmt: skip
     lift = Pose(knife_rest.pos + [0, 0, 0.10], quat_mul(rot([0, 0, 1], knife_yaw), rot([1, 0, 0], np.pi / 4)))
     above = Pose(knife_origin_cut + [0, 0, 0.05], q_cut)
     on_top = Pose(knife_origin_cut, q_cut)
@@ -207,7 +247,6 @@ def generate_cut(scene, entities: list[EntitySpec], rng: np.random.Generator, *,
     s.key_entity(RIGHT, t_l, knife_rest)
     lift_away(s, RIGHT, times, knife_rest)
 
-    amp = uniform(rng, 0.02, 0.035) * min(1.0, bl / 0.07)
     t0, t1 = times["use"], times["retreat"]
     ramp = min(0.25, 0.3 * (t1 - t0))
 

@@ -1,0 +1,210 @@
+"""Pour: the right hand pours from a mug into a second mug that the left hand holds.
+
+Counterpart of OakInk2 ``1292e@0`` (mug / mug). Both mugs stand on the table with their handles
+facing outwards (the right mug's to the right, the left mug's to the left). Each hand takes its mug by
+the handle in a power grip: palm on the outside of the handle bar, fingers wrapped round the bar into
+the gap between bar and wall, thumb on top. The left hand lifts its mug a little and brings it towards
+the middle; the right hand lifts its mug over to the receiving mug, tilts it 60–110° towards it with
+the pouring lip just above the receiving rim, holds (pouring), tilts back, puts the mug down where it
+came from and lets go; the left hand puts its mug down too.
+"""
+
+from __future__ import annotations
+
+import mujoco
+import numpy as np
+
+from dexfuture.data.demos.script import DemoScript, Pose
+from dexfuture.data.demos.trajectory import PoseTrack
+from dexfuture.geometry.rotations import quat_mul, quat_rotate
+from dexfuture.sim.entities import EntitySpec, Primitive
+from dexfuture.sim.tasks.base import TaskSpec, register_task
+from dexfuture.sim.tasks.common import LEFT, RIGHT, hand_frame, preshape, rot, standard_timeline, uniform
+from dexfuture.sim.tasks.cut import with_joints
+
+CERAMIC = ((0.90, 0.88, 0.82, 1.0), (0.25, 0.45, 0.70, 1.0), (0.80, 0.35, 0.25, 1.0), (0.35, 0.60, 0.40, 1.0))
+
+
+def make_mug(rng: np.random.Generator, *, name: str = "mug", type: str = "tool") -> EntitySpec:
+    """Mug in its own frame: origin at the centre of the bottom face, axis +z, handle on the +x side.
+
+    Bottom disc + ring of thin boxes (the wall) + handle of three capsules (two arms leaving the wall,
+    one vertical bar). ``meta`` has radius (outer), height, wall thickness and the handle bar position."""
+    radius = uniform(rng, 0.036, 0.044)
+    height = uniform(rng, 0.090, 0.105)
+    wall = uniform(rng, 0.004, 0.006)
+    n_wall = int(rng.integers(8, 13))
+    colour = CERAMIC[int(rng.integers(len(CERAMIC)))]
+    bottom_h = 0.006
+    prims = [Primitive("cylinder", (radius, bottom_h / 2), pos=(0.0, 0.0, bottom_h / 2), rgba=colour, role="bottom")]
+    half_chord = radius * np.tan(np.pi / n_wall) * 1.02  # slight overlap between neighbouring panels
+    for k in range(n_wall):
+        a = 2 * np.pi * (k + 0.5) / n_wall  # panels between the handle arms, none straight under them
+        centre = (radius - wall / 2) * np.array([np.cos(a), np.sin(a)])
+        prims.append(Primitive("box", (wall / 2, half_chord, height / 2), pos=(centre[0], centre[1], height / 2),
+                               quat=tuple(rot([0, 0, 1], a)), rgba=colour, role="wall"))  # fmt: skip
+    reach = uniform(rng, 0.030, 0.034)  # bar axis distance from the wall's outer surface
+    bar_r = uniform(rng, 0.0055, 0.0065)
+    z_lo, z_hi = 0.22 * height, 0.86 * height
+    bar_x = radius + reach
+    for z in (z_lo, z_hi):  # arms, along x
+        arm_half = (reach + 0.004) / 2  # from just inside the wall to the bar
+        prims.append(Primitive("capsule", (bar_r, arm_half), pos=(radius - 0.004 + arm_half, 0.0, z),
+                               quat=tuple(rot([0, 1, 0], np.pi / 2)), rgba=colour, role="handle"))  # fmt: skip
+    prims.append(Primitive("capsule", (bar_r, (z_hi - z_lo) / 2), pos=(bar_x, 0.0, (z_lo + z_hi) / 2), rgba=colour,
+                           role="handle"))  # fmt: skip
+    meta = {"radius": radius, "height": height, "wall": wall, "n_wall": n_wall, "bar_x": bar_x, "bar_radius": bar_r,
+            "handle_z": (z_lo, z_hi)}  # fmt: skip
+    return EntitySpec(name, type, tuple(prims), mass=uniform(rng, 0.25, 0.35), friction=0.9, meta=meta)
+
+
+def handle_grasp(hand: int, mug: EntitySpec, rng: np.random.Generator) -> tuple[Pose, np.ndarray]:
+    """Wrist pose in the mug frame and pre-shape for a power grip on the handle bar (handle at +x):
+    palm on the outside of the bar facing the mug, fingers horizontal along the bar's side (right hand
+    towards local +y, left hand towards −y, so both thumbs point up), a little below the bar's middle."""
+    zl, zh = mug.meta["handle_z"]
+    # high enough that the little finger clears the table, which is the lower limit for low mugs
+    bar = np.array([mug.meta["bar_x"], 0.0, max(0.5 * (zl + zh) + uniform(rng, -0.004, 0.006), 0.053)])
+    side = 1.0 if hand == RIGHT else -1.0
+    fingers = np.array([0.0, side, 0.0])
+    volar = np.array([-1.0, 0.0, 0.0])
+    wrist = bar - uniform(rng, 0.085, 0.100) * fingers - uniform(rng, 0.020, 0.024) * volar
+    shape = with_joints(preshape(curl=0.1, thumb_opposition=uniform(rng, 0.3, 0.8)), thumb1x=uniform(rng, 0.0, 0.4))
+    return Pose.of(wrist, hand_frame(fingers, volar)), shape
+
+
+def hold_then_open(s: DemoScript, hand: int, times: dict[str, float]) -> float:
+    """Fingers close during the grasp phase, stay closed while holding and open fully after release
+    (back to the pre-shape, which is collision-free at the grasp); returns when they are open."""
+    g = s.grasps[hand]
+    loose = g.open_joints * 0.5 + g.closed_joints * 0.5
+    t_open = times["release"] + 0.5 * (times["end"] - times["release"])
+    s.key_fingers(hand, times["grasp"], loose)
+    s.key_fingers(hand, times["approach"] - 0.1, g.closed_joints)
+    s.key_fingers(hand, times["release"], g.closed_joints)
+    s.key_fingers(hand, t_open, g.open_joints)
+    s.key_fingers(hand, times["end"], g.open_joints)
+    s.hold(hand, times["approach"] - 0.1, times["release"])
+    return t_open
+
+
+def back_away(
+    s: DemoScript, hand: int, t_open: float, t_end: float, rest_entity: Pose, out: float = 0.015, up: float = 0.03
+) -> None:
+    """After the fingers opened, the wrist withdraws a little along its palm normal (off the handle or
+    wall) and rises."""
+    w = s.wrist_for_entity(hand, rest_entity)
+    volar = quat_rotate(w.quat, np.array([0.0, 1.0, 0.0]))
+    s.key_wrist(hand, t_open, w)
+    s.key_wrist(hand, t_end, Pose(w.pos - out * volar + np.array([0.0, 0.0, up]), w.quat))
+
+
+def min_entity_distance(scene, demo, t0: float, t1: float, stride: int = 3) -> float:
+    """Smallest distance (m) between the tool's and the object's geoms over frames in [t0, t1]."""
+    m = scene.model
+    data = mujoco.MjData(m)
+    best = np.inf
+    first, last = int(t0 * demo.fps), min(int(t1 * demo.fps), demo.num_frames - 1)
+    for t in range(first, last + 1, stride):
+        scene.set_configuration(data, wrist_pos=demo.wrist_pos[t], wrist_quat=demo.wrist_quat[t],
+                                joint_pos=demo.joint_pos[t], entity_pos=demo.entity_pos[t],
+                                entity_quat=demo.entity_quat[t], forward=False)  # fmt: skip
+        for a in scene.entity_geoms(0):
+            for b in scene.entity_geoms(1):
+                best = min(best, mujoco.mj_geomDistance(m, data, int(a), int(b), 0.02, _FROMTO))
+    return float(best)
+
+
+_FROMTO = np.zeros(6)
+
+
+def lip_local(mug: EntitySpec, yaw_quat, direction) -> np.ndarray:
+    """Rim point of an upright mug (rotated by ``yaw_quat``) facing the world ``direction``, mug frame."""
+    d = quat_rotate(np.r_[-np.asarray(yaw_quat)[:3], yaw_quat[3]], np.asarray(direction, float))
+    return mug.meta["radius"] * d + np.array([0.0, 0.0, mug.meta["height"]])
+
+
+def generate_pour(scene, entities: list[EntitySpec], rng: np.random.Generator, *, task: str, seed: int):
+    src, dst = entities[0], entities[1]
+    s = DemoScript(scene, entities, task=task, seed=seed)
+    # Mugs upright, handles outwards and turned a little towards the viewer.
+    q_src = rot([0, 0, 1], -np.pi / 2 + uniform(rng, -0.45, 0.1))
+    q_dst = rot([0, 0, 1], np.pi / 2 - uniform(rng, -0.1, 0.45))
+    src_rest = s.place(0, (uniform(rng, -0.03, 0.04), uniform(rng, -0.12, -0.08)), q_src)
+    dst_rest = s.place(1, (uniform(rng, 0.0, 0.06), uniform(rng, 0.04, 0.09)), q_dst)
+    for hand, mug in ((RIGHT, src), (LEFT, dst)):
+        wrist, shape = handle_grasp(hand, mug, rng)
+        s.grasp(hand, wrist, shape)
+
+    use_s = uniform(rng, 1.2, 2.6)
+    times = standard_timeline(s, rng, use_s=use_s)
+    t_open = {h: hold_then_open(s, h, times) for h in (RIGHT, LEFT)}
+    t_a, t_u, t_r, t_l, t_e = (times[k] for k in ("approach", "use", "retreat", "release", "end"))
+
+    # Receiving mug: lifted by up to 1.5 cm and brought a little towards the middle, held still, put back
+    # down (the pour stays low: the hand on top of the tilted mug must stay in the camera's view).
+    lift_dst = uniform(rng, 0.0, 0.015)
+    dst_use = Pose(dst_rest.pos + np.array([uniform(rng, -0.01, 0.02), -uniform(rng, 0.01, 0.03), lift_dst]), q_dst)
+    dst_down = Pose(dst_rest.pos + np.array([uniform(rng, -0.01, 0.01), dst_use.pos[1] - dst_rest.pos[1], 0.0]),
+                    q_dst)  # fmt: skip
+    s.key_entity(LEFT, times["grasp"], dst_rest)
+    s.key_entity(LEFT, t_a, dst_rest)
+    s.key_entity(LEFT, t_a + 0.6 * (t_u - t_a), dst_use)
+    s.key_entity(LEFT, t_r + 0.2 * (t_l - t_r), dst_use)
+    s.key_entity(LEFT, t_l, dst_down)
+    back_away(s, LEFT, t_open[LEFT], t_e, dst_down)
+
+    # Pouring mug: tilted about the horizontal axis perpendicular to the pour direction, its lip held
+    # just inside the receiving rim on the near (right) side and 1.2–3 cm above it (more for shallow
+    # tilts, where the wall below the lip slopes down over the receiving rim).
+    d = np.array([0.0, 1.0, 0.0])
+    axis = np.cross([0.0, 0.0, 1.0], d)
+    lip = lip_local(src, q_src, d)
+    r_dst, h_dst = dst.meta["radius"], dst.meta["height"]
+    inset = uniform(rng, 0.3, 0.5)
+    lip_target = dst_use.pos + np.array([uniform(rng, -0.3, 0.3) * r_dst, -inset * r_dst, h_dst])
+    tilt0 = np.deg2rad(uniform(rng, 62.0, 95.0))
+    tilt1 = min(np.deg2rad(108.0), tilt0 + np.deg2rad(uniform(rng, 0.0, 20.0)))  # tips further as it empties
+    lip_height = max(uniform(rng, 0.012, 0.03), (1.0 - inset) * r_dst / np.tan(tilt0) + 0.008)
+    tilt_pre, tilt_post = tilt0 - np.deg2rad(uniform(rng, 15.0, 25.0)), tilt1 - np.deg2rad(uniform(rng, 20.0, 30.0))
+
+    def pour_pose(tilt: float, height: float, back: float = 0.0) -> Pose:
+        q = quat_mul(rot(axis, tilt), q_src)
+        target = lip_target + np.array([0.0, 0.0, height]) - back * d
+        return Pose(target - quat_rotate(q, lip), q)
+
+    lifted = Pose(0.5 * (src_rest.pos + pour_pose(0.0, 0.06, 0.04).pos) + np.array([0.0, 0.0, 0.03]), q_src)
+
+    def key_pour(lip_h: float) -> None:
+        s.key_entity(RIGHT, times["grasp"], src_rest)
+        s.key_entity(RIGHT, t_a, src_rest)
+        s.key_entity(RIGHT, t_a + 0.4 * (t_u - t_a), lifted)
+        s.key_entity(RIGHT, t_a + 0.75 * (t_u - t_a), pour_pose(tilt_pre, lip_h + 0.035, 0.015))
+        s.key_entity(RIGHT, t_u, pour_pose(tilt0, lip_h))
+        s.key_entity(RIGHT, 0.5 * (t_u + t_r), pour_pose(0.5 * (tilt0 + tilt1), lip_h))
+        s.key_entity(RIGHT, t_r, pour_pose(tilt1, lip_h))
+        s.key_entity(RIGHT, t_r + 0.3 * (t_l - t_r), pour_pose(tilt_post, lip_h + 0.02, 0.03))
+        s.key_entity(RIGHT, t_r + 0.7 * (t_l - t_r), Pose(src_rest.pos + np.array([0.0, 0.0, 0.03]), q_src))
+        s.key_entity(RIGHT, t_l, src_rest)
+        back_away(s, RIGHT, t_open[RIGHT], t_e, src_rest, out=0.01, up=0.02)
+
+    # The keyframes are safe at the poses; the motion between them is checked and the pour raised if the
+    # mugs come closer than 4 mm on the way (rarely needed).
+    key_pour(lip_height)
+    for _ in range(6):
+        if lip_height > 0.045 or min_entity_distance(scene, s.build(t_e), t_a, t_l) > 0.004:
+            break
+        lip_height += 0.005
+        s.wrist[RIGHT] = PoseTrack()
+        key_pour(lip_height)
+    s.params.update(tilt_deg=(float(np.rad2deg(tilt0)), float(np.rad2deg(tilt1))), lip_height_m=float(lip_height),
+                    receiver_lift_m=lift_dst)  # fmt: skip
+    return s.build(t_e)
+
+
+register_task(TaskSpec(
+    name="pour_mug", paper_id="1292e@0", verb="pour", tool="mug", object="mug", split="train",
+    make_entities=lambda rng: [make_mug(rng, name="mug", type="tool"), make_mug(rng, name="mug_b", type="object")],
+    generate=lambda scene, ents, rng, seed=0: generate_pour(scene, ents, rng, task="pour_mug", seed=seed),
+    description="pour from a mug held by its handle into a second mug the left hand holds up",
+))  # fmt: skip
