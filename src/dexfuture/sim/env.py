@@ -49,6 +49,7 @@ class EnvConfig:
     ema: float = 0.6  # weight of the new action in the exponential moving average
     joint_action: str = "delta"  # "delta": targets move by a·joint_delta_scale per step; "absolute": a ↦ range
     joint_delta_scale: float = 0.08  # rad per control step at |a| = 1 (delta mode)
+    grasp_squeeze: float = 0.0  # rad added to the flexion targets at reset (a grasp at contact holds nothing)
     wrist_force_scale: float = 15.0  # N at |a| = 1
     wrist_torque_scale: float = 0.6  # N·m at |a| = 1
     thresholds: str = "train"  # failure thresholds: "train" (looser) or "test"
@@ -121,6 +122,8 @@ class TrackingEnv:
         self.joint_targets = np.zeros((n, 2, 22))  # current finger position targets (rad)
         self._lo = np.stack([h.dof_lower for h in self.hands])  # (2, 22)
         self._hi = np.stack([h.dof_upper for h in self.hands])
+        flex = ("1z", "2", "3", "2z")  # flexion hinges of fingers (1z, 2, 3) and thumb (1z, 2z, 3)
+        self._flexion = np.array([[float(n.endswith(flex)) for n in h.dof_names] for h in self.hands])
         self.completed: list[dict] = []  # metrics rows of finished episodes (drained by the caller)
 
     # ---- episodes and scenes ------------------------------------------------------------------
@@ -168,7 +171,9 @@ class TrackingEnv:
                 a[:, 6:] = 2 * (ep.frames["joint_pos"][start] - self._lo) / (self._hi - self._lo) - 1
             self.smoothed[i] = a.reshape(-1)
             self.prev_action[i] = self.smoothed[i]
-            self.joint_targets[i] = ep.frames["joint_pos"][start]
+            self.joint_targets[i] = np.clip(
+                ep.frames["joint_pos"][start] + self.config.grasp_squeeze * self._flexion, self._lo, self._hi
+            )
         self.metrics.reset(np.isin(np.arange(self.num_envs), ids))
         self.target_source.reset(self, np.asarray(ids))
 
