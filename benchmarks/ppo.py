@@ -45,8 +45,9 @@ def main() -> None:
     for arch in ("mlp", "linktf"):
         policy = make_policy(PolicyConfig(arch=arch))
         n_params = sum(p.numel() for p in policy.parameters())
-        print(f"[{arch}] {n_params / 1e6:.2f} M params; forward latency: batch 1 {latency_ms(policy, 1):.2f} ms, "
-              f"batch {args.envs} {latency_ms(policy, args.envs):.2f} ms, batch 1024 {latency_ms(policy, 1024, 3):.1f} ms")  # fmt: skip
+        lat = {b: latency_ms(policy, b, 10 if b < 1024 else 3) for b in (1, args.envs, 1024)}
+        print(f"[{arch}] {n_params / 1e6:.2f} M params; forward latency: "
+              + ", ".join(f"batch {b} {ms:.2f} ms" for b, ms in lat.items()))  # fmt: skip
         out = tempfile.mkdtemp(prefix=f"bench_ppo_{arch}_")
         try:
             cfg = TrainConfig(data=args.data, out=out, arch=arch, num_envs=args.envs, horizon=32,
