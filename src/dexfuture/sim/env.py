@@ -26,9 +26,10 @@ import mujoco
 import numpy as np
 
 from dexfuture.control.target_sources import DemoTargets, TargetSource
+from dexfuture.geometry.rotations import axis_angle_to_quat, quat_mul, wxyz_to_xyzw
 from dexfuture.metrics import EpisodeMetrics, FailureThresholds, tracking_errors
 from dexfuture.sim.entities import EntitySpec
-from dexfuture.sim.physics import BatchedSim, is_unstable, sync_kinematics
+from dexfuture.sim.physics import BatchedSim, WristPDGains, is_unstable, sync_kinematics, wrist_pd_wrench
 from dexfuture.sim.reward import RewardConfig, reward_terms
 from dexfuture.sim.scene import HAND_ENTITY_SLOT, TABLE_TOP_Z, Scene, SceneConfig
 from dexfuture.targets import TARGET_DIM, LiveState, Reference, TargetBuilder
@@ -50,8 +51,11 @@ class EnvConfig:
     joint_action: str = "delta"  # "delta": targets move by a·joint_delta_scale per step; "absolute": a ↦ range
     joint_delta_scale: float = 0.08  # rad per control step at |a| = 1 (delta mode)
     grasp_squeeze: float = 0.0  # rad added to the flexion targets at reset (a grasp at contact holds nothing)
-    wrist_force_scale: float = 15.0  # N at |a| = 1
-    wrist_torque_scale: float = 0.6  # N·m at |a| = 1
+    wrist_action: str = "force"  # "force": a ↦ wrench; "pose": a ↦ pose offset tracked by a fixed impedance
+    wrist_force_scale: float = 15.0  # N at |a| = 1 (force mode)
+    wrist_torque_scale: float = 0.6  # N·m at |a| = 1 (force mode)
+    wrist_pos_scale: float = 0.03  # m of offset from the current wrist position at |a| = 1 (pose mode)
+    wrist_rot_scale: float = 0.2  # rad of offset from the current wrist orientation at |a| = 1 (pose mode)
     thresholds: str = "train"  # failure thresholds: "train" (looser) or "test"
     num_threads: int = 0  # 0 = all cores
     seed: int = 0
@@ -97,6 +101,8 @@ class TrackingEnv:
     ):
         if not episodes:
             raise ValueError("TrackingEnv needs at least one episode")
+        if config.wrist_action not in ("force", "pose"):
+            raise ValueError(f"wrist_action must be 'force' or 'pose', got {config.wrist_action!r}")
         if config.joint_action not in ("delta", "absolute"):
             raise ValueError(f"joint_action must be 'delta' or 'absolute', got {config.joint_action!r}")
         self.config = config
@@ -243,9 +249,13 @@ class TrackingEnv:
         self.smoothed = self.config.ema * a + (1 - self.config.ema) * self.smoothed
         self.prev_action = a
         per_hand = self.smoothed.reshape(self.num_envs, 2, HAND_ACTION_DIM)
-        wrench = np.concatenate(
-            [per_hand[..., :3] * self.config.wrist_force_scale, per_hand[..., 3:6] * self.config.wrist_torque_scale], -1
-        )
+        if self.config.wrist_action == "pose":
+            wrench = self._impedance_wrench(per_hand[..., :3], per_hand[..., 3:6])
+        else:
+            cfg = self.config
+            wrench = np.concatenate(
+                [per_hand[..., :3] * cfg.wrist_force_scale, per_hand[..., 3:6] * cfg.wrist_torque_scale], -1
+            )
         if self.config.joint_action == "absolute":
             self.joint_targets = self._lo + (per_hand[..., 6:] + 1) / 2 * (self._hi - self._lo)
         else:
@@ -253,6 +263,19 @@ class TrackingEnv:
                 self.joint_targets + per_hand[..., 6:] * self.config.joint_delta_scale, self._lo, self._hi
             )
         return self.joint_targets, wrench
+
+    def _impedance_wrench(self, a_pos: np.ndarray, a_rot: np.ndarray) -> np.ndarray:
+        """Pose-mode wrist: the action is an offset from the current wrist pose (world frame), turned into
+        a wrench by a fixed PD (Cartesian impedance, like a position-controlled arm). Holds still at a = 0."""
+        cfg, gains = self.config, WristPDGains()
+        wrench = np.zeros((self.num_envs, 2, 6))
+        for i, (s, d) in enumerate(zip(self.sim.scenes, self.sim.datas)):
+            q = np.stack([d.qpos[a : a + 7] for a in s.wrist_qpos_adr])
+            pos, quat = q[:, :3], wxyz_to_xyzw(q[:, 3:])
+            goal_quat = quat_mul(axis_angle_to_quat(a_rot[i] * cfg.wrist_rot_scale), quat)
+            zero = np.zeros((2, 3))
+            wrench[i] = wrist_pd_wrench(s, d, pos + a_pos[i] * cfg.wrist_pos_scale, goal_quat, zero, zero, gains)
+        return wrench
 
     def step(self, action: np.ndarray):
         action = np.asarray(action, dtype=np.float64).reshape(self.num_envs, ACTION_DIM)
