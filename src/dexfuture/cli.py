@@ -68,6 +68,7 @@ def build_parser() -> argparse.ArgumentParser:
     tp.add_argument("--seed", type=int, default=0)
     tp.add_argument("--checkpoint-every", type=int, default=10)
     tp.add_argument("--no-resume", action="store_true")
+    tp.add_argument("--wrist-action", default="force", choices=["force", "pose"], help="wrist action parametrisation")
 
     ev = sub.add_parser("eval", help="evaluation").add_subparsers(dest="eval_cmd", required=True)
     ep = ev.add_parser("policy", help="SR, E_t, E_r, E_j, E_ft per task on held-out demos")
@@ -193,7 +194,7 @@ def _cmd_train_policy(args) -> None:
         data=args.data, out=args.out, target=args.target, arch=args.arch,
         tasks=tuple(resolve_tasks(args.tasks)) if args.tasks != "all" else (), iterations=args.iterations,
         horizon=args.horizon, num_envs=args.num_envs, seed=args.seed, checkpoint_every=args.checkpoint_every,
-        ppo=PPOHyperParams(minibatch=args.minibatch),
+        ppo=PPOHyperParams(minibatch=args.minibatch), env={"wrist_action": args.wrist_action},
     )  # fmt: skip
     runner = PPORunner(cfg, resume=not args.no_resume)
     rows = runner.train()
@@ -223,20 +224,21 @@ def _cmd_eval_policy(args) -> list[dict]:
     from dexfuture.eval.tables import floor_markdown, write_rows_csv
     from dexfuture.metrics import group_by_task
     from dexfuture.models.policy import load_policy
-    from dexfuture.sim.env import load_episodes
+    from dexfuture.sim.env import EnvConfig, load_episodes
 
     pdir = resolve_policy_dir(args.ckpt)
     policy = load_policy(pdir)
-    target = args.target
-    if target is None:
-        run_cfg = pdir.parents[2] / "config.json" if len(pdir.parents) > 2 else None
-        target = json.loads(run_cfg.read_text()).get("target", "demo") if run_cfg and run_cfg.is_file() else "demo"
+    # the run folder (…/run/checkpoints/iter_N/policy) says which target and env settings it trained with
+    run_cfg_path = pdir.parents[2] / "config.json" if len(pdir.parents) > 2 else None
+    run_cfg = json.loads(run_cfg_path.read_text()) if run_cfg_path and run_cfg_path.is_file() else {}
+    target = args.target or run_cfg.get("target", "demo")
+    env_config = EnvConfig(**run_cfg.get("env", {}))
     ds = DemoDataset(args.data)
     tasks = None if args.tasks == "all" else args.tasks.split(",")
     episodes = load_episodes(ds, split=None if args.split == "all" else args.split, tasks=tasks)
     cfg = EvalConfig(episodes_per_task=args.episodes, target=target,
                      video_dir=str(Path(args.out) / "videos") if args.out else None)  # fmt: skip
-    rows = evaluate_policy(policy, episodes, cfg)
+    rows = evaluate_policy(policy, episodes, cfg, env_config=env_config)
     print(f"policy {pdir} (target={target}), {len(rows)} episodes")
     print(floor_markdown(group_by_task(rows), rows))
     if args.out:

@@ -52,6 +52,7 @@ class TrainConfig:
     random_start: bool = True
     ppo: PPOHyperParams = field(default_factory=PPOHyperParams)
     policy: dict = field(default_factory=dict)  # PolicyConfig overrides (e.g. ff_dim)
+    env: dict = field(default_factory=dict)  # EnvConfig overrides (e.g. wrist_action="pose")
     torch_threads: int = 0
 
 
@@ -100,7 +101,7 @@ class PPORunner:
         episodes = load_episodes(
             dataset, split=None if config.split in (None, "all") else config.split, tasks=config.tasks or None
         )
-        env_cfg = EnvConfig(num_envs=config.num_envs, random_start=config.random_start, seed=config.seed)
+        env_cfg = EnvConfig(num_envs=config.num_envs, random_start=config.random_start, seed=config.seed, **config.env)
         self.env = TrackingEnv(episodes, env_cfg, make_target_source(config.target))
         torch.manual_seed(config.seed)
         self.generator = torch.Generator().manual_seed(config.seed)
