@@ -37,5 +37,6 @@ def write_rows_csv(rows: Sequence[Mapping], out: str | Path) -> Path:
         w = csv.DictWriter(f, fieldnames=keys)
         w.writeheader()
         w.writerows(rows)
+    os.chmod(tmp, 0o644)  # mkstemp makes 0600 files
     os.replace(tmp, out)
     return out

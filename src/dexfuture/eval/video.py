@@ -24,6 +24,7 @@ def write_mp4(frames_rgb: np.ndarray, out: str | Path, fps: float = 60.0) -> Pat
         with imageio.get_writer(tmp, fps=fps, codec="libx264", quality=7, macro_block_size=16) as w:
             for f in frames_rgb:
                 w.append_data(np.ascontiguousarray(f))
+        os.chmod(tmp, 0o644)  # mkstemp makes 0600 files
         os.replace(tmp, out)
     finally:
         if os.path.exists(tmp):
