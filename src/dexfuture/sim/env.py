@@ -250,7 +250,12 @@ class TrackingEnv:
         self.prev_action = a
         per_hand = self.smoothed.reshape(self.num_envs, 2, HAND_ACTION_DIM)
         if self.config.wrist_action == "pose":
-            wrench = self._impedance_wrench(per_hand[..., :3], per_hand[..., 3:6])
+            # a fixed Cartesian impedance (like a position-controlled arm) tracks the goal at 480 Hz
+            goal_pos, goal_quat = self._impedance_goals(per_hand[..., :3], per_hand[..., 3:6])
+            zero, gains = np.zeros((2, 3)), WristPDGains()
+
+            def wrench(i, s, d):
+                return wrist_pd_wrench(s, d, goal_pos[i], goal_quat[i], zero, zero, gains)
         else:
             cfg = self.config
             wrench = np.concatenate(
@@ -264,23 +269,25 @@ class TrackingEnv:
             )
         return self.joint_targets, wrench
 
-    def _impedance_wrench(self, a_pos: np.ndarray, a_rot: np.ndarray) -> np.ndarray:
-        """Pose-mode wrist: the action is an offset from the current wrist pose (world frame), turned into
-        a wrench by a fixed PD (Cartesian impedance, like a position-controlled arm). Holds still at a = 0."""
-        cfg, gains = self.config, WristPDGains()
-        wrench = np.zeros((self.num_envs, 2, 6))
+    def _impedance_goals(self, a_pos: np.ndarray, a_rot: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Pose mode: goal = current wrist pose offset by the action (world frame), held for the step."""
+        cfg = self.config
+        pos = np.zeros((self.num_envs, 2, 3))
+        quat = np.zeros((self.num_envs, 2, 4))
         for i, (s, d) in enumerate(zip(self.sim.scenes, self.sim.datas)):
             q = np.stack([d.qpos[a : a + 7] for a in s.wrist_qpos_adr])
-            pos, quat = q[:, :3], wxyz_to_xyzw(q[:, 3:])
-            goal_quat = quat_mul(axis_angle_to_quat(a_rot[i] * cfg.wrist_rot_scale), quat)
-            zero = np.zeros((2, 3))
-            wrench[i] = wrist_pd_wrench(s, d, pos + a_pos[i] * cfg.wrist_pos_scale, goal_quat, zero, zero, gains)
-        return wrench
+            pos[i] = q[:, :3] + a_pos[i] * cfg.wrist_pos_scale
+            quat[i] = quat_mul(axis_angle_to_quat(a_rot[i] * cfg.wrist_rot_scale), wxyz_to_xyzw(q[:, 3:]))
+        return pos, quat
 
     def step(self, action: np.ndarray):
         action = np.asarray(action, dtype=np.float64).reshape(self.num_envs, ACTION_DIM)
         fingers, wrench = self._controls(action)
-        self.sim.step(fingers, wrench)
+        if callable(wrench):
+            self.sim.step(fingers, wrench_fn=wrench)
+            wrench = np.stack([wrench(i, s, d) for i, (s, d) in enumerate(zip(self.sim.scenes, self.sim.datas))])
+        else:
+            self.sim.step(fingers, wrench)
         self.frame += 1
         self.steps += 1
         n = self.num_envs

@@ -114,19 +114,28 @@ class BatchedSim:
         self.datas[i] = mujoco.MjData(scene.model)
         return self.datas[i]
 
-    def _step_chunk(self, idx: range, finger_targets: np.ndarray, wrist_wrench: np.ndarray) -> None:
+    def _step_chunk(self, idx: range, finger_targets: np.ndarray, wrist_wrench, wrench_fn) -> None:
         for i in idx:
             s, d = self.scenes[i], self.datas[i]
-            apply_controls(s, d, finger_targets[i], wrist_wrench[i])
-            for _ in range(self.substeps):
+            apply_controls(s, d, finger_targets[i], wrist_wrench[i] if wrench_fn is None else wrench_fn(i, s, d))
+            for k in range(self.substeps):
+                if k and wrench_fn is not None:
+                    d.xfrc_applied[s.wrist_body_ids] = wrench_fn(i, s, d)
                 mujoco.mj_step(s.model, d)
             sync_kinematics(s.model, d)
 
-    def step(self, finger_targets: np.ndarray, wrist_wrench: np.ndarray) -> None:
+    def step(self, finger_targets: np.ndarray, wrist_wrench: np.ndarray | None = None, wrench_fn=None) -> None:
+        """Advance every env one control step. The wrist wrench is either fixed for the control step
+        (``wrist_wrench (N, 2, 6)``) or re-evaluated at every physics substep by ``wrench_fn(i, scene,
+        data) -> (2, 6)`` — feedback at the control rate on a light hand is unstable, at 480 Hz it is not."""
+        if (wrist_wrench is None) == (wrench_fn is None):
+            raise ValueError("pass exactly one of wrist_wrench and wrench_fn")
         if self._pool is None:
-            self._step_chunk(range(len(self.scenes)), finger_targets, wrist_wrench)
+            self._step_chunk(range(len(self.scenes)), finger_targets, wrist_wrench, wrench_fn)
             return
-        futures = [self._pool.submit(self._step_chunk, c, finger_targets, wrist_wrench) for c in self._chunks]
+        futures = [
+            self._pool.submit(self._step_chunk, c, finger_targets, wrist_wrench, wrench_fn) for c in self._chunks
+        ]
         for f in futures:
             f.result()
 
