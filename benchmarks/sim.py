@@ -85,6 +85,28 @@ def main() -> None:
           f"batch speed-up vs 1 thread raw: {env_sps / raw_ctrl_sps:.2f}×")  # fmt: skip
     sim.close()
 
+    # The full tracking env (observations, 900-D targets, reward terms, metrics) over the whole suite
+    from dexfuture.data.demos.generate import iter_demos
+    from dexfuture.sim.entities import EntitySpec
+    from dexfuture.sim.env import ACTION_DIM, EnvConfig, EpisodeData, TrackingEnv
+
+    episodes = [
+        EpisodeData(k, meta["task"], frames, [EntitySpec.from_json(e) for e in meta["entities"]], meta)
+        for k, (frames, _, meta, _) in enumerate(iter_demos(registered_tasks(), 1, render=False))
+    ]
+    for mode in ("force", "pose"):
+        env = TrackingEnv(episodes, EnvConfig(num_envs=args.envs, wrist_action=mode, random_start=True))
+        env.reset()
+        zero = np.zeros((args.envs, ACTION_DIM))
+        n, t0 = 0, time.perf_counter()
+        while time.perf_counter() - t0 < args.seconds:
+            env.step(zero)
+            n += 1
+        tracking_sps = n * args.envs / (time.perf_counter() - t0)
+        print(f"tracking env ({mode} wrist): {tracking_sps:,.0f} control steps/s for {args.envs} envs "
+              f"(env step / raw mj_step work: {raw_ctrl_sps / tracking_sps:.2f}x)")  # fmt: skip
+        env.close()
+
     with EgoRenderer(scene.model) as r:
         r.render(data)
         t0 = time.perf_counter()

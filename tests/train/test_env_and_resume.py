@@ -59,3 +59,18 @@ def test_resume_continues_identically(suite_dataset, tmp_path):
             assert a[key] == b[key], key
     lines = (tmp_path / "b" / "metrics.jsonl").read_text().splitlines()
     assert len(lines) == 4 and "reward/entity_pos" in json.loads(lines[-1])
+
+
+def test_pose_mode_wrist_holds_still(suite_dataset):
+    """Zero pose-mode action keeps the wrist where it is (impedance evaluated per substep is stable)."""
+    ds = DemoDataset(suite_dataset)
+    env = TrackingEnv(load_episodes(ds, tasks=["cut_bread"]), EnvConfig(num_envs=1, wrist_action="pose"))
+    env.reset()
+    start = env.live_state().wrist_pos.copy()
+    for _ in range(20):
+        env.step(np.zeros((1, ACTION_DIM)))
+    ang = np.linalg.norm(env.live_state().wrist_ang_vel, axis=-1)
+    assert np.all(ang < 2.0), ang
+    assert np.abs(env.live_state().wrist_pos - start).max() < 0.05
+    with pytest.raises(ValueError, match="wrist_action"):
+        TrackingEnv(load_episodes(ds, tasks=["cut_bread"]), EnvConfig(num_envs=1, wrist_action="joint"))
