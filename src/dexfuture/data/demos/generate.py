@@ -126,7 +126,11 @@ def generate_dataset(out: str | Path, config: GenerateConfig, *, progress: bool 
     ) as writer:
         bar = tqdm(total=total, desc="demos", unit="demo", disable=not progress)
         for frames, episode, meta, report in iter_demos(
-            tasks, config.per_task, seed=config.seed, render=config.render, image_size=config.image_size,
+            tasks,
+            config.per_task,
+            seed=config.seed,
+            render=config.render,
+            image_size=config.image_size,
             workers=config.workers,
         ):
             writer.add_episode(frames, episode, meta)
