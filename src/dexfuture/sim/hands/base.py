@@ -11,6 +11,7 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from functools import cached_property
 
 import mujoco
 import numpy as np
@@ -57,12 +58,12 @@ class Hand:
     def prefix(self) -> str:
         return "rh_" if self.side == "right" else "lh_"
 
-    @property
+    @cached_property
     def tip_indices(self) -> tuple[int, ...]:
         """Link indices of the fingertips in TIP_ORDER (thumb, index, middle, ring, pinky)."""
         return tuple(self.tip_links[f] for f in TIP_ORDER)
 
-    @property
+    @cached_property
     def non_tip_links(self) -> tuple[int, ...]:
         """Non-wrist, non-tip links: the links E_j is averaged over."""
         tips = set(self.tip_indices)
