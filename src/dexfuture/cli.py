@@ -136,14 +136,13 @@ def _cmd_check(args) -> None:
     from dexfuture.data.demos.base import record_demo
     from dexfuture.data.demos.generate import make_demo, resolve_tasks, scene_config
 
-    print(f"{'task':<18} {'seed':>4} {'frames':>6} {'pen mm':>7} {'contact':>7} {'fingers R/L':>11}")
+    print(f"{'task':<18} {'seed':>4} {'frames':>6} {'pen mm':>7} {'contact':>7} {'drift m':>9}")
     for name in resolve_tasks(args.tasks):
         for seed in range(args.seeds):
             scene, demo = make_demo(name, seed, scene_config(224))
             _, _, rep = record_demo(scene, demo)
-            fingers = demo.params.get("grasp_fingers", "-")
             print(f"{name:<18} {seed:>4} {rep.num_frames:>6} {1000 * rep.max_penetration_m:>7.1f} "
-                  f"{rep.use_contact_fraction:>7.2f} {str(fingers):>11}")  # fmt: skip
+                  f"{rep.use_contact_fraction:>7.2f} {rep.max_attach_drift_m:>9.1e}")  # fmt: skip
 
 
 def _cmd_floor(args) -> list[dict]:
