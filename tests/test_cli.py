@@ -57,3 +57,18 @@ def test_bad_input_is_one_clear_line(argv, needle, capsys):
     assert main(argv) == 2
     err = capsys.readouterr().err.strip()
     assert err.startswith("dexfuture: error:") and needle in err and "\n" not in err
+
+
+def test_train_then_eval_policy_cli(tiny_dataset, tmp_path, capsys):
+    run = tmp_path / "run"
+    argv = ["train", "policy", "--data", str(tiny_dataset), "--arch", "mlp", "--target", "demo", "--out", str(run)]
+    argv += ["--iterations", "1", "--num-envs", "2", "--horizon", "8", "--minibatch", "8", "--wrist-action", "pose"]
+    assert main(argv) == 0
+    assert (run / "latest").is_file() and (run / "metrics.jsonl").is_file()
+    out = tmp_path / "eval"
+    assert main(["eval", "policy", "--ckpt", str(run), "--data", str(tiny_dataset), "--split", "all",
+                 "--episodes", "1", "--out", str(out)]) == 0  # fmt: skip
+    text = capsys.readouterr().out
+    assert "target=demo" in text and "| cut_bread | 1 |" in text
+    assert (out / "eval.csv").is_file() and (out / "videos" / "cut_bread.mp4").stat().st_size > 1000
+    assert main(["eval", "policy", "--ckpt", str(tmp_path / "nothing"), "--data", str(tiny_dataset)]) == 2
