@@ -86,22 +86,26 @@ class DemoScript:
         """Place hand ``hand``'s wrist at ``wrist_in_entity`` relative to its resting entity and close
         the fingers from ``open_joints`` until they touch it."""
         slot = HAND_ENTITY_SLOT[hand]
-        data = mujoco.MjData(self.scene.model)
-        self._write_rest(data)
-        wrist = self.entity_rest[slot].compose(wrist_in_entity)
-        a = self.scene.wrist_qpos_adr[hand]
-        data.qpos[a : a + 3] = wrist.pos
-        data.qpos[a + 3 : a + 7] = np.r_[wrist.quat[3], wrist.quat[:3]]
-        # park the other hand far away so it cannot block the closure
-        o = self.scene.wrist_qpos_adr[1 - hand]
-        data.qpos[o : o + 3] = [-1.0, 2.0 * (hand - 0.5) * 2, 2.0]
-        data.qpos[self.scene.joint_qpos_adr[hand]] = open_joints
-        mujoco.mj_kinematics(self.scene.model, data)
+        data = self.posed_data(hand, self.entity_rest[slot].compose(wrist_in_entity), open_joints)
         wrist_in_entity = self._clear_standoff(data, hand, slot, wrist_in_entity)
         res = close_fingers(self.scene, data, hand, open_joints, entity_slots=(slot,), **close_kw)
         g = HandGrasp(wrist_in_entity, np.asarray(open_joints, float), res.joint_pos, res)
         self.grasps[hand] = g
         return g
+
+    def posed_data(self, hand: int, wrist: Pose, joints: np.ndarray) -> mujoco.MjData:
+        """Fresh MjData for kinematic queries: entities at rest, ``hand`` at ``wrist`` with finger
+        angles ``joints`` (22,), the other hand parked far away so it cannot get in the way."""
+        data = mujoco.MjData(self.scene.model)
+        self._write_rest(data)
+        a = self.scene.wrist_qpos_adr[hand]
+        data.qpos[a : a + 3] = wrist.pos
+        data.qpos[a + 3 : a + 7] = np.r_[wrist.quat[3], wrist.quat[:3]]
+        o = self.scene.wrist_qpos_adr[1 - hand]
+        data.qpos[o : o + 3] = [-1.0, 2.0 * (hand - 0.5) * 2, 2.0]
+        data.qpos[self.scene.joint_qpos_adr[hand]] = joints
+        mujoco.mj_kinematics(self.scene.model, data)
+        return data
 
     def _clear_standoff(
         self,

@@ -19,15 +19,12 @@ its right, and the stroke is centred a little behind the object so the knife han
 
 from __future__ import annotations
 
-import mujoco
 import numpy as np
 
 from dexfuture.data.demos.script import DemoScript, Pose
 from dexfuture.data.demos.trajectory import smooth_window
 from dexfuture.geometry.rotations import mat_to_quat, quat_mul, quat_rotate
 from dexfuture.sim.entities import EntitySpec, Primitive
-from dexfuture.sim.hands.mano import DOF_NAMES
-from dexfuture.sim.scene import HAND_ENTITY_SLOT
 from dexfuture.sim.tasks.base import TaskSpec, register_task
 from dexfuture.sim.tasks.common import (
     LEFT,
@@ -40,6 +37,7 @@ from dexfuture.sim.tasks.common import (
     standard_timeline,
     uniform,
 )  # fmt: skip
+from dexfuture.sim.tasks.helpers import footprint_gap, hand_extent, with_joints
 
 WOOD = (0.35, 0.22, 0.12, 1.0)
 STEEL = (0.78, 0.80, 0.84, 1.0)
@@ -74,45 +72,6 @@ def _apple(rng: np.random.Generator) -> EntitySpec:
     r = uniform(rng, 0.036, 0.044)
     return EntitySpec("apple", "object", (Primitive("sphere", (r,), rgba=(0.75, 0.12, 0.10, 1.0), role="body"),),
                       mass=0.18, friction=0.9, meta={"radius": r})  # fmt: skip
-
-
-def with_joints(q: np.ndarray, **angles: float) -> np.ndarray:
-    """Copy of a pre-shape (22,) with some joints set by body name, e.g. ``thumb1x=-0.4``."""
-    q = np.array(q, dtype=float)
-    for name, value in angles.items():
-        q[DOF_NAMES.index(f"j_{name}")] = value
-    return q
-
-
-def hand_extent(script: DemoScript, hand: int, direction) -> tuple[float, float]:
-    """(min, max) of the closed grasping hand's surface projected on the world ``direction``, relative
-    to the origin of its entity at rest (m). Task scripts use it to keep the other hand's tool clear."""
-    scene = script.scene
-    m = scene.model
-    data = mujoco.MjData(m)
-    slot = HAND_ENTITY_SLOT[hand]
-    rest = script.entity_rest[slot]
-    g = script.grasps[hand]
-    wrist = rest.compose(g.wrist_in_entity)
-    a = scene.wrist_qpos_adr[hand]
-    data.qpos[a : a + 3] = wrist.pos
-    data.qpos[a + 3 : a + 7] = np.r_[wrist.quat[3], wrist.quat[:3]]
-    data.qpos[scene.joint_qpos_adr[hand]] = g.closed_joints
-    mujoco.mj_kinematics(m, data)
-    d = np.asarray(direction, float) / np.linalg.norm(direction)
-    geoms = np.flatnonzero(np.isin(m.geom_bodyid, scene.hand_body_ids[hand]) & (m.geom_contype > 0))
-    centre = data.geom_xpos[geoms] @ d
-    half = np.abs(data.geom_xmat[geoms].reshape(-1, 3, 3)[:, :, 2] @ d) * m.geom_size[geoms, 1]  # capsule axis
-    radius = m.geom_size[geoms, 0]
-    base = rest.pos @ d
-    return float((centre - half - radius).min() - base), float((centre + half + radius).max() - base)
-
-
-def footprint_gap(a: EntitySpec, pose_a: Pose, b: EntitySpec, pose_b: Pose) -> float:
-    """Smallest horizontal distance (m) between the surface samples of two entities at the given poses."""
-    pa = (quat_rotate(pose_a.quat, a.surface_vertices(512)) + pose_a.pos)[:, :2]
-    pb = (quat_rotate(pose_b.quat, b.surface_vertices(512)) + pose_b.pos)[:, :2]
-    return float(np.sqrt(((pa[:, None] - pb[None]) ** 2).sum(-1)).min())
 
 
 def _object_top(obj: EntitySpec) -> float:

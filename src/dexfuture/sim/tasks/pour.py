@@ -11,7 +11,6 @@ came from and lets go; the left hand puts its mug down too.
 
 from __future__ import annotations
 
-import mujoco
 import numpy as np
 
 from dexfuture.data.demos.script import DemoScript, Pose
@@ -20,7 +19,7 @@ from dexfuture.geometry.rotations import quat_mul, quat_rotate
 from dexfuture.sim.entities import EntitySpec, Primitive
 from dexfuture.sim.tasks.base import TaskSpec, register_task
 from dexfuture.sim.tasks.common import LEFT, RIGHT, hand_frame, preshape, rot, standard_timeline, uniform
-from dexfuture.sim.tasks.cut import with_joints
+from dexfuture.sim.tasks.helpers import back_away, hold_then_open, min_entity_distance, with_joints
 
 CERAMIC = ((0.90, 0.88, 0.82, 1.0), (0.25, 0.45, 0.70, 1.0), (0.80, 0.35, 0.25, 1.0), (0.35, 0.60, 0.40, 1.0))
 
@@ -71,51 +70,6 @@ def handle_grasp(hand: int, mug: EntitySpec, rng: np.random.Generator) -> tuple[
     wrist = bar - uniform(rng, 0.085, 0.100) * fingers - uniform(rng, 0.020, 0.024) * volar
     shape = with_joints(preshape(curl=0.1, thumb_opposition=uniform(rng, 0.3, 0.8)), thumb1x=uniform(rng, 0.0, 0.4))
     return Pose.of(wrist, hand_frame(fingers, volar)), shape
-
-
-def hold_then_open(s: DemoScript, hand: int, times: dict[str, float]) -> float:
-    """Fingers close during the grasp phase, stay closed while holding and open fully after release
-    (back to the pre-shape, which is collision-free at the grasp); returns when they are open."""
-    g = s.grasps[hand]
-    loose = g.open_joints * 0.5 + g.closed_joints * 0.5
-    t_open = times["release"] + 0.5 * (times["end"] - times["release"])
-    s.key_fingers(hand, times["grasp"], loose)
-    s.key_fingers(hand, times["approach"] - 0.1, g.closed_joints)
-    s.key_fingers(hand, times["release"], g.closed_joints)
-    s.key_fingers(hand, t_open, g.open_joints)
-    s.key_fingers(hand, times["end"], g.open_joints)
-    s.hold(hand, times["approach"] - 0.1, times["release"])
-    return t_open
-
-
-def back_away(
-    s: DemoScript, hand: int, t_open: float, t_end: float, rest_entity: Pose, out: float = 0.015, up: float = 0.03
-) -> None:
-    """After the fingers opened, the wrist withdraws a little along its palm normal (off the handle or
-    wall) and rises."""
-    w = s.wrist_for_entity(hand, rest_entity)
-    volar = quat_rotate(w.quat, np.array([0.0, 1.0, 0.0]))
-    s.key_wrist(hand, t_open, w)
-    s.key_wrist(hand, t_end, Pose(w.pos - out * volar + np.array([0.0, 0.0, up]), w.quat))
-
-
-def min_entity_distance(scene, demo, t0: float, t1: float, stride: int = 3) -> float:
-    """Smallest distance (m) between the tool's and the object's geoms over frames in [t0, t1]."""
-    m = scene.model
-    data = mujoco.MjData(m)
-    best = np.inf
-    first, last = int(t0 * demo.fps), min(int(t1 * demo.fps), demo.num_frames - 1)
-    for t in range(first, last + 1, stride):
-        scene.set_configuration(data, wrist_pos=demo.wrist_pos[t], wrist_quat=demo.wrist_quat[t],
-                                joint_pos=demo.joint_pos[t], entity_pos=demo.entity_pos[t],
-                                entity_quat=demo.entity_quat[t], forward=False)  # fmt: skip
-        for a in scene.entity_geoms(0):
-            for b in scene.entity_geoms(1):
-                best = min(best, mujoco.mj_geomDistance(m, data, int(a), int(b), 0.02, _FROMTO))
-    return float(best)
-
-
-_FROMTO = np.zeros(6)
 
 
 def lip_local(mug: EntitySpec, yaw_quat, direction) -> np.ndarray:

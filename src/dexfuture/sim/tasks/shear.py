@@ -33,7 +33,7 @@ from dexfuture.sim.hands.mano import DOF_NAMES
 from dexfuture.sim.scene import TABLE_TOP_Z
 from dexfuture.sim.tasks.base import TaskSpec, register_task
 from dexfuture.sim.tasks.common import LEFT, RIGHT, preshape, rot, standard_timeline, uniform
-from dexfuture.sim.tasks.wipe import edge_grasp, first_clear, hand_points_in_entity
+from dexfuture.sim.tasks.helpers import edge_grasp, first_clear, hand_points_in_entity
 
 STEEL = (0.80, 0.82, 0.86, 1.0)
 PLASTIC = (0.85, 0.20, 0.18, 1.0)

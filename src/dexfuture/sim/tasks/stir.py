@@ -31,8 +31,7 @@ from dexfuture.sim.tasks.common import (
     standard_timeline,
     uniform,
 )
-from dexfuture.sim.tasks.cut import with_joints
-from dexfuture.sim.tasks.pour import back_away, hold_then_open
+from dexfuture.sim.tasks.helpers import back_away, hold_then_open, with_joints
 
 METAL = (0.80, 0.81, 0.84, 1.0)
 GLAZE = ((0.92, 0.90, 0.85, 1.0), (0.70, 0.30, 0.25, 1.0), (0.30, 0.45, 0.65, 1.0), (0.85, 0.70, 0.30, 1.0))

@@ -12,21 +12,17 @@ back and lets go. The left hand either
   from the first frame (the OakInk2 primitive starts with the board already picked up), or
 * ``flat``: pins the board, lying on the table, down at its near-left corner with its fingertips.
 
-The grasp helpers :func:`edge_grasp` (a thin plate held by one edge) and :func:`hand_points_in_entity`
-are shared with the shear tasks.
+The thin-plate :func:`~dexfuture.sim.tasks.helpers.edge_grasp` it uses is shared with the shear tasks.
 """
 
 from __future__ import annotations
 
-import mujoco
 import numpy as np
 
-from dexfuture.data.demos.base import PHASES
 from dexfuture.data.demos.script import DemoScript, Pose
-from dexfuture.geometry.rotations import mat_to_quat, quat_mul, quat_rotate, quat_slerp
+from dexfuture.geometry.rotations import quat_mul, quat_rotate, quat_slerp
 from dexfuture.sim.entities import EntitySpec, Primitive
-from dexfuture.sim.hands.mano import DOF_NAMES
-from dexfuture.sim.scene import HAND_ENTITY_SLOT, TABLE_TOP_Z
+from dexfuture.sim.scene import TABLE_TOP_Z
 from dexfuture.sim.tasks.base import TaskSpec, register_task
 from dexfuture.sim.tasks.common import (
     LEFT,
@@ -39,6 +35,14 @@ from dexfuture.sim.tasks.common import (
     standard_timeline,
     uniform,
 )
+from dexfuture.sim.tasks.helpers import (
+    edge_grasp,
+    first_clear,
+    frame_quat,
+    hand_points_in_entity,
+    settle_hand,
+    with_joints,
+)
 
 WOOD = (0.55, 0.36, 0.20, 1.0)
 BRISTLE = (0.20, 0.20, 0.22, 1.0)
@@ -46,7 +50,7 @@ WHITE = (0.95, 0.95, 0.93, 1.0)
 
 # Thumb pre-shape that starts extended above the palm plane (dorsal), so that closing it brings the
 # thumb down onto a handle or face instead of pointing it into the object (see common.preshape).
-THUMB_ALONG = {"1x": 0.0, "1y": 0.5, "1z": -0.4, "2y": 0.0, "2z": -0.2, "3": 0.0}
+THUMB_ALONG = {"thumb1x": 0.0, "thumb1y": 0.5, "thumb1z": -0.4, "thumb2y": 0.0, "thumb2z": -0.2, "thumb3": 0.0}
 
 
 # ---- entities ---------------------------------------------------------------------------------
@@ -86,134 +90,6 @@ def _whiteboard(rng: np.random.Generator) -> EntitySpec:
                       meta={"half_extents": (a, b, c)})  # fmt: skip
 
 
-# ---- shared helpers ---------------------------------------------------------------------------
-def custom_preshape(*, curl: float = 0.15, spread: float = 0.0, thumb: dict | None = None) -> np.ndarray:
-    """:func:`common.preshape` with explicit thumb joint angles (keys ``1x … 3``)."""
-    q = preshape(curl=curl, spread=spread)
-    for k, v in (thumb or {}).items():
-        q[DOF_NAMES.index(f"j_thumb{k}")] = v
-    return q
-
-
-def _hand_data(script: DemoScript, hand: int, wrist: Pose, joints) -> mujoco.MjData:
-    scene = script.scene
-    data = mujoco.MjData(scene.model)
-    script._write_rest(data)
-    a = scene.wrist_qpos_adr[hand]
-    data.qpos[a : a + 3] = wrist.pos
-    data.qpos[a + 3 : a + 7] = np.r_[wrist.quat[3], wrist.quat[:3]]
-    o = scene.wrist_qpos_adr[1 - hand]
-    data.qpos[o : o + 3] = [-1.0, 2.0 * (hand - 0.5) * 2, 2.0]
-    data.qpos[scene.joint_qpos_adr[hand]] = joints
-    mujoco.mj_kinematics(scene.model, data)
-    return data
-
-
-def settle_hand(
-    script: DemoScript,
-    hand: int,
-    slot: int,
-    wrist: Pose,
-    joints,
-    direction,
-    *,
-    max_dist: float = 0.2,
-    step: float = 0.001,
-    margin: float = 0.0015,
-) -> Pose:
-    """Slide the hand (pose ``wrist``, fingers at ``joints``) along ``direction`` from a clear start
-    until one of its geoms comes within ``margin`` of the resting entity ``slot`` or the table."""
-    m = script.scene.model
-    data = _hand_data(script, hand, wrist, joints)
-    hand_geoms = np.flatnonzero(np.isin(m.geom_bodyid, script.scene.hand_body_ids[hand]))
-    obstacles = list(script.scene.entity_geoms(slot)) + [m.geom("table").id]
-    u = np.asarray(direction, float) / np.linalg.norm(direction)
-    a = script.scene.wrist_qpos_adr[hand]
-    fromto = np.zeros(6)
-    k = 0
-    for k in range(int(max_dist / step) + 1):
-        data.qpos[a : a + 3] = wrist.pos + u * k * step
-        mujoco.mj_kinematics(m, data)
-        worst = min(
-            mujoco.mj_geomDistance(m, data, int(g), int(o), 0.05, fromto) for g in hand_geoms for o in obstacles
-        )
-        if worst < margin:
-            k = max(k - 1, 0)
-            break
-    return Pose(wrist.pos + u * k * step, wrist.quat)
-
-
-def hand_points_in_entity(script: DemoScript, hand: int, n_per_geom: int = 5) -> tuple[np.ndarray, np.ndarray]:
-    """Points along the hand's collision capsules (closed grasp) in its entity's frame, and their radii."""
-    g = script.grasps[hand]
-    rest = script.entity_rest[HAND_ENTITY_SLOT[hand]]
-    data = _hand_data(script, hand, rest.compose(g.wrist_in_entity), g.closed_joints)
-    m = script.scene.model
-    inv = rest.inverse()
-    pts, rad = [], []
-    for gid in np.flatnonzero(np.isin(m.geom_bodyid, script.scene.hand_body_ids[hand])):
-        axis = data.geom_xmat[gid].reshape(3, 3)[:, 2]
-        half = m.geom_size[gid, 1]
-        for s in np.linspace(-1.0, 1.0, n_per_geom):
-            p = data.geom_xpos[gid] + axis * half * s
-            pts.append(inv.pos + quat_rotate(inv.quat, p))
-            rad.append(m.geom_size[gid, 0])
-    return np.array(pts), np.array(rad)
-
-
-def kinematic_clearance(scene, demo, *, stride: int = 2) -> float:
-    """Deepest unwanted interpenetration (m, ≥ 0) over the demo, every ``stride``-th frame: hands in the
-    table or in the other hand's entity, and tool–object outside the use phase (pressing the tool into
-    the object while using it is wanted and checked by the plausibility report instead)."""
-    m = scene.model
-    data = mujoco.MjData(m)
-    which = np.full(m.ngeom, -1)  # 0/1: hand, 10+s: entity slot s, 20: table
-    for h in range(2):
-        which[np.isin(m.geom_bodyid, scene.hand_body_ids[h])] = h
-    for slot in range(scene.num_entities):
-        which[scene.entity_geoms(slot)] = 10 + slot
-    which[m.geom("table").id] = 20
-    use = PHASES.index("use")
-    worst = 0.0
-    for t in range(0, demo.num_frames, stride):
-        scene.set_configuration(data, wrist_pos=demo.wrist_pos[t], wrist_quat=demo.wrist_quat[t],
-                                joint_pos=demo.joint_pos[t], entity_pos=demo.entity_pos[t],
-                                entity_quat=demo.entity_quat[t], forward=False)  # fmt: skip
-        mujoco.mj_collision(m, data)
-        n = data.ncon
-        if not n:
-            continue
-        a, b = which[data.contact.geom1[:n]], which[data.contact.geom2[:n]]
-        a, b = np.minimum(a, b), np.maximum(a, b)
-        bad = ((a == 0) & (b == 11)) | ((a == 1) & (b == 10)) | ((a <= 1) & (b == 20))
-        if demo.phase[t] != use:
-            bad |= (a == 10) & (b == 11)
-        if bad.any():
-            worst = max(worst, float(-data.contact.dist[:n][bad].min()))
-    return worst
-
-
-def first_clear(scene, make, *, tolerance: float = 0.003, attempts: int = 6):
-    """Call ``make()`` (a demo generator drawing from its rng) until :func:`kinematic_clearance` of
-    the demo is within ``tolerance``; return the clearest demo if no attempt is."""
-    best = None
-    for _ in range(attempts):
-        demo = make()
-        depth = kinematic_clearance(scene, demo)
-        if depth <= tolerance:
-            return demo
-        if best is None or depth < best[0]:
-            best = (depth, demo)
-    return best[1]
-
-
-def frame_quat(x, z) -> np.ndarray:
-    """Quaternion of the right-handed frame with (orthogonal) axes x and z."""
-    x = np.asarray(x, float) / np.linalg.norm(x)
-    z = np.asarray(z, float) / np.linalg.norm(z)
-    return mat_to_quat(np.stack([x, np.cross(z, x), z], axis=1))
-
-
 # ---- demo -------------------------------------------------------------------------------------
 def _brush_grasp(s: DemoScript, brush: EntitySpec, rng: np.random.Generator) -> None:
     """Right hand over the handle: fingers across it (brush −y), palm rolled to the handle's pitch,
@@ -229,26 +105,7 @@ def _brush_grasp(s: DemoScript, brush: EntitySpec, rng: np.random.Generator) -> 
     x_loc = quat_rotate(q, [1.0, 0.0, 0.0])
     y_loc = quat_rotate(q, [0.0, 1.0, 0.0])
     wrist = gp - x_loc * uniform(rng, 0.097, 0.104) - y_loc * (hh + 0.0125)
-    s.grasp(RIGHT, Pose.of(wrist, q), custom_preshape(curl=0.15, thumb=THUMB_ALONG))
-
-
-def edge_grasp(s: DemoScript, plate: EntitySpec, rng: np.random.Generator, *, flip: bool = False) -> None:
-    """Left hand on a thin plate's +y edge (plate half extents in ``meta``): palm facing the edge,
-    fingers along it (towards +x, or −x with ``flip``) and curled behind the plate (−z face; +z with
-    ``flip``), thumb on the other face. The plate leans into the curled fingers by 30–45°. Compute it
-    with the plate high in the air: the table is an obstacle of the closure."""
-    a, b, c = plate.meta["half_extents"]
-    beta = uniform(rng, 0.5, 0.75)
-    cb, sb = np.cos(beta), np.sin(beta)
-    plate_axes_in_hand = np.stack([[1, 0, 0], [0, -cb, -sb], [0, sb, -cb]], axis=1)
-    r_hand = plate_axes_in_hand.T  # hand axes in plate coordinates (columns)
-    edge = np.array([uniform(rng, -0.45, -0.1) * a, b, 0.0])
-    p_hand = np.array([0.07, uniform(rng, 0.03, 0.037), -0.0355 - c - 0.001])
-    pos = edge - r_hand @ p_hand
-    if flip:  # half turn about the plate's y axis
-        turn = np.diag([-1.0, 1.0, -1.0])
-        pos, r_hand = turn @ pos, turn @ r_hand
-    s.grasp(LEFT, Pose.of(pos, mat_to_quat(r_hand)), preshape(curl=0.2, thumb_opposition=uniform(rng, 0.5, 0.7)))
+    s.grasp(RIGHT, Pose.of(wrist, q), with_joints(preshape(curl=0.15), **THUMB_ALONG))
 
 
 def _board_press_grasp(s: DemoScript, board_rest: Pose, board: EntitySpec, rng: np.random.Generator) -> None:
@@ -258,7 +115,7 @@ def _board_press_grasp(s: DemoScript, board_rest: Pose, board: EntitySpec, rng: 
     q = hand_frame(fingers, [0.0, 0.0, -1.0])
     corner = board_rest.pos + quat_rotate(board_rest.quat, [-a, b, c])
     inset = quat_rotate(board_rest.quat, [uniform(rng, -0.03, 0.03), -uniform(rng, 0.025, 0.04), 0.12])
-    joints = custom_preshape(curl=uniform(rng, 0.25, 0.35), thumb={"1y": 0.3, "1z": -0.3})
+    joints = with_joints(preshape(curl=uniform(rng, 0.25, 0.35)), thumb1y=0.3, thumb1z=-0.3)
     wrist = settle_hand(s, LEFT, 1, Pose.of(corner + inset, q), joints, [0.0, 0.0, -1.0])
     s.grasp(LEFT, board_rest.inverse().compose(wrist), joints)
 

@@ -1,0 +1,215 @@
+"""Helpers shared by several task scripts: pre-shape editing, hand extents and clearances, release
+motions, and the thin-plate edge grasp. Task files import from here, never from each other."""
+
+from __future__ import annotations
+
+import mujoco
+import numpy as np
+
+from dexfuture.data.demos.base import PHASES
+from dexfuture.data.demos.script import DemoScript, Pose
+from dexfuture.geometry.rotations import mat_to_quat, quat_rotate
+from dexfuture.sim.entities import EntitySpec
+from dexfuture.sim.hands.mano import DOF_NAMES
+from dexfuture.sim.scene import HAND_ENTITY_SLOT
+from dexfuture.sim.tasks.common import LEFT, preshape, uniform
+
+_GEOM_FROMTO = np.zeros(6)
+
+
+def with_joints(q: np.ndarray, **angles: float) -> np.ndarray:
+    """Copy of a pre-shape (22,) with some joints set by body name, e.g. ``thumb1x=-0.4``."""
+    q = np.array(q, dtype=float)
+    for name, value in angles.items():
+        q[DOF_NAMES.index(f"j_{name}")] = value
+    return q
+
+
+def hand_extent(script: DemoScript, hand: int, direction) -> tuple[float, float]:
+    """(min, max) of the closed grasping hand's surface projected on the world ``direction``, relative
+    to the origin of its entity at rest (m). Task scripts use it to keep the other hand's tool clear."""
+    scene = script.scene
+    m = scene.model
+    rest = script.entity_rest[HAND_ENTITY_SLOT[hand]]
+    g = script.grasps[hand]
+    data = script.posed_data(hand, rest.compose(g.wrist_in_entity), g.closed_joints)
+    d = np.asarray(direction, float) / np.linalg.norm(direction)
+    geoms = np.flatnonzero(np.isin(m.geom_bodyid, scene.hand_body_ids[hand]) & (m.geom_contype > 0))
+    centre = data.geom_xpos[geoms] @ d
+    half = np.abs(data.geom_xmat[geoms].reshape(-1, 3, 3)[:, :, 2] @ d) * m.geom_size[geoms, 1]  # capsule axis
+    radius = m.geom_size[geoms, 0]
+    base = rest.pos @ d
+    return float((centre - half - radius).min() - base), float((centre + half + radius).max() - base)
+
+
+def footprint_gap(a: EntitySpec, pose_a: Pose, b: EntitySpec, pose_b: Pose) -> float:
+    """Smallest horizontal distance (m) between the surface samples of two entities at the given poses."""
+    pa = (quat_rotate(pose_a.quat, a.surface_vertices(512)) + pose_a.pos)[:, :2]
+    pb = (quat_rotate(pose_b.quat, b.surface_vertices(512)) + pose_b.pos)[:, :2]
+    return float(np.sqrt(((pa[:, None] - pb[None]) ** 2).sum(-1)).min())
+
+
+def hold_then_open(s: DemoScript, hand: int, times: dict[str, float]) -> float:
+    """Fingers close during the grasp phase, stay closed while holding and open fully after release
+    (back to the pre-shape, which is collision-free at the grasp); returns when they are open."""
+    g = s.grasps[hand]
+    loose = g.open_joints * 0.5 + g.closed_joints * 0.5
+    t_open = times["release"] + 0.5 * (times["end"] - times["release"])
+    s.key_fingers(hand, times["grasp"], loose)
+    s.key_fingers(hand, times["approach"] - 0.1, g.closed_joints)
+    s.key_fingers(hand, times["release"], g.closed_joints)
+    s.key_fingers(hand, t_open, g.open_joints)
+    s.key_fingers(hand, times["end"], g.open_joints)
+    s.hold(hand, times["approach"] - 0.1, times["release"])
+    return t_open
+
+
+def back_away(
+    s: DemoScript, hand: int, t_open: float, t_end: float, rest_entity: Pose, out: float = 0.015, up: float = 0.03
+) -> None:
+    """After the fingers opened, the wrist withdraws a little along its palm normal (off the handle or
+    wall) and rises."""
+    w = s.wrist_for_entity(hand, rest_entity)
+    volar = quat_rotate(w.quat, np.array([0.0, 1.0, 0.0]))
+    s.key_wrist(hand, t_open, w)
+    s.key_wrist(hand, t_end, Pose(w.pos - out * volar + np.array([0.0, 0.0, up]), w.quat))
+
+
+def min_entity_distance(scene, demo, t0: float, t1: float, stride: int = 3) -> float:
+    """Smallest distance (m) between the tool's and the object's geoms over frames in [t0, t1]."""
+    m = scene.model
+    data = mujoco.MjData(m)
+    best = np.inf
+    first, last = int(t0 * demo.fps), min(int(t1 * demo.fps), demo.num_frames - 1)
+    for t in range(first, last + 1, stride):
+        scene.set_configuration(data, wrist_pos=demo.wrist_pos[t], wrist_quat=demo.wrist_quat[t],
+                                joint_pos=demo.joint_pos[t], entity_pos=demo.entity_pos[t],
+                                entity_quat=demo.entity_quat[t], forward=False)  # fmt: skip
+        for a in scene.entity_geoms(0):
+            for b in scene.entity_geoms(1):
+                best = min(best, mujoco.mj_geomDistance(m, data, int(a), int(b), 0.02, _GEOM_FROMTO))
+    return float(best)
+
+
+def settle_hand(
+    script: DemoScript,
+    hand: int,
+    slot: int,
+    wrist: Pose,
+    joints,
+    direction,
+    *,
+    max_dist: float = 0.2,
+    step: float = 0.001,
+    margin: float = 0.0015,
+) -> Pose:
+    """Slide the hand (pose ``wrist``, fingers at ``joints``) along ``direction`` from a clear start
+    until one of its geoms comes within ``margin`` of the resting entity ``slot`` or the table."""
+    m = script.scene.model
+    data = script.posed_data(hand, wrist, joints)
+    hand_geoms = np.flatnonzero(np.isin(m.geom_bodyid, script.scene.hand_body_ids[hand]))
+    obstacles = list(script.scene.entity_geoms(slot)) + [m.geom("table").id]
+    u = np.asarray(direction, float) / np.linalg.norm(direction)
+    a = script.scene.wrist_qpos_adr[hand]
+    fromto = np.zeros(6)
+    k = 0
+    for k in range(int(max_dist / step) + 1):
+        data.qpos[a : a + 3] = wrist.pos + u * k * step
+        mujoco.mj_kinematics(m, data)
+        worst = min(
+            mujoco.mj_geomDistance(m, data, int(g), int(o), 0.05, fromto) for g in hand_geoms for o in obstacles
+        )
+        if worst < margin:
+            k = max(k - 1, 0)
+            break
+    return Pose(wrist.pos + u * k * step, wrist.quat)
+
+
+def hand_points_in_entity(script: DemoScript, hand: int, n_per_geom: int = 5) -> tuple[np.ndarray, np.ndarray]:
+    """Points along the hand's collision capsules (closed grasp) in its entity's frame, and their radii."""
+    g = script.grasps[hand]
+    rest = script.entity_rest[HAND_ENTITY_SLOT[hand]]
+    data = script.posed_data(hand, rest.compose(g.wrist_in_entity), g.closed_joints)
+    m = script.scene.model
+    inv = rest.inverse()
+    pts, rad = [], []
+    for gid in np.flatnonzero(np.isin(m.geom_bodyid, script.scene.hand_body_ids[hand])):
+        axis = data.geom_xmat[gid].reshape(3, 3)[:, 2]
+        half = m.geom_size[gid, 1]
+        for s in np.linspace(-1.0, 1.0, n_per_geom):
+            p = data.geom_xpos[gid] + axis * half * s
+            pts.append(inv.pos + quat_rotate(inv.quat, p))
+            rad.append(m.geom_size[gid, 0])
+    return np.array(pts), np.array(rad)
+
+
+def kinematic_clearance(scene, demo, *, stride: int = 2) -> float:
+    """Deepest unwanted interpenetration (m, ≥ 0) over the demo, every ``stride``-th frame: hands in the
+    table or in the other hand's entity, and tool–object outside the use phase (pressing the tool into
+    the object while using it is wanted and checked by the plausibility report instead)."""
+    m = scene.model
+    data = mujoco.MjData(m)
+    which = np.full(m.ngeom, -1)  # 0/1: hand, 10+s: entity slot s, 20: table
+    for h in range(2):
+        which[np.isin(m.geom_bodyid, scene.hand_body_ids[h])] = h
+    for slot in range(scene.num_entities):
+        which[scene.entity_geoms(slot)] = 10 + slot
+    which[m.geom("table").id] = 20
+    use = PHASES.index("use")
+    worst = 0.0
+    for t in range(0, demo.num_frames, stride):
+        scene.set_configuration(data, wrist_pos=demo.wrist_pos[t], wrist_quat=demo.wrist_quat[t],
+                                joint_pos=demo.joint_pos[t], entity_pos=demo.entity_pos[t],
+                                entity_quat=demo.entity_quat[t], forward=False)  # fmt: skip
+        mujoco.mj_collision(m, data)
+        n = data.ncon
+        if not n:
+            continue
+        a, b = which[data.contact.geom1[:n]], which[data.contact.geom2[:n]]
+        a, b = np.minimum(a, b), np.maximum(a, b)
+        bad = ((a == 0) & (b == 11)) | ((a == 1) & (b == 10)) | ((a <= 1) & (b == 20))
+        if demo.phase[t] != use:
+            bad |= (a == 10) & (b == 11)
+        if bad.any():
+            worst = max(worst, float(-data.contact.dist[:n][bad].min()))
+    return worst
+
+
+def first_clear(scene, make, *, tolerance: float = 0.003, attempts: int = 6):
+    """Call ``make()`` (a demo generator drawing from its rng) until :func:`kinematic_clearance` of
+    the demo is within ``tolerance``; return the clearest demo if no attempt is."""
+    best = None
+    for _ in range(attempts):
+        demo = make()
+        depth = kinematic_clearance(scene, demo)
+        if depth <= tolerance:
+            return demo
+        if best is None or depth < best[0]:
+            best = (depth, demo)
+    return best[1]
+
+
+def frame_quat(x, z) -> np.ndarray:
+    """Quaternion of the right-handed frame with (orthogonal) axes x and z."""
+    x = np.asarray(x, float) / np.linalg.norm(x)
+    z = np.asarray(z, float) / np.linalg.norm(z)
+    return mat_to_quat(np.stack([x, np.cross(z, x), z], axis=1))
+
+
+def edge_grasp(s: DemoScript, plate: EntitySpec, rng: np.random.Generator, *, flip: bool = False) -> None:
+    """Left hand on a thin plate's +y edge (plate half extents in ``meta``): palm facing the edge,
+    fingers along it (towards +x, or −x with ``flip``) and curled behind the plate (−z face; +z with
+    ``flip``), thumb on the other face. The plate leans into the curled fingers by 30–45°. Compute it
+    with the plate high in the air: the table is an obstacle of the closure."""
+    a, b, c = plate.meta["half_extents"]
+    beta = uniform(rng, 0.5, 0.75)
+    cb, sb = np.cos(beta), np.sin(beta)
+    plate_axes_in_hand = np.stack([[1, 0, 0], [0, -cb, -sb], [0, sb, -cb]], axis=1)
+    r_hand = plate_axes_in_hand.T  # hand axes in plate coordinates (columns)
+    edge = np.array([uniform(rng, -0.45, -0.1) * a, b, 0.0])
+    p_hand = np.array([0.07, uniform(rng, 0.03, 0.037), -0.0355 - c - 0.001])
+    pos = edge - r_hand @ p_hand
+    if flip:  # half turn about the plate's y axis
+        turn = np.diag([-1.0, 1.0, -1.0])
+        pos, r_hand = turn @ pos, turn @ r_hand
+    s.grasp(LEFT, Pose.of(pos, mat_to_quat(r_hand)), preshape(curl=0.2, thumb_opposition=uniform(rng, 0.5, 0.7)))
