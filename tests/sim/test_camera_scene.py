@@ -71,13 +71,19 @@ def test_entity_slots_bps_anchors(scene):
     assert e.bps().min() >= 0
 
 
-def test_state_extraction_velocities_match_finite_differences(scene):
+def _posed(scene):
+    """Hands 0.9 m up, tool and object at known positions (entity 1 box centred at (0.2, 0.1, 1.0))."""
     data = mujoco.MjData(scene.model)
     scene.set_configuration(
         data, wrist_pos=np.array([[0.0, -0.2, 0.9], [0.0, 0.2, 0.9]]), wrist_quat=np.tile([0, 0, 0, 1.0], (2, 1)),
         joint_pos=np.zeros((2, 22)), entity_pos=np.array([[0.1, -0.1, 1.0], [0.2, 0.1, 1.0]]),
         entity_quat=np.tile([0, 0, 0, 1.0], (2, 1)),
     )  # fmt: skip
+    return data
+
+
+def test_state_extraction_velocities_match_finite_differences(scene):
+    data = _posed(scene)
     data.qvel[:] = np.random.default_rng(0).normal(scale=0.3, size=scene.model.nv)
     mujoco.mj_forward(scene.model, data)
     before = scene.read_pose(data)
@@ -99,12 +105,7 @@ def test_state_extraction_velocities_match_finite_differences(scene):
 
 
 def test_tip_entity_distance_analytic(scene):
-    data = mujoco.MjData(scene.model)
-    scene.set_configuration(
-        data, wrist_pos=np.array([[0.0, -0.2, 0.9], [0.0, 0.2, 0.9]]), wrist_quat=np.tile([0, 0, 0, 1.0], (2, 1)),
-        joint_pos=np.zeros((2, 22)), entity_pos=np.array([[0.1, -0.1, 1.0], [0.2, 0.1, 1.0]]),
-        entity_quat=np.tile([0, 0, 0, 1.0], (2, 1)),
-    )  # fmt: skip
+    data = _posed(scene)
     d = scene.tip_entity_distances(data)
     hand = scene.hands[1]
     tips = data.xpos[scene.link_body_ids[1, list(hand.tip_indices)]]
