@@ -129,6 +129,7 @@ def _handmade_pair():
         entity_lin_vel=z((2, 3)),
         entity_ang_vel=z((2, 3)),
         tip_entity_dist=np.array([[0.01, 0.02, 0.03, 0.04, 0.05], [0.1, 0.2, 0.3, 0.4, 0.5]]),
+        joint_pos=z((2, 22)),
     )
     cur_entity_quat = ident.copy()
     cur_entity_quat[1] = Rotation.from_euler("x", 30, degrees=True).as_quat()
@@ -268,9 +269,9 @@ def test_split_target_round_trip(rng):
 
 
 def test_reference_fields_dict_and_frames(rng):
-    assert Reference.fields()[-1] == "tip_entity_dist"
+    assert Reference.fields()[-2:] == ("tip_entity_dist", "joint_pos")
     assert "tip_entity_dist" not in LiveState.fields()
-    assert set(Reference.fields()) - set(LiveState.fields()) == {"tip_entity_dist"}
+    assert set(Reference.fields()) - set(LiveState.fields()) == {"tip_entity_dist", "joint_pos"}
     ref = random_state(rng, (7,))
     again = Reference.from_dict({**ref.to_dict(), "extra": 1})
     for name in Reference.fields():

@@ -38,6 +38,7 @@ if TYPE_CHECKING:
 NUM_HANDS = 2
 NUM_LINKS = 28  # per hand, link 0 = wrist/palm
 NUM_TIPS = 5
+NUM_JOINTS = 22  # finger joints per hand (MANO topology)
 BPS_DIM = 128
 HANDS = ("right", "left")
 
@@ -60,6 +61,7 @@ STATE_FIELD_SHAPES: dict[str, tuple[int, ...]] = {
     "entity_lin_vel": (NUM_HANDS, 3),
     "entity_ang_vel": (NUM_HANDS, 3),
     "tip_entity_dist": (NUM_HANDS, NUM_TIPS),
+    "joint_pos": (NUM_HANDS, NUM_JOINTS),
 }
 #: Fields whose last axis is an ``xyzw`` quaternion (slerped, not lerped).
 QUAT_FIELDS = ("wrist_quat", "entity_quat")
@@ -192,11 +194,14 @@ class Reference(LiveState):
 
     Everything :class:`LiveState` has (so a reference can also stand in as a live state, e.g. to get
     zero deltas), plus ``tip_entity_dist (..., 2, 5)`` m: distance of each fingertip (thumb, index,
-    middle, ring, pinky) to the surface of its hand's entity. In the target only links 1..27 of
-    ``link_pos`` / ``link_vel`` are used (link 0 is the wrist, carried by the wrist fields).
+    middle, ring, pinky) to the surface of its hand's entity, and ``joint_pos (..., 2, 22)`` rad: the
+    finger joint angles of that state (not part of the 900-D target; the low-level controller uses them
+    as the base of its residual finger action). In the target only links 1..27 of ``link_pos`` /
+    ``link_vel`` are used (link 0 is the wrist, carried by the wrist fields).
     """
 
     tip_entity_dist: np.ndarray
+    joint_pos: np.ndarray
 
 
 # ---------------------------------------------------------------------------------------------------

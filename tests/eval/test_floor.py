@@ -1,9 +1,13 @@
+from dataclasses import replace
+
 import mujoco
 import numpy as np
+import pytest
 
 from dexfuture.data.demos.base import record_demo
 from dexfuture.data.demos.generate import make_demo, scene_config
 from dexfuture.eval.floor import live_state, replay_pd
+from dexfuture.geometry.rotations import quat_mul
 from dexfuture.sim.physics import BatchedSim, apply_controls, sync_kinematics, wrist_pd_wrench
 
 
@@ -19,7 +23,7 @@ def test_floor_replay_gives_finite_metrics():
 
 
 def test_wrist_pd_holds_a_pose_against_gravity():
-    scene, demo = make_demo("cut_bread", 0, scene_config(64))
+    scene, demo = make_demo("cut_bread", 0, replace(scene_config(64), wrist_drive="wrench"))
     data = mujoco.MjData(scene.model)
     scene.set_configuration(
         data, wrist_pos=demo.wrist_pos[0] + [0, 0, 0.1], wrist_quat=demo.wrist_quat[0], joint_pos=demo.joint_pos[0],
@@ -36,8 +40,29 @@ def test_wrist_pd_holds_a_pose_against_gravity():
     np.testing.assert_allclose(state.wrist_pos, target, atol=0.005)
 
 
+def test_impedance_drive_reaches_a_goal_pose_holding_the_tool():
+    scene, demo = make_demo("cut_bread", 0, scene_config(64))
+    data = mujoco.MjData(scene.model)
+    scene.set_configuration(
+        data, wrist_pos=demo.wrist_pos[0] + [0, 0, 0.1], wrist_quat=demo.wrist_quat[0], joint_pos=demo.joint_pos[0],
+        entity_pos=demo.entity_pos[0], entity_quat=demo.entity_quat[0],
+    )  # fmt: skip
+    goal = demo.wrist_pos[0] + [0.02, 0.0, 0.12]
+    turn = np.array([0.0, 0.0, np.sin(0.15), np.cos(0.15)])  # 0.3 rad about z
+    goal_quat = np.stack([quat_mul(turn, q) for q in demo.wrist_quat[0]])
+    for _ in range(30):  # 0.5 s of control steps
+        scene.set_wrist_goal(data, goal, goal_quat)
+        apply_controls(scene, data, demo.joint_pos[0], np.zeros((2, 6)))
+        mujoco.mj_step(scene.model, data, scene.config.physics_substeps)
+    sync_kinematics(scene.model, data)
+    state = live_state(scene, data)
+    np.testing.assert_allclose(state.wrist_pos, goal, atol=0.003)
+    for q, g in zip(state.wrist_quat, goal_quat):
+        assert abs(abs(np.dot(q, g)) - 1) < 1e-4
+
+
 def test_batched_sim_matches_sequential():
-    scenes = [make_demo("cut_bread", s, scene_config(64))[0] for s in range(3)]
+    scenes = [make_demo("cut_bread", s, replace(scene_config(64), wrist_drive="wrench"))[0] for s in range(3)]
     sim = BatchedSim(scenes, num_threads=2)
     ref = [mujoco.MjData(s.model) for s in scenes]
     rng = np.random.default_rng(0)
@@ -51,4 +76,24 @@ def test_batched_sim_matches_sequential():
                 mujoco.mj_step(s.model, d)
     for d_sim, d_ref in zip(sim.datas, ref):
         np.testing.assert_array_equal(d_sim.qpos, d_ref.qpos)
+    sim.close()
+
+
+def test_batched_sim_drives_impedance_goals():
+    scenes = [make_demo("stir_bowl", s, scene_config(64))[0] for s in range(2)]
+    sim = BatchedSim(scenes, num_threads=2)
+    ref = [mujoco.MjData(s.model) for s in scenes]
+    goal_pos = np.stack([d.xpos[s.wrist_body_ids] + [0.0, 0.0, 0.01] for s, d in zip(scenes, sim.datas)])
+    goal_quat = np.tile([0.0, 0.0, 0.0, 1.0], (2, 2, 1))
+    fingers = np.zeros((2, 2, 22))
+    for _ in range(3):
+        sim.step(fingers, wrist_goal=(goal_pos, goal_quat))
+        for i, (s, d) in enumerate(zip(scenes, ref)):
+            s.set_wrist_goal(d, goal_pos[i], goal_quat[i])
+            apply_controls(s, d, fingers[i], np.zeros((2, 6)))
+            mujoco.mj_step(s.model, d, s.config.physics_substeps)
+    for d_sim, d_ref in zip(sim.datas, ref):
+        np.testing.assert_array_equal(d_sim.qpos, d_ref.qpos)
+    with pytest.raises(ValueError, match="exactly one"):
+        sim.step(fingers)
     sim.close()

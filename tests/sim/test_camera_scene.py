@@ -6,7 +6,7 @@ from dexfuture.geometry.rotations import quat_rotate
 from dexfuture.sim.camera import Camera, camera_depth, project_points
 from dexfuture.sim.entities import EntitySpec, Primitive, bps_basis
 from dexfuture.sim.render import EgoRenderer
-from dexfuture.sim.scene import TABLE_TOP_Z, Scene
+from dexfuture.sim.scene import TABLE_TOP_Z, Scene, SceneConfig
 
 
 def _entities():
@@ -82,7 +82,9 @@ def _posed(scene):
     return data
 
 
-def test_state_extraction_velocities_match_finite_differences(scene):
+def test_state_extraction_velocities_match_finite_differences():
+    # free palms (no drive force in the step) and a fine step, so one-step finite differences are accurate
+    scene = Scene(_entities(), SceneConfig(wrist_drive="wrench", physics_substeps=8))
     data = _posed(scene)
     data.qvel[:] = np.random.default_rng(0).normal(scale=0.3, size=scene.model.nv)
     mujoco.mj_forward(scene.model, data)

@@ -5,6 +5,7 @@ import json
 import numpy as np
 import pytest
 
+from dexfuture.control.target_sources import make_target_source
 from dexfuture.data.dataset import DatasetWriter, DemoDataset
 from dexfuture.data.demos.generate import iter_demos
 from dexfuture.sim.entities import NUM_ANCHORS
@@ -62,15 +63,45 @@ def test_resume_continues_identically(suite_dataset, tmp_path):
 
 
 def test_pose_mode_wrist_holds_still(suite_dataset):
-    """Zero pose-mode action keeps the wrist where it is (impedance evaluated per substep is stable)."""
+    """Base "current": zero action keeps the wrist where it is (the impedance drive is stable)."""
     ds = DemoDataset(suite_dataset)
-    env = TrackingEnv(load_episodes(ds, tasks=["cut_bread"]), EnvConfig(num_envs=1, wrist_action="pose"))
+    env = TrackingEnv(load_episodes(ds, tasks=["cut_bread"]), EnvConfig(num_envs=1, action_base="current"))
     env.reset()
     start = env.live_state().wrist_pos.copy()
     for _ in range(20):
         env.step(np.zeros((1, ACTION_DIM)))
     ang = np.linalg.norm(env.live_state().wrist_ang_vel, axis=-1)
     assert np.all(ang < 2.0), ang
-    assert np.abs(env.live_state().wrist_pos - start).max() < 0.05
+    assert np.abs(env.live_state().wrist_pos - start).max() < 0.01
     with pytest.raises(ValueError, match="wrist_action"):
         TrackingEnv(load_episodes(ds, tasks=["cut_bread"]), EnvConfig(num_envs=1, wrist_action="joint"))
+    with pytest.raises(ValueError, match="action_base"):
+        EnvConfig(action_base="demo")
+
+
+def test_target_base_zero_action_commands_the_next_reference(suite_dataset):
+    """Base "target": a = 0 sends the wrist goal to the target's next wrist pose and the fingers to its
+    joint angles plus the grasp squeeze; a residual moves them by the configured scales; with no target
+    the same action falls back to holding (delta) — the no-target policy gets no free tracking."""
+    ds = DemoDataset(suite_dataset)
+    episodes = load_episodes(ds, tasks=["stir_bowl"])
+    env = TrackingEnv(episodes, EnvConfig(num_envs=2, seed=3))
+    env.reset()
+    a = np.zeros((2, ACTION_DIM))
+    a[:, 0] = 1.0  # right wrist +x
+    env.step(a)
+    ref = env.demo_reference(np.ones(2, np.int64))
+    squeeze = env.config.grasp_squeeze * np.stack([h.flexion_mask for h in env.hands])
+    np.testing.assert_allclose(env.joint_targets, np.clip(ref.joint_pos + squeeze, env._lo, env._hi))
+    s, d = env.sim.scenes[0], env.sim.datas[0]
+    goal = d.mocap_pos[s.wrist_goal_mocap_ids]
+    shift = env.config.ema * env.config.wrist_pos_scale
+    np.testing.assert_allclose(goal[0], ref.wrist_pos[0, 0] + [shift, 0, 0], atol=1e-12)
+    np.testing.assert_allclose(goal[1], ref.wrist_pos[0, 1], atol=1e-12)
+    assert np.abs(env.live_state().wrist_pos[:, 1] - ref.wrist_pos[:, 1]).max() < 0.01  # it got there
+
+    blind = TrackingEnv(episodes, EnvConfig(num_envs=2, seed=3), target_source=make_target_source("none"))
+    blind.reset()
+    before = blind.joint_targets.copy()
+    blind.step(np.zeros((2, ACTION_DIM)))
+    np.testing.assert_array_equal(blind.joint_targets, before)

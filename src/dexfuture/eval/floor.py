@@ -1,9 +1,11 @@
 """Tracking floor: replay a demo's reference in physics with a plain PD controller.
 
 The sim starts in the demo's frame 0 (tool and object resting in their hands' grasps); at every
-control step the finger actuators get the next reference joint angles and the wrists a PD wrench
-towards the next reference wrist pose. No learning, no squeezing beyond the reference: how far this
-gets (SR, E_t, E_j, E_ft with the test-mode failure rule) is the floor a learned policy must beat.
+control step the finger actuators get the next reference joint angles (flexion joints squeezed by
+``grasp_squeeze`` rad, since a grasp recorded at contact presses with zero force) and the wrists track
+the next reference wrist pose with the scene's wrist drive (the impedance weld by default, else a PD
+wrench). No learning: how far this gets (SR, E_t, E_j, E_ft with the test-mode failure rule) is the
+floor a learned policy must beat.
 """
 
 from __future__ import annotations
@@ -23,7 +25,8 @@ from dexfuture.targets import LiveState, Reference
 
 @dataclass(frozen=True)
 class FloorConfig:
-    gains: WristPDGains = WristPDGains()
+    gains: WristPDGains = WristPDGains()  # used with SceneConfig(wrist_drive="wrench")
+    grasp_squeeze: float = 0.15  # rad added to the reference flexion angles (0 = replay the reference as is)
     thresholds: FailureThresholds = FailureThresholds.test()
     scene: SceneConfig = SceneConfig()
 
@@ -58,14 +61,22 @@ def replay_pd(frames: Mapping[str, np.ndarray], meta: Mapping, config: FloorConf
     metrics = EpisodeMetrics(1, config.thresholds)
     unstable = False
     reached = 0
+    squeeze = config.grasp_squeeze * np.stack([h.flexion_mask for h in scene.hands])
+    impedance = scene.wrist_goal_mocap_ids is not None
     for t in range(1, t_len):
         r = ref.index(t)
-        for _ in range(scene.config.physics_substeps):
-            wrench = wrist_pd_wrench(
-                scene, data, r.wrist_pos, r.wrist_quat, r.wrist_lin_vel, r.wrist_ang_vel, config.gains
-            )
-            apply_controls(scene, data, frames["joint_pos"][t], wrench)
-            mujoco.mj_step(m, data)
+        fingers = frames["joint_pos"][t] + squeeze
+        if impedance:
+            scene.set_wrist_goal(data, r.wrist_pos, r.wrist_quat)
+            apply_controls(scene, data, fingers, np.zeros((2, 6)))
+            mujoco.mj_step(m, data, scene.config.physics_substeps)
+        else:
+            for _ in range(scene.config.physics_substeps):
+                wrench = wrist_pd_wrench(
+                    scene, data, r.wrist_pos, r.wrist_quat, r.wrist_lin_vel, r.wrist_ang_vel, config.gains
+                )
+                apply_controls(scene, data, fingers, wrench)
+                mujoco.mj_step(m, data)
         sync_kinematics(m, data)
         if is_unstable(data):
             unstable = True

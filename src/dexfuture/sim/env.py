@@ -20,7 +20,7 @@ Contract (rsl_rl / Playground style):
 from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import mujoco
 import numpy as np
@@ -29,7 +29,7 @@ from dexfuture.control.target_sources import DemoTargets, TargetSource
 from dexfuture.geometry.rotations import axis_angle_to_quat, quat_mul, wxyz_to_xyzw
 from dexfuture.metrics import EpisodeMetrics, FailureThresholds, tracking_errors
 from dexfuture.sim.entities import EntitySpec
-from dexfuture.sim.physics import BatchedSim, WristPDGains, is_unstable, sync_kinematics, wrist_pd_wrench
+from dexfuture.sim.physics import BatchedSim, drive_wrench, is_unstable, sync_kinematics
 from dexfuture.sim.reward import RewardConfig, reward_terms
 from dexfuture.sim.scene import HAND_ENTITY_SLOT, TABLE_TOP_Z, Scene, SceneConfig
 from dexfuture.targets import TARGET_DIM, LiveState, Reference, TargetBuilder
@@ -48,19 +48,36 @@ class EnvConfig:
     start_margin: int = 40  # a random start leaves at least this many frames of reference
     lookahead: int = 1  # target = reference frame t + lookahead
     ema: float = 0.6  # weight of the new action in the exponential moving average
-    joint_action: str = "delta"  # "delta": targets move by a·joint_delta_scale per step; "absolute": a ↦ range
+    # what an action of 0 means: "target" = go to the target's next wrist pose and joint angles (the action
+    # is a residual on the target; with no target it falls back to "current"); "current" = hold still
+    action_base: str = "target"
+    wrist_action: str = "pose"  # "pose": a ↦ goal pose of the impedance wrist drive; "force": a ↦ wrench
+    joint_action: str = "delta"  # base "current": "delta" = targets move by a·joint_delta_scale per step,
+    #                               "absolute" = a ↦ joint range (ManipTrans' parametrisation)
     joint_delta_scale: float = 0.08  # rad per control step at |a| = 1 (delta mode)
-    grasp_squeeze: float = 0.0  # rad added to the flexion targets at reset (a grasp at contact holds nothing)
-    wrist_action: str = "force"  # "force": a ↦ wrench; "pose": a ↦ pose offset tracked by a fixed impedance
+    joint_residual_scale: float = 0.3  # rad of offset from the target's joint angles at |a| = 1 (base "target")
+    grasp_squeeze: float = 0.15  # rad added to the target's flexion angles (a grasp at contact holds nothing)
     wrist_force_scale: float = 15.0  # N at |a| = 1 (force mode)
     wrist_torque_scale: float = 0.6  # N·m at |a| = 1 (force mode)
-    wrist_pos_scale: float = 0.03  # m of offset from the current wrist position at |a| = 1 (pose mode)
-    wrist_rot_scale: float = 0.2  # rad of offset from the current wrist orientation at |a| = 1 (pose mode)
+    wrist_pos_scale: float = 0.03  # m of offset from the base wrist position at |a| = 1 (pose mode)
+    wrist_rot_scale: float = 0.2  # rad of offset from the base wrist orientation at |a| = 1 (pose mode)
     thresholds: str = "train"  # failure thresholds: "train" (looser) or "test"
     num_threads: int = 0  # 0 = all cores
     seed: int = 0
     reward: RewardConfig = field(default_factory=RewardConfig)
     scene: SceneConfig = field(default_factory=SceneConfig)
+
+    def __post_init__(self) -> None:
+        choices = {"action_base": ("target", "current"), "wrist_action": ("pose", "force"),
+                   "joint_action": ("delta", "absolute")}  # fmt: skip
+        for name, allowed in choices.items():
+            if getattr(self, name) not in allowed:
+                raise ValueError(f"EnvConfig.{name} must be one of {allowed}, got {getattr(self, name)!r}")
+
+    @property
+    def scene_config(self) -> SceneConfig:
+        """The scene config of every env: the wrist drive follows the wrist action."""
+        return replace(self.scene, wrist_drive="impedance" if self.wrist_action == "pose" else "wrench")
 
 
 @dataclass
@@ -101,10 +118,6 @@ class TrackingEnv:
     ):
         if not episodes:
             raise ValueError("TrackingEnv needs at least one episode")
-        if config.wrist_action not in ("force", "pose"):
-            raise ValueError(f"wrist_action must be 'force' or 'pose', got {config.wrist_action!r}")
-        if config.joint_action not in ("delta", "absolute"):
-            raise ValueError(f"joint_action must be 'delta' or 'absolute', got {config.joint_action!r}")
         self.config = config
         self.episodes = list(episodes)
         self.target_source = target_source or DemoTargets()
@@ -128,14 +141,14 @@ class TrackingEnv:
         self.joint_targets = np.zeros((n, 2, 22))  # current finger position targets (rad)
         self._lo = np.stack([h.dof_lower for h in self.hands])  # (2, 22)
         self._hi = np.stack([h.dof_upper for h in self.hands])
-        flex = ("1z", "2", "3", "2z")  # flexion hinges of fingers (1z, 2, 3) and thumb (1z, 2z, 3)
-        self._flexion = np.array([[float(n.endswith(flex)) for n in h.dof_names] for h in self.hands])
+        self._squeeze = config.grasp_squeeze * np.stack([h.flexion_mask for h in self.hands])  # (2, 22) rad
+        self._target_ref: Reference | None = None  # the target source's reference at frame + lookahead
         self.completed: list[dict] = []  # metrics rows of finished episodes (drained by the caller)
 
     # ---- episodes and scenes ------------------------------------------------------------------
     def _scene(self, episode: int) -> Scene:
         if episode not in self._scene_cache:
-            self._scene_cache[episode] = Scene(self.episodes[episode].entities, self.config.scene)
+            self._scene_cache[episode] = Scene(self.episodes[episode].entities, self.config.scene_config)
         return self._scene_cache[episode]
 
     def _reference(self, episode: int) -> dict[str, np.ndarray]:
@@ -177,9 +190,7 @@ class TrackingEnv:
                 a[:, 6:] = 2 * (ep.frames["joint_pos"][start] - self._lo) / (self._hi - self._lo) - 1
             self.smoothed[i] = a.reshape(-1)
             self.prev_action[i] = self.smoothed[i]
-            self.joint_targets[i] = np.clip(
-                ep.frames["joint_pos"][start] + self.config.grasp_squeeze * self._flexion, self._lo, self._hi
-            )
+            self.joint_targets[i] = np.clip(ep.frames["joint_pos"][start] + self._squeeze, self._lo, self._hi)
         self.metrics.reset(np.isin(np.arange(self.num_envs), ids))
         self.target_source.reset(self, np.asarray(ids))
 
@@ -217,6 +228,7 @@ class TrackingEnv:
         live = live if live is not None else self.live_state()
         n = self.num_envs
         ref = self.target_source.reference(self, self.frame + self.config.lookahead)
+        self._target_ref = ref
         bps = np.stack([s.hand_bps for s in self.sim.scenes])
         target = np.zeros((n, TARGET_DIM), np.float32) if ref is None else self.builder.build(ref, live, bps)
         proprio = np.zeros((n, 2, PROPRIO_DIM // 2))
@@ -244,50 +256,49 @@ class TrackingEnv:
         return {k: np.nan_to_num(v.astype(np.float32), nan=0.0, posinf=0.0, neginf=0.0) for k, v in obs.items()}
 
     # ---- step ---------------------------------------------------------------------------------
-    def _controls(self, action: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    def _controls(self, action: np.ndarray):
+        """Smoothed action → finger position targets (N, 2, 22) and the wrist command: a wrench
+        (N, 2, 6) in force mode or the impedance goal (pos (N, 2, 3), quat (N, 2, 4)) in pose mode."""
+        cfg = self.config
         a = np.clip(np.nan_to_num(action, nan=0.0), -1.0, 1.0)
-        self.smoothed = self.config.ema * a + (1 - self.config.ema) * self.smoothed
+        self.smoothed = cfg.ema * a + (1 - cfg.ema) * self.smoothed
         self.prev_action = a
         per_hand = self.smoothed.reshape(self.num_envs, 2, HAND_ACTION_DIM)
-        if self.config.wrist_action == "pose":
-            # a fixed Cartesian impedance (like a position-controlled arm) tracks the goal at 480 Hz
-            goal_pos, goal_quat = self._impedance_goals(per_hand[..., :3], per_hand[..., 3:6])
-            zero, gains = np.zeros((2, 3)), WristPDGains()
-
-            def wrench(i, s, d):
-                return wrist_pd_wrench(s, d, goal_pos[i], goal_quat[i], zero, zero, gains)
-        else:
-            cfg = self.config
-            wrench = np.concatenate(
-                [per_hand[..., :3] * cfg.wrist_force_scale, per_hand[..., 3:6] * cfg.wrist_torque_scale], -1
+        ref = self._target_ref if cfg.action_base == "target" else None
+        if ref is not None:  # residual on the target's next joint angles, squeezed into the grasp
+            self.joint_targets = np.clip(
+                ref.joint_pos + self._squeeze + per_hand[..., 6:] * cfg.joint_residual_scale, self._lo, self._hi
             )
-        if self.config.joint_action == "absolute":
+        elif cfg.joint_action == "absolute":
             self.joint_targets = self._lo + (per_hand[..., 6:] + 1) / 2 * (self._hi - self._lo)
         else:
             self.joint_targets = np.clip(
-                self.joint_targets + per_hand[..., 6:] * self.config.joint_delta_scale, self._lo, self._hi
+                self.joint_targets + per_hand[..., 6:] * cfg.joint_delta_scale, self._lo, self._hi
             )
-        return self.joint_targets, wrench
+        if cfg.wrist_action == "force":
+            wrench = np.concatenate(
+                [per_hand[..., :3] * cfg.wrist_force_scale, per_hand[..., 3:6] * cfg.wrist_torque_scale], -1
+            )
+            return self.joint_targets, wrench
+        if ref is not None:
+            base_pos, base_quat = ref.wrist_pos, ref.wrist_quat
+        else:
+            q = np.stack([np.stack([d.qpos[a : a + 7] for a in s.wrist_qpos_adr]) for s, d in self._envs()])
+            base_pos, base_quat = q[..., :3], wxyz_to_xyzw(q[..., 3:])
+        goal_pos = base_pos + per_hand[..., :3] * cfg.wrist_pos_scale
+        goal_quat = quat_mul(axis_angle_to_quat(per_hand[..., 3:6] * cfg.wrist_rot_scale), base_quat)
+        return self.joint_targets, (goal_pos, goal_quat)
 
-    def _impedance_goals(self, a_pos: np.ndarray, a_rot: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Pose mode: goal = current wrist pose offset by the action (world frame), held for the step."""
-        cfg = self.config
-        pos = np.zeros((self.num_envs, 2, 3))
-        quat = np.zeros((self.num_envs, 2, 4))
-        for i, (s, d) in enumerate(zip(self.sim.scenes, self.sim.datas)):
-            q = np.stack([d.qpos[a : a + 7] for a in s.wrist_qpos_adr])
-            pos[i] = q[:, :3] + a_pos[i] * cfg.wrist_pos_scale
-            quat[i] = quat_mul(axis_angle_to_quat(a_rot[i] * cfg.wrist_rot_scale), wxyz_to_xyzw(q[:, 3:]))
-        return pos, quat
+    def _envs(self):
+        return zip(self.sim.scenes, self.sim.datas)
 
     def step(self, action: np.ndarray):
         action = np.asarray(action, dtype=np.float64).reshape(self.num_envs, ACTION_DIM)
-        fingers, wrench = self._controls(action)
-        if callable(wrench):
-            self.sim.step(fingers, wrench_fn=wrench)
-            wrench = np.stack([wrench(i, s, d) for i, (s, d) in enumerate(zip(self.sim.scenes, self.sim.datas))])
+        fingers, wrist = self._controls(action)
+        if self.config.wrist_action == "force":
+            self.sim.step(fingers, wrist_wrench=wrist)
         else:
-            self.sim.step(fingers, wrench)
+            self.sim.step(fingers, wrist_goal=wrist)
         self.frame += 1
         self.steps += 1
         n = self.num_envs
@@ -302,11 +313,13 @@ class TrackingEnv:
         errors = tracking_errors(ref, live, self.hands)
         finger_power = np.zeros((n, 2))
         wrist_power = np.zeros((n, 2))
-        for i, (s, d) in enumerate(zip(self.sim.scenes, self.sim.datas)):
+        force_mode = self.config.wrist_action == "force"
+        for i, (s, d) in enumerate(self._envs()):
             tau = d.actuator_force[s.actuator_ids]
             finger_power[i] = np.abs(tau * d.qvel[s.joint_dof_adr]).sum(-1)
-            wrist_power[i] = np.abs(wrench[i, :, :3] * live.wrist_lin_vel[i]).sum(-1) + np.abs(
-                wrench[i, :, 3:] * live.wrist_ang_vel[i]
+            wrench = wrist[i] if force_mode else drive_wrench(s, d)
+            wrist_power[i] = np.abs(wrench[:, :3] * live.wrist_lin_vel[i]).sum(-1) + np.abs(
+                wrench[:, 3:] * live.wrist_ang_vel[i]
             ).sum(-1)
         terms = reward_terms(self.config.reward, ref, live, errors, finger_power, wrist_power)
         reward = sum(terms.values())
@@ -373,6 +386,7 @@ class TrackingEnv:
             data = self.sim.replace(i, scene)
             mujoco.mj_setState(scene.model, data, np.asarray(buf), self._STATE_SPEC)
             mujoco.mj_forward(scene.model, data)
+        self._target_ref = self.target_source.reference(self, self.frame + self.config.lookahead)
 
     def close(self) -> None:
         self.sim.close()

@@ -65,6 +65,21 @@ def wrist_pd_wrench(
     return np.concatenate([force, torque], axis=-1)
 
 
+def drive_wrench(scene: Scene, data: mujoco.MjData) -> np.ndarray:
+    """Wrench (2, 6) [force N, torque N·m] the impedance drive applies to each palm now: the forces of the
+    weld rows (translation rows in the world frame, rotation rows in the weld's own frame — magnitudes
+    are what the power penalty uses). Zeros where the scene has no impedance drive."""
+    out = np.zeros((2, 6))
+    if scene.wrist_goal_mocap_ids is None or data.nefc == 0:
+        return out
+    rows = np.flatnonzero(data.efc_type[: data.nefc] == mujoco.mjtConstraint.mjCNSTR_EQUALITY)
+    for h, eq in enumerate(scene.wrist_weld_ids):
+        r = rows[data.efc_id[rows] == eq]
+        if len(r) == 6:
+            out[h] = data.efc_force[r]
+    return out
+
+
 def _clip_norm(v: np.ndarray, max_norm: float) -> np.ndarray:
     n = np.linalg.norm(v, axis=-1, keepdims=True)
     return v * np.minimum(1.0, max_norm / np.maximum(n, 1e-9))
@@ -92,8 +107,11 @@ def is_unstable(data: mujoco.MjData, max_speed: float = 50.0) -> bool:
 class BatchedSim:
     """N scenes stepped together at the control rate.
 
-    ``step(finger_targets (N,2,22), wrist_wrench (N,2,6))`` applies the controls and advances each env
-    by ``substeps`` physics steps. Work is split into contiguous chunks, one per worker thread.
+    ``step(finger_targets (N,2,22), wrist_wrench=(N,2,6) | wrist_goal=(pos (N,2,3), quat (N,2,4)))``
+    applies the controls and advances each env by ``substeps`` physics steps: a wrench (held for the
+    control step) for ``wrist_drive="wrench"`` scenes, or the goal pose of the impedance drive (the weld
+    that MuJoCo evaluates at every physics step) for ``wrist_drive="impedance"`` scenes. Work is split
+    into contiguous chunks, one per worker thread; MuJoCo releases the GIL inside ``mj_step``.
     """
 
     def __init__(self, scenes: Sequence[Scene], *, num_threads: int | None = None):
@@ -114,27 +132,25 @@ class BatchedSim:
         self.datas[i] = mujoco.MjData(scene.model)
         return self.datas[i]
 
-    def _step_chunk(self, idx: range, finger_targets: np.ndarray, wrist_wrench, wrench_fn) -> None:
+    def _step_chunk(self, idx: range, finger_targets: np.ndarray, wrist_wrench, wrist_goal) -> None:
+        zero = np.zeros((2, 6))
         for i in idx:
             s, d = self.scenes[i], self.datas[i]
-            apply_controls(s, d, finger_targets[i], wrist_wrench[i] if wrench_fn is None else wrench_fn(i, s, d))
-            for k in range(self.substeps):
-                if k and wrench_fn is not None:
-                    d.xfrc_applied[s.wrist_body_ids] = wrench_fn(i, s, d)
-                mujoco.mj_step(s.model, d)
+            if wrist_goal is not None:
+                s.set_wrist_goal(d, wrist_goal[0][i], wrist_goal[1][i])
+            apply_controls(s, d, finger_targets[i], zero if wrist_wrench is None else wrist_wrench[i])
+            mujoco.mj_step(s.model, d, self.substeps)
             sync_kinematics(s.model, d)
 
-    def step(self, finger_targets: np.ndarray, wrist_wrench: np.ndarray | None = None, wrench_fn=None) -> None:
-        """Advance every env one control step. The wrist wrench is either fixed for the control step
-        (``wrist_wrench (N, 2, 6)``) or re-evaluated at every physics substep by ``wrench_fn(i, scene,
-        data) -> (2, 6)`` — feedback at the control rate on a light hand is unstable, at 480 Hz it is not."""
-        if (wrist_wrench is None) == (wrench_fn is None):
-            raise ValueError("pass exactly one of wrist_wrench and wrench_fn")
+    def step(self, finger_targets: np.ndarray, wrist_wrench: np.ndarray | None = None, wrist_goal=None) -> None:
+        """Advance every env one control step (pass exactly one of ``wrist_wrench``, ``wrist_goal``)."""
+        if (wrist_wrench is None) == (wrist_goal is None):
+            raise ValueError("pass exactly one of wrist_wrench and wrist_goal")
         if self._pool is None:
-            self._step_chunk(range(len(self.scenes)), finger_targets, wrist_wrench, wrench_fn)
+            self._step_chunk(range(len(self.scenes)), finger_targets, wrist_wrench, wrist_goal)
             return
         futures = [
-            self._pool.submit(self._step_chunk, c, finger_targets, wrist_wrench, wrench_fn) for c in self._chunks
+            self._pool.submit(self._step_chunk, c, finger_targets, wrist_wrench, wrist_goal) for c in self._chunks
         ]
         for f in futures:
             f.result()

@@ -36,8 +36,14 @@ class SceneConfig:
     entity_slots: int = 4  # E_max
     camera: Camera = DEFAULT_CAMERA
     control_hz: float = 60.0
-    physics_substeps: int = 8  # physics at 480 Hz
+    physics_substeps: int = 4  # physics at 240 Hz (floor SR and tracking errors identical to 480 Hz)
     impratio: float = 10.0  # elliptic-cone impedance ratio: stiffer friction, less slip in grasps
+    noslip_iterations: int = 1  # post-solve friction projection: less creep of held tools in grasps
+    # wrist drive: "impedance" = each palm welded (soft equality) to a mocap goal pose, a Cartesian
+    # impedance evaluated by MuJoCo at every physics step, like a position-controlled arm carrying the
+    # hand; "wrench" = a free palm moved only by ``xfrc_applied`` (the DESIGN's wrist force/torque)
+    wrist_drive: str = "impedance"
+    wrist_time_constant: float = 0.02  # s, weld solref: stiffness of the impedance drive
     extra: dict = field(default_factory=dict, compare=False)
 
     @property
@@ -71,6 +77,9 @@ _GEOM_TYPE = {
 }
 
 
+WRIST_GOAL = "wrist_goal"  # mocap body the palm is welded to (impedance wrist drive)
+
+
 def entity_body_name(slot: int, entity: EntitySpec) -> str:
     return f"ent{slot}_{entity.name}"
 
@@ -90,6 +99,7 @@ def build_spec(entities: Sequence[EntitySpec], config: SceneConfig) -> mujoco.Mj
     opt.integrator = mujoco.mjtIntegrator.mjINT_IMPLICITFAST
     opt.cone = mujoco.mjtCone.mjCONE_ELLIPTIC
     opt.impratio = config.impratio
+    opt.noslip_iterations = config.noslip_iterations
     spec.visual.quality.shadowsize = 0
     spec.visual.global_.offwidth = max(640, config.camera.width)
     spec.visual.global_.offheight = max(480, config.camera.height)
@@ -109,8 +119,20 @@ def build_spec(entities: Sequence[EntitySpec], config: SceneConfig) -> mujoco.Mj
     cam = config.camera
     world.add_camera(name="ego", pos=list(cam.pos), quat=cam.mujoco_quat_wxyz(), fovy=cam.fovy_deg)
 
+    if config.wrist_drive not in ("impedance", "wrench"):
+        raise ValueError(f"SceneConfig.wrist_drive must be 'impedance' or 'wrench', got {config.wrist_drive!r}")
     for side, home in zip(("right", "left"), HOME_WRIST_POS):
-        get_hand(config.hand, side).build(spec, pos=home)
+        hand = get_hand(config.hand, side)
+        hand.build(spec, pos=home)
+        if config.wrist_drive == "impedance":
+            world.add_body(name=hand.prefix + WRIST_GOAL, mocap=True, pos=list(home))
+            weld = spec.add_equality(
+                type=mujoco.mjtEq.mjEQ_WELD, name1=hand.prefix + WRIST_GOAL, name2=hand.body(0),
+                objtype=mujoco.mjtObj.mjOBJ_BODY, solref=[config.wrist_time_constant, 1.0],
+            )  # fmt: skip
+            weld.data[:] = 0.0
+            weld.data[6] = 1.0  # relative pose = identity: the goal *is* the palm frame
+            weld.data[10] = 1.0  # torque scale
 
     for slot, ent in enumerate(entities):
         body = world.add_body(name=entity_body_name(slot, ent), pos=[0.1 + 0.1 * slot, 0.0, TABLE_TOP_Z + 0.2])
@@ -157,6 +179,12 @@ class Scene:
         self.joint_dof_adr = np.array([[m.joint(h.joint(i)).dofadr[0] for i in range(h.num_dofs)] for h in self.hands])
         self.actuator_ids = np.array([[m.actuator(h.joint(i)).id for i in range(h.num_dofs)] for h in self.hands])
         self.hand_body_ids = [self._subtree(b) for b in self.wrist_body_ids]
+        self.wrist_goal_mocap_ids = None
+        self.wrist_weld_ids = None
+        if self.config.wrist_drive == "impedance":
+            goals = [m.body(h.prefix + WRIST_GOAL).id for h in self.hands]
+            self.wrist_goal_mocap_ids = np.array([m.body_mocapid[b] for b in goals])
+            self.wrist_weld_ids = np.array([next(e for e in range(m.neq) if m.eq_obj1id[e] == b) for b in goals])
 
         n_ent = len(self.entities)
         self.entity_body_ids = np.array([m.body(entity_body_name(s, e)).id for s, e in enumerate(self.entities)])
@@ -178,6 +206,14 @@ class Scene:
             self.entity_anchors_local[s] = e.anchors()
             self.entity_mass[s] = m.body_subtreemass[self.entity_body_ids[s]]
         self.hand_bps = self.entity_bps[list(HAND_ENTITY_SLOT)]  # (2, 128)
+        self._tip_body_ids = np.concatenate(
+            [self.link_body_ids[h, list(hand.tip_indices)] for h, hand in enumerate(self.hands)]
+        )
+        own = [(self.entity_geom_ids[s], h) for h, s in enumerate(HAND_ENTITY_SLOT) if s < n_ent]
+        self._tip_query = (
+            np.concatenate([g for g, _ in own]).astype(np.intp) if own else np.zeros(0, np.intp),
+            np.concatenate([np.full(len(g), h) for g, h in own]) if own else np.zeros(0, int),
+        )
         self.intrinsics = self.config.camera.intrinsics
         self.extrinsics = self.config.camera.extrinsics
 
@@ -221,6 +257,8 @@ class Scene:
             q[a : a + 3] = wrist_pos[h]
             q[a + 3 : a + 7] = xyzw_to_wxyz(np.asarray(wrist_quat[h]))
             q[self.joint_qpos_adr[h]] = joint_pos[h]
+        if self.wrist_goal_mocap_ids is not None:  # the impedance drive holds the pose just written
+            self.set_wrist_goal(data, wrist_pos, wrist_quat)
         for e in range(self.num_entities):
             a = self.entity_qpos_adr[e]
             q[a : a + 3] = entity_pos[e]
@@ -230,6 +268,13 @@ class Scene:
             mujoco.mj_forward(self.model, data)
         else:
             mujoco.mj_kinematics(self.model, data)
+
+    def set_wrist_goal(self, data: mujoco.MjData, pos: np.ndarray, quat: np.ndarray) -> None:
+        """Impedance drive: goal pose of both palms, pos (2, 3) m world, quat (2, 4) xyzw."""
+        if self.wrist_goal_mocap_ids is None:
+            raise ValueError("set_wrist_goal needs SceneConfig(wrist_drive='impedance')")
+        data.mocap_pos[self.wrist_goal_mocap_ids] = pos
+        data.mocap_quat[self.wrist_goal_mocap_ids] = xyzw_to_wxyz(np.asarray(quat))
 
     # ---- reading state ------------------------------------------------------------------------
     def read_pose(self, data: mujoco.MjData, anchors: bool = True) -> dict[str, np.ndarray]:
@@ -286,42 +331,77 @@ class Scene:
 
         Analytic point–primitive distances (negative inside → clipped at 0), vectorised over tips."""
         out = np.full((2, 5), max_dist)
-        for h, hand in enumerate(self.hands):
-            slot = HAND_ENTITY_SLOT[h]
-            if slot >= self.num_entities:
-                continue
-            tips = data.xpos[self.link_body_ids[h, list(hand.tip_indices)]]
-            best = np.full(5, np.inf)
-            for g in self.entity_geom_ids[slot]:
-                best = np.minimum(best, points_geom_distance(self.model, data, int(g), tips))
-            out[h] = np.clip(best, 0.0, max_dist)
+        geoms, owner = self._tip_query
+        if not len(geoms):
+            return out
+        tips = data.xpos[self._tip_body_ids]  # (10, 3): right tips, then left tips
+        dist = points_geoms_distance(self.model, data, geoms, tips)  # (G, 10)
+        for h in range(2):
+            mine = owner == h
+            if mine.any():
+                out[h] = np.clip(dist[mine, 5 * h : 5 * h + 5].min(0), 0.0, max_dist)
         return out
 
     def render_camera(self) -> str:
         return "ego"
 
 
+def points_geoms_distance(
+    model: mujoco.MjModel, data: mujoco.MjData, geoms: np.ndarray, points: np.ndarray
+) -> np.ndarray:
+    """Signed distance (m) from world points (K, 3) to each primitive geom's surface (analytic) → (G, K).
+
+    All geoms at once: points go to every geom's frame in one product, then each primitive kind's SDF
+    runs once over its geoms (the ellipsoid's is the first-order approximation, exact on its axes)."""
+    geoms = np.asarray(geoms, dtype=np.intp)
+    types = model.geom_type[geoms]
+    r = data.geom_xmat[geoms].reshape(-1, 3, 3)
+    local = np.einsum("gkj,gji->gki", np.asarray(points)[None] - data.geom_xpos[geoms][:, None], r)  # R^T (p − c)
+    out = np.empty(local.shape[:2])
+    for kind in np.unique(types):
+        sel = types == kind
+        out[sel] = _SDF[int(kind)](local[sel], model.geom_size[geoms[sel]][:, None, :])
+    return out
+
+
+def _sdf_sphere(p: np.ndarray, size: np.ndarray) -> np.ndarray:
+    return np.linalg.norm(p, axis=-1) - size[..., 0]
+
+
+def _sdf_capsule(p: np.ndarray, size: np.ndarray) -> np.ndarray:
+    z = np.clip(p[..., 2], -size[..., 1], size[..., 1])
+    return np.sqrt(p[..., 0] ** 2 + p[..., 1] ** 2 + (p[..., 2] - z) ** 2) - size[..., 0]
+
+
+def _sdf_cylinder(p: np.ndarray, size: np.ndarray) -> np.ndarray:
+    dr = np.hypot(p[..., 0], p[..., 1]) - size[..., 0]
+    dz = np.abs(p[..., 2]) - size[..., 1]
+    return np.minimum(np.maximum(dr, dz), 0.0) + np.hypot(np.maximum(dr, 0.0), np.maximum(dz, 0.0))
+
+
+def _sdf_box(p: np.ndarray, size: np.ndarray) -> np.ndarray:
+    q = np.abs(p) - size
+    return np.linalg.norm(np.maximum(q, 0.0), axis=-1) + np.minimum(q.max(-1), 0.0)
+
+
+def _sdf_ellipsoid(p: np.ndarray, size: np.ndarray) -> np.ndarray:
+    k0 = np.linalg.norm(p / size, axis=-1)
+    k1 = np.linalg.norm(p / size**2, axis=-1)
+    return k0 * (k0 - 1.0) / np.maximum(k1, 1e-9)
+
+
+class _UnsupportedSDF(dict):
+    def __missing__(self, kind):
+        raise ValueError(f"unsupported geom type {kind} for distance queries")
+
+
+_SDF = _UnsupportedSDF({
+    int(mujoco.mjtGeom.mjGEOM_SPHERE): _sdf_sphere, int(mujoco.mjtGeom.mjGEOM_CAPSULE): _sdf_capsule,
+    int(mujoco.mjtGeom.mjGEOM_CYLINDER): _sdf_cylinder, int(mujoco.mjtGeom.mjGEOM_BOX): _sdf_box,
+    int(mujoco.mjtGeom.mjGEOM_ELLIPSOID): _sdf_ellipsoid,
+})  # fmt: skip
+
+
 def points_geom_distance(model: mujoco.MjModel, data: mujoco.MjData, geom: int, points: np.ndarray) -> np.ndarray:
-    """Signed distance (m) from world points (K, 3) to a primitive geom's surface (analytic) → (K,)."""
-    r = data.geom_xmat[geom].reshape(3, 3)
-    local = (np.asarray(points) - data.geom_xpos[geom]) @ r  # rows: R^T (p − c)
-    size = model.geom_size[geom]
-    t = model.geom_type[geom]
-    if t == mujoco.mjtGeom.mjGEOM_SPHERE:
-        return np.linalg.norm(local, axis=-1) - size[0]
-    if t == mujoco.mjtGeom.mjGEOM_CAPSULE:
-        z = np.clip(local[:, 2], -size[1], size[1])
-        return np.linalg.norm(local - np.stack([0 * z, 0 * z, z], -1), axis=-1) - size[0]
-    if t == mujoco.mjtGeom.mjGEOM_CYLINDER:
-        dr = np.hypot(local[:, 0], local[:, 1]) - size[0]
-        dz = np.abs(local[:, 2]) - size[1]
-        return np.minimum(np.maximum(dr, dz), 0.0) + np.hypot(np.maximum(dr, 0.0), np.maximum(dz, 0.0))
-    if t == mujoco.mjtGeom.mjGEOM_BOX:
-        q = np.abs(local) - size[:3]
-        return np.linalg.norm(np.maximum(q, 0.0), axis=-1) + np.minimum(q.max(-1), 0.0)
-    if t == mujoco.mjtGeom.mjGEOM_ELLIPSOID:
-        # first-order approximation of the ellipsoid SDF (exact on the axes)
-        k0 = np.linalg.norm(local / size[:3], axis=-1)
-        k1 = np.linalg.norm(local / size[:3] ** 2, axis=-1)
-        return k0 * (k0 - 1.0) / np.maximum(k1, 1e-9)
-    raise ValueError(f"unsupported geom type {t} for distance queries")
+    """Signed distance (m) from world points (K, 3) to one primitive geom's surface → (K,)."""
+    return points_geoms_distance(model, data, np.array([geom]), points)[0]

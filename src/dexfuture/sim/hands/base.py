@@ -39,6 +39,7 @@ class Hand:
     dof_lower: np.ndarray = field(repr=False)  # (n_dof,) rad
     dof_upper: np.ndarray = field(repr=False)  # (n_dof,) rad
     builder: Callable[..., mujoco.MjsBody] = field(repr=False, compare=False)
+    flexion_dofs: tuple[int, ...] = ()  # joints that close the hand (a grasp squeezes along them)
 
     def __post_init__(self) -> None:
         if self.side not in SIDES:
@@ -68,6 +69,13 @@ class Hand:
         """Non-wrist, non-tip links: the links E_j is averaged over."""
         tips = set(self.tip_indices)
         return tuple(i for i in range(1, self.num_links) if i not in tips)
+
+    @cached_property
+    def flexion_mask(self) -> np.ndarray:
+        """``(n_dof,)`` 1.0 on the flexion joints, 0.0 elsewhere."""
+        mask = np.zeros(self.num_dofs)
+        mask[list(self.flexion_dofs)] = 1.0
+        return mask
 
     def body(self, link: str | int) -> str:
         name = self.link_names[link] if isinstance(link, int) else link

@@ -246,6 +246,8 @@ def mano_hand(side: str) -> Hand:
         level2_links=LEVEL2_LINKS,
         dof_lower=lo,
         dof_upper=hi,
+        # flexion hinges: fingers 1z (MCP), 2 (PIP), 3 (DIP); thumb 1z, 2z, 3
+        flexion_dofs=tuple(i for i, n in enumerate(DOF_NAMES) if n.endswith(("1z", "2", "3", "2z"))),
         builder=_build_mano,
     )
 
