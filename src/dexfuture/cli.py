@@ -68,7 +68,14 @@ def build_parser() -> argparse.ArgumentParser:
     tp.add_argument("--seed", type=int, default=0)
     tp.add_argument("--checkpoint-every", type=int, default=10)
     tp.add_argument("--no-resume", action="store_true")
-    tp.add_argument("--wrist-action", default="force", choices=["force", "pose"], help="wrist action parametrisation")
+    tp.add_argument("--wrist-action", default="pose", choices=["pose", "force"],
+                    help="pose: goal of the impedance wrist drive (default); force: wrist wrench")
+    tp.add_argument("--action-base", default="target", choices=["target", "current"],
+                    help="what a = 0 means: track the target's next state (default) or hold still")
+    tp.add_argument("--epochs", type=int, default=5, help="PPO epochs per iteration")
+    tp.add_argument("--lr", type=float, default=3e-4, help="initial learning rate (KL-adaptive)")
+    tp.add_argument("--kl-target", type=float, default=0.008)
+    tp.add_argument("--torch-threads", type=int, default=0, help="0 = torch default")
 
     ev = sub.add_parser("eval", help="evaluation").add_subparsers(dest="eval_cmd", required=True)
     ep = ev.add_parser("policy", help="SR, E_t, E_r, E_j, E_ft per task on held-out demos")
@@ -186,14 +193,15 @@ def _cmd_train_policy(args) -> None:
     from dexfuture.train.ppo.algorithm import PPOHyperParams
     from dexfuture.train.ppo.runner import PPORunner, TrainConfig
 
-    for name in ("iterations", "num_envs", "horizon", "minibatch"):
+    for name in ("iterations", "num_envs", "horizon", "minibatch", "epochs"):
         if getattr(args, name) < 1:
             raise ValueError(f"--{name.replace('_', '-')} must be ≥ 1, got {getattr(args, name)}")
     cfg = TrainConfig(
         data=args.data, out=args.out, target=args.target, arch=args.arch,
         tasks=tuple(resolve_tasks(args.tasks)) if args.tasks != "all" else (), iterations=args.iterations,
         horizon=args.horizon, num_envs=args.num_envs, seed=args.seed, checkpoint_every=args.checkpoint_every,
-        ppo=PPOHyperParams(minibatch=args.minibatch), env={"wrist_action": args.wrist_action},
+        ppo=PPOHyperParams(minibatch=args.minibatch, epochs=args.epochs, lr=args.lr, kl_target=args.kl_target),
+        env={"wrist_action": args.wrist_action, "action_base": args.action_base}, torch_threads=args.torch_threads,
     )  # fmt: skip
     runner = PPORunner(cfg, resume=not args.no_resume)
     rows = runner.train()
@@ -224,12 +232,13 @@ def _cmd_eval_policy(args) -> list[dict]:
     from dexfuture.metrics import group_by_task
     from dexfuture.models.policy import load_policy
     from dexfuture.sim.env import EnvConfig, load_episodes
+    from dexfuture.train.ppo.runner import TRACKING_FILE
 
     pdir = resolve_policy_dir(args.ckpt)
     policy = load_policy(pdir)
-    # the run folder (…/run/checkpoints/iter_N/policy) says which target and env settings it trained with
-    run_cfg_path = pdir.parents[2] / "config.json" if len(pdir.parents) > 2 else None
-    run_cfg = json.loads(run_cfg_path.read_text()) if run_cfg_path and run_cfg_path.is_file() else {}
+    # the policy folder says which target and env settings it trained with (tracking.json)
+    tracking = pdir / TRACKING_FILE
+    run_cfg = json.loads(tracking.read_text()) if tracking.is_file() else {}
     target = args.target or run_cfg.get("target", "demo")
     env_config = EnvConfig(**run_cfg.get("env", {}))
     ds = DemoDataset(args.data)

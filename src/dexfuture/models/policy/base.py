@@ -97,12 +97,16 @@ class ActorCritic(nn.Module, abc.ABC):
         noise = torch.randn(mean.shape, generator=generator, dtype=mean.dtype)
         return mean + noise * log_std.exp()
 
-    def save(self, directory: str | Path) -> Path:
-        """Atomically write ``config.json`` and ``model.safetensors`` into ``directory``."""
+    def save(self, directory: str | Path, extra: dict[str, dict] | None = None) -> Path:
+        """Atomically write ``config.json``, ``model.safetensors`` and the JSON files in ``extra``
+        (``{file name: content}``, e.g. the tracking settings the policy was trained with) into
+        ``directory``."""
         directory = Path(directory)
         directory.parent.mkdir(parents=True, exist_ok=True)
         tmp = Path(tempfile.mkdtemp(prefix=directory.name + ".tmp-", dir=directory.parent))
         (tmp / "config.json").write_text(json.dumps(self.config.to_json(), indent=1))
+        for name, content in (extra or {}).items():
+            (tmp / name).write_text(json.dumps(content, indent=1))
         save_file({k: v.contiguous() for k, v in self.state_dict().items()}, str(tmp / "model.safetensors"))
         if directory.exists():
             old = directory.with_name(directory.name + ".old")

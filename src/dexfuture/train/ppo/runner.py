@@ -6,7 +6,7 @@ Run folder layout::
       config.json            resolved TrainConfig (+ git commit)
       metrics.jsonl          one line per iteration (every reward term, SR, KL, clip fraction, ...)
       tb/                    TensorBoard events (if tensorboard is installed)
-      checkpoints/iter_000010/   policy (config.json + model.safetensors) + training_state.pt
+      checkpoints/iter_000010/   policy/ (config.json + model.safetensors + tracking.json) + training_state.pt
       latest -> checkpoints/iter_XXXXXX (a text file naming it)
 """
 
@@ -34,6 +34,7 @@ from dexfuture.train.ppo.algorithm import PPO, PPOHyperParams
 from dexfuture.train.ppo.gae import compute_gae
 
 log = logging.getLogger(__name__)
+TRACKING_FILE = "tracking.json"  # inside every saved policy folder
 
 
 @dataclass
@@ -121,9 +122,16 @@ class PPORunner:
             self.obs = self.env.reset()
 
     # ---- checkpoints --------------------------------------------------------------------------
+    def tracking_settings(self) -> dict:
+        """What a policy folder needs besides its weights to be evaluated alone: the target source and
+        the env overrides it was trained with, and how much training it has had."""
+        c = self.config
+        return {"target": c.target, "env": dict(c.env), "arch": c.arch, "iteration": self.iteration,
+                "env_steps": self.env_steps, "tasks": list(c.tasks), "data": c.data, "seed": c.seed}  # fmt: skip
+
     def save(self) -> Path:
         ckpt = self.run / "checkpoints" / f"iter_{self.iteration:06d}"
-        self.policy.save(ckpt / "policy")
+        self.policy.save(ckpt / "policy", extra={TRACKING_FILE: self.tracking_settings()})
         state = {
             "iteration": self.iteration, "env_steps": self.env_steps, "ppo": self.ppo.state_dict(),
             "torch_rng": torch.get_rng_state(), "generator": self.generator.get_state(),
