@@ -3,7 +3,7 @@
     python benchmarks/sim.py [--envs 16] [--seconds 3]
 
 - physics steps/s of the bimanual scene with the tool and object in contact (hands holding them);
-- env control steps/s for a batch of envs stepped on all cores (BatchedSim, 60 Hz, 8 substeps);
+- env control steps/s for a batch of envs stepped on all cores (BatchedSim, 60 Hz, 4 substeps);
 - ratio env control step ÷ raw mj_step work for the same step (overhead of our stepping layer);
 - render ms/frame at 224×224 (EGL, shadows/reflections off);
 - demos generated per minute (kinematics + plausibility + RGB), and without RGB.
@@ -63,10 +63,10 @@ def main() -> None:
     for s, d, dm in zip(scenes, sim.datas, demos):
         _held_state(s, dm, d, 0)
     fingers = np.stack([dm.joint_pos[0] + 0.1 for dm in demos])
-    wrench = np.zeros((args.envs, 2, 6))
+    goal = (np.stack([dm.wrist_pos[0] for dm in demos]), np.stack([dm.wrist_quat[0] for dm in demos]))
     n, t0 = 0, time.perf_counter()
     while time.perf_counter() - t0 < args.seconds:
-        sim.step(fingers, wrench)
+        sim.step(fingers, wrist_goal=goal)  # impedance wrist drive holding the grasp pose
         n += 1
     env_sps = n * args.envs / (time.perf_counter() - t0)
     substeps = scenes[0].config.physics_substeps
@@ -94,7 +94,7 @@ def main() -> None:
         EpisodeData(k, meta["task"], frames, [EntitySpec.from_json(e) for e in meta["entities"]], meta)
         for k, (frames, _, meta, _) in enumerate(iter_demos(registered_tasks(), 1, render=False))
     ]
-    for mode in ("force", "pose"):
+    for mode in ("pose", "force"):
         env = TrackingEnv(episodes, EnvConfig(num_envs=args.envs, wrist_action=mode, random_start=True))
         env.reset()
         zero = np.zeros((args.envs, ACTION_DIM))

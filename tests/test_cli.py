@@ -1,12 +1,21 @@
 """End-to-end: CLI generates a tiny dataset, reads it back, renders sheet + video, runs the floor."""
 
+import json
+import shutil
+
 import numpy as np
 import pytest
+import torch
 
+from dexfuture.assets import bundled_policies, bundled_policy
 from dexfuture.cli import main
 from dexfuture.data.dataset import DemoDataset
 from dexfuture.data.demos.base import record_demo
 from dexfuture.data.demos.generate import make_demo, scene_config
+from dexfuture.eval.tables import comparison_markdown
+from dexfuture.metrics import summarize
+from dexfuture.models.policy import load_policy
+from dexfuture.sim.env import ACTION_DIM, OBS_DIMS
 from dexfuture.targets import TARGET_DIM, Reference, TargetBuilder
 
 
@@ -51,6 +60,7 @@ def test_sheet_video_floor(tiny_dataset, tmp_path, capsys):
         (["demos", "generate", "--per-task", "0", "--out", "/tmp/x"], "--per-task"),
         (["floor", "--data", "/definitely/missing"], "dataset directory not found"),
         (["demos", "video", "--data", "/definitely/missing", "--out", "/tmp/v.mp4"], "not found"),
+        (["eval", "policy", "--ckpt", "bundled:nope", "--data", "/tmp/x"], "bundled:nope: no such bundled policy"),
     ],
 )
 def test_bad_input_is_one_clear_line(argv, needle, capsys):
@@ -72,3 +82,39 @@ def test_train_then_eval_policy_cli(tiny_dataset, tmp_path, capsys):
     assert "target=demo" in text and "| cut_bread | 1 |" in text
     assert (out / "eval.csv").is_file() and (out / "videos" / "cut_bread.mp4").stat().st_size > 1000
     assert main(["eval", "policy", "--ckpt", str(tmp_path / "nothing"), "--data", str(tiny_dataset)]) == 2
+    # the policy folder alone carries what eval needs (target + env settings it was trained with)
+    policy_dir = run / (run / "latest").read_text().strip() / "policy"
+    tracking = json.loads((policy_dir / "tracking.json").read_text())
+    assert tracking["target"] == "demo" and tracking["env"]["wrist_action"] == "pose" and tracking["iteration"] == 1
+    moved = tmp_path / "moved_policy"
+    shutil.copytree(policy_dir, moved)
+    assert main(["eval", "policy", "--ckpt", str(moved), "--data", str(tiny_dataset), "--split", "all",
+                 "--episodes", "1"]) == 0  # fmt: skip
+    assert "target=demo" in capsys.readouterr().out
+
+
+def test_bundled_policies_load_and_act():
+    """Every policy shipped in the package loads from its folder alone and gives finite actions."""
+    names = bundled_policies()
+    assert {"linktf_demo", "linktf_none", "mlp_demo"} <= set(names)
+    for name in names:
+        folder = bundled_policy(name)
+        policy = load_policy(folder)
+        tracking = json.loads((folder / "tracking.json").read_text())
+        assert tracking["target"] in ("demo", "none") and tracking["env_steps"] > 0
+        assert (folder / "model.safetensors").stat().st_size < 10 * 2**20  # < 10 MB each
+        obs = {k: torch.zeros(3, d) for k, d in OBS_DIMS.items()}
+        action = policy.act(obs, deterministic=True)
+        assert action.shape == (3, ACTION_DIM) and torch.isfinite(action).all()
+
+
+def test_comparison_table_has_a_row_per_method_and_a_column_per_task():
+    rows = {
+        "a": [dict(task="t1", success=True, E_t=1.0, E_r=2.0, E_j=0.5, E_ft=1.0, steps=10),
+              dict(task="t2", success=False, E_t=3.0, E_r=4.0, E_j=0.5, E_ft=1.0, steps=5)],
+        "b": [dict(task="t1", success=False, E_t=1.0, E_r=2.0, E_j=0.5, E_ft=1.0, steps=10)],
+    }  # fmt: skip
+    table = comparison_markdown({k: summarize(v) for k, v in rows.items()}, rows).splitlines()
+    assert table[0].endswith("| t1 | t2 |") and len(table) == 4
+    assert table[2].startswith("| a | 2 | 50.0 | 2.00 |") and table[2].endswith("| 100 | 0 |")
+    assert table[3].endswith("| 0 | – |")

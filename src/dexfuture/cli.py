@@ -79,7 +79,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     ev = sub.add_parser("eval", help="evaluation").add_subparsers(dest="eval_cmd", required=True)
     ep = ev.add_parser("policy", help="SR, E_t, E_r, E_j, E_ft per task on held-out demos")
-    ep.add_argument("--ckpt", required=True, help="policy folder, checkpoint folder, or run folder (uses latest)")
+    ep.add_argument("--ckpt", required=True,
+                    help="bundled:NAME, policy folder, checkpoint folder, or run folder (uses latest)")
     ep.add_argument("--data", required=True)
     ep.add_argument("--target", default=None, choices=["demo", "none"], help="default: the one it was trained with")
     _add_tasks_arg(ep)
@@ -91,6 +92,8 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--out", default="runs/main", help="output directory")
     r.add_argument("--per-task", type=int, default=2)
     r.add_argument("--image-size", type=int, default=224)
+    r.add_argument("--eval-per-task", type=int, default=2,
+                   help="held-out demos per task the bundled policies are evaluated on (0 = skip)")
     return parser
 
 
@@ -213,6 +216,12 @@ def _cmd_train_policy(args) -> None:
 
 
 def resolve_policy_dir(path: str) -> Path:
+    """A policy folder from: ``bundled:NAME`` (shipped with the package), a policy folder, a checkpoint
+    folder, or a run folder (its latest checkpoint)."""
+    if path.startswith("bundled:"):
+        from dexfuture.assets import bundled_policy
+
+        return bundled_policy(path.split(":", 1)[1])
     p = Path(path)
     if (p / "config.json").is_file() and (p / "model.safetensors").is_file():
         return p
@@ -264,7 +273,35 @@ def _cmd_run(args) -> None:
     _cmd_video(ns(data=str(data), episode=0, out=str(out / "episode0.mp4")))
     _cmd_floor(ns(data=str(data), split="all", max_episodes_per_task=0, csv=str(out / "floor.csv"),
                   markdown=str(out / "tracking_floor.md")))  # fmt: skip
-    print(f"main job done: {out}/ (contact_sheet.png, episode0.mp4, tracking_floor.md, floor.csv)")
+    made = "contact_sheet.png, episode0.mp4, tracking_floor.md, floor.csv"
+    if args.eval_per_task > 0:
+        _run_bundled_policies(out, args.eval_per_task)
+        made += ", policies.md, policies/<name>/eval.csv + videos"
+    print(f"main job done: {out}/ ({made})")
+
+
+def _run_bundled_policies(out: Path, per_task: int) -> None:
+    """Held-out demos (seed % 5 == 4) of every task, the PD floor on them, then every bundled policy."""
+    from dexfuture.assets import bundled_policies
+    from dexfuture.eval.tables import comparison_markdown
+    from dexfuture.metrics import summarize
+
+    ns = argparse.Namespace
+    names = bundled_policies()
+    if not names:
+        print("no bundled policies in this install: skipping the policy evaluation")
+        return
+    heldout = out / "heldout_demos"
+    _cmd_generate(ns(tasks="all", per_task=5 * per_task, seed=0, out=str(heldout), no_rgb=True, image_size=64,
+                     overwrite=True, workers=os.cpu_count() or 1))  # fmt: skip
+    results = {"PD floor": _cmd_floor(ns(data=str(heldout), split="heldout", max_episodes_per_task=0, csv=None,
+                                         markdown=None))}  # fmt: skip
+    for name in names:
+        results[name] = _cmd_eval_policy(ns(ckpt=f"bundled:{name}", data=str(heldout), target=None, tasks="all",
+                                            split="heldout", episodes=per_task, out=str(out / "policies" / name)))
+    table = comparison_markdown({k: summarize(v) for k, v in results.items()}, results)
+    (out / "policies.md").write_text(table + "\n")
+    print(table)
 
 
 COMMANDS = {

@@ -22,13 +22,19 @@ def test_floor_replay_gives_finite_metrics():
     assert not row["unstable"]
 
 
-def test_wrist_pd_holds_a_pose_against_gravity():
-    scene, demo = make_demo("cut_bread", 0, replace(scene_config(64), wrist_drive="wrench"))
+def _hands_raised(wrist_drive: str):
+    """cut_bread seed 0 with both hands 10 cm above their grasps (holding nothing)."""
+    scene, demo = make_demo("cut_bread", 0, replace(scene_config(64), wrist_drive=wrist_drive))
     data = mujoco.MjData(scene.model)
     scene.set_configuration(
         data, wrist_pos=demo.wrist_pos[0] + [0, 0, 0.1], wrist_quat=demo.wrist_quat[0], joint_pos=demo.joint_pos[0],
         entity_pos=demo.entity_pos[0], entity_quat=demo.entity_quat[0],
     )  # fmt: skip
+    return scene, demo, data
+
+
+def test_wrist_pd_holds_a_pose_against_gravity():
+    scene, demo, data = _hands_raised("wrench")
     target = demo.wrist_pos[0] + [0.02, 0.0, 0.12]
     zero = np.zeros((2, 3))
     for _ in range(240):  # 0.5 s
@@ -40,13 +46,8 @@ def test_wrist_pd_holds_a_pose_against_gravity():
     np.testing.assert_allclose(state.wrist_pos, target, atol=0.005)
 
 
-def test_impedance_drive_reaches_a_goal_pose_holding_the_tool():
-    scene, demo = make_demo("cut_bread", 0, scene_config(64))
-    data = mujoco.MjData(scene.model)
-    scene.set_configuration(
-        data, wrist_pos=demo.wrist_pos[0] + [0, 0, 0.1], wrist_quat=demo.wrist_quat[0], joint_pos=demo.joint_pos[0],
-        entity_pos=demo.entity_pos[0], entity_quat=demo.entity_quat[0],
-    )  # fmt: skip
+def test_impedance_drive_reaches_a_goal_pose():
+    scene, demo, data = _hands_raised("impedance")
     goal = demo.wrist_pos[0] + [0.02, 0.0, 0.12]
     turn = np.array([0.0, 0.0, np.sin(0.15), np.cos(0.15)])  # 0.3 rad about z
     goal_quat = np.stack([quat_mul(turn, q) for q in demo.wrist_quat[0]])

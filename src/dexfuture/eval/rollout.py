@@ -24,7 +24,7 @@ class EvalConfig:
     episodes_per_task: int = 5
     target: str = "demo"
     video_dir: str | None = None
-    num_envs: int = 8
+    num_envs: int = 16
 
 
 def evaluate_policy(

@@ -40,3 +40,18 @@ def write_rows_csv(rows: Sequence[Mapping], out: str | Path) -> Path:
     os.chmod(tmp, 0o644)  # mkstemp makes 0600 files
     os.replace(tmp, out)
     return out
+
+
+def comparison_markdown(summaries: Mapping[str, Mapping], rows_by_method: Mapping[str, Sequence[Mapping]]) -> str:
+    """One row per method: overall SR and errors, then the SR of every task (tasks as columns)."""
+    from dexfuture.metrics import group_by_task
+
+    per_task = {m: group_by_task(rows) for m, rows in rows_by_method.items()}
+    tasks = sorted({t for p in per_task.values() for t in p})
+    head = "| method | episodes | SR (%) | E_t (cm) | E_r (deg) | E_j (cm) | E_ft (cm) | " + " | ".join(tasks) + " |"
+    lines = [head, "|---|" + "---:|" * (6 + len(tasks))]
+    for m, s in summaries.items():
+        cells = [f"{per_task[m][t]['SR']:.0f}" if t in per_task[m] else "–" for t in tasks]
+        lines.append(f"| {m} | {s['episodes']} | {s['SR']:.1f} | {s['E_t']:.2f} | {s['E_r']:.1f} | {s['E_j']:.2f} "
+                     f"| {s['E_ft']:.2f} | " + " | ".join(cells) + " |")  # fmt: skip
+    return "\n".join(lines)
