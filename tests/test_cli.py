@@ -91,6 +91,11 @@ def test_train_then_eval_policy_cli(tiny_dataset, tmp_path, capsys):
     assert main(["eval", "policy", "--ckpt", str(moved), "--data", str(tiny_dataset), "--split", "all",
                  "--episodes", "1"]) == 0  # fmt: skip
     assert "target=demo" in capsys.readouterr().out
+    table = tmp_path / "compare.md"
+    assert main(["eval", "compare", "--data", str(tiny_dataset), "--policies", str(moved), "--split", "all",
+                 "--episodes", "1", "--markdown", str(table)]) == 0  # fmt: skip
+    lines = table.read_text().splitlines()
+    assert lines[2].startswith("| PD floor | 1 |") and lines[3].startswith("| moved_policy | 1 |")
 
 
 def test_bundled_policies_load_and_act():

@@ -88,6 +88,14 @@ def build_parser() -> argparse.ArgumentParser:
     ep.add_argument("--episodes", type=int, default=5, help="episodes per task")
     ep.add_argument("--out", default=None, help="folder for eval.csv and one mp4 per task")
 
+    ec = ev.add_parser("compare", help="PD floor and several policies on the same held-out demos, one table")
+    ec.add_argument("--data", required=True)
+    ec.add_argument("--policies", required=True, help="comma-separated: bundled:NAME, policy/checkpoint/run folders")
+    ec.add_argument("--split", default="heldout", choices=["train", "heldout", "all"])
+    ec.add_argument("--episodes", type=int, default=5, help="episodes per task")
+    ec.add_argument("--out", default=None, help="folder for each policy's eval.csv and videos")
+    ec.add_argument("--markdown", default=None, help="write the comparison table here")
+
     r = sub.add_parser("run", help="main job: demos of every task, contact sheet, video, tracking floor")
     r.add_argument("--out", default="runs/main", help="output directory")
     r.add_argument("--per-task", type=int, default=2)
@@ -281,27 +289,44 @@ def _cmd_run(args) -> None:
 
 
 def _run_bundled_policies(out: Path, per_task: int) -> None:
-    """Held-out demos (seed % 5 == 4) of every task, the PD floor on them, then every bundled policy."""
+    """Held-out demos (seed % 5 == 4) of every task, then the PD floor and every bundled policy on them."""
     from dexfuture.assets import bundled_policies
-    from dexfuture.eval.tables import comparison_markdown
-    from dexfuture.metrics import summarize
 
-    ns = argparse.Namespace
     names = bundled_policies()
     if not names:
         print("no bundled policies in this install: skipping the policy evaluation")
         return
     heldout = out / "heldout_demos"
-    _cmd_generate(ns(tasks="all", per_task=5 * per_task, seed=0, out=str(heldout), no_rgb=True, image_size=64,
-                     overwrite=True, workers=os.cpu_count() or 1))  # fmt: skip
-    results = {"PD floor": _cmd_floor(ns(data=str(heldout), split="heldout", max_episodes_per_task=0, csv=None,
-                                         markdown=None))}  # fmt: skip
-    for name in names:
-        results[name] = _cmd_eval_policy(ns(ckpt=f"bundled:{name}", data=str(heldout), target=None, tasks="all",
-                                            split="heldout", episodes=per_task, out=str(out / "policies" / name)))
+    _cmd_generate(argparse.Namespace(tasks="all", per_task=5 * per_task, seed=0, out=str(heldout), no_rgb=True,
+                                     image_size=64, overwrite=True, workers=os.cpu_count() or 1))  # fmt: skip
+    _cmd_eval_compare(argparse.Namespace(
+        data=str(heldout), policies=",".join(f"bundled:{n}" for n in names), split="heldout", episodes=per_task,
+        out=str(out / "policies"), markdown=str(out / "policies.md"),
+    ))  # fmt: skip
+
+
+def _cmd_eval_compare(args) -> dict[str, list[dict]]:
+    """The PD floor and each policy on the same episodes → one comparison table (markdown)."""
+    from dexfuture.eval.tables import comparison_markdown
+    from dexfuture.metrics import summarize
+
+    ns = argparse.Namespace
+    specs = [p for p in args.policies.split(",") if p]
+    if not specs:
+        raise ValueError("--policies: give at least one policy (bundled:NAME or a folder)")
+    results = {"PD floor": _cmd_floor(ns(data=args.data, split=args.split, max_episodes_per_task=args.episodes,
+                                         csv=None, markdown=None))}  # fmt: skip
+    for spec in specs:
+        name = spec.split(":", 1)[1] if spec.startswith("bundled:") else Path(spec).name
+        out = str(Path(args.out) / name) if args.out else None
+        results[name] = _cmd_eval_policy(ns(ckpt=spec, data=args.data, target=None, tasks="all", split=args.split,
+                                            episodes=args.episodes, out=out))  # fmt: skip
     table = comparison_markdown({k: summarize(v) for k, v in results.items()}, results)
-    (out / "policies.md").write_text(table + "\n")
+    if args.markdown:
+        Path(args.markdown).parent.mkdir(parents=True, exist_ok=True)
+        Path(args.markdown).write_text(table + "\n")
     print(table)
+    return results
 
 
 COMMANDS = {
@@ -309,6 +334,7 @@ COMMANDS = {
     ("demos", "generate"): _cmd_generate, ("demos", "video"): _cmd_video,
     ("demos", "sheet"): _cmd_sheet, ("demos", "check"): _cmd_check,
     ("train", "policy"): _cmd_train_policy, ("eval", "policy"): _cmd_eval_policy,
+    ("eval", "compare"): _cmd_eval_compare,
 }  # fmt: skip
 
 

@@ -27,13 +27,15 @@ def suite_dataset(tmp_path_factory):
 
 def test_env_contract_every_task(suite_dataset):
     ds = DemoDataset(suite_dataset)
-    for task in ds.task_names:
-        env = TrackingEnv(load_episodes(ds, tasks=[task]), EnvConfig(num_envs=2, random_start=True, seed=1))
+    for k, task in enumerate(ds.task_names):
+        wrist = ("pose", "force")[k % 2]  # both wrist drives, every code path of the action
+        cfg = EnvConfig(num_envs=2, random_start=True, seed=1, wrist_action=wrist)
+        env = TrackingEnv(load_episodes(ds, tasks=[task]), cfg)
         obs = env.reset()
         assert {k: v.shape for k, v in obs.items()} == {k: (2, d) for k, d in OBS_DIMS.items()}
         rng = np.random.default_rng(0)
         ends = 0
-        for _ in range(500):  # 2 envs × 500 steps = 1000 random-action env steps per task
+        for _ in range(1000):  # 1000 random-action control steps per task (2 envs)
             obs, rew, term, trunc, info = env.step(rng.uniform(-1, 1, size=(2, ACTION_DIM)))
             assert rew.shape == (2,) and np.all(np.isfinite(rew)), task
             assert all(np.all(np.isfinite(v)) for v in obs.values()), task
