@@ -6,6 +6,7 @@ import torch
 
 from dexfuture.models.policy import PolicyConfig, load_policy, make_policy
 from dexfuture.sim.env import OBS_DIMS
+from dexfuture.train.ppo.algorithm import PPO, PPOHyperParams
 from dexfuture.train.ppo.gae import compute_gae
 
 
@@ -70,3 +71,29 @@ def test_normalizer_matches_numpy():
         n.update(torch.from_numpy(chunk))
     np.testing.assert_allclose(n.mean.numpy(), x.mean(0), atol=1e-3)
     np.testing.assert_allclose(n.var.numpy(), x.var(0), rtol=1e-3)
+
+
+def _fake_batch(policy, n: int = 64):
+    g = torch.Generator().manual_seed(1)
+    obs = {k: torch.randn(n, v, generator=g) for k, v in OBS_DIMS.items()}
+    with torch.no_grad():
+        dist, value = policy.distribution(obs)
+        actions = dist.sample()
+        logp = dist.log_prob(actions).sum(-1)
+    returns = torch.randn(n, generator=g)
+    return {"obs": obs, "actions": actions, "log_probs": logp, "advantages": torch.randn(n, generator=g),
+            "returns": returns, "values": value}  # fmt: skip
+
+
+def test_kl_adaptive_lr_ignores_the_trivial_first_minibatch_and_backs_off_when_kl_is_high():
+    torch.manual_seed(0)
+    policy = make_policy(PolicyConfig(arch="mlp"))
+    batch = _fake_batch(policy)
+    # one epoch, one minibatch: the only KL seen is the rollout policy against itself → lr untouched
+    ppo = PPO(policy, PPOHyperParams(epochs=1, minibatch=64, lr=3e-4))
+    out = ppo.update(batch, torch.Generator().manual_seed(0))
+    assert ppo.lr == 3e-4 and out["approx_kl"] == 0.0
+    # a huge step makes the KL of the later minibatches large → the lr goes down, never up
+    ppo = PPO(policy, PPOHyperParams(epochs=4, minibatch=64, lr=5e-2, kl_target=0.008))
+    out = ppo.update(batch, torch.Generator().manual_seed(0))
+    assert out["approx_kl"] > 2 * 0.008 and ppo.lr < 5e-2

@@ -61,17 +61,29 @@ class PPO:
         self.value_norm.update(batch["returns"][:, None])
         ret_n = self.value_norm(batch["returns"][:, None])[:, 0]
         b = adv.shape[0]
-        stats = {"policy_loss": 0.0, "value_loss": 0.0, "entropy": 0.0, "approx_kl": 0.0, "clip_frac": 0.0}
+        stats = {"policy_loss": 0.0, "value_loss": 0.0, "entropy": 0.0, "clip_frac": 0.0}
         n_mb = 0
+        kls: list[float] = []
         for _ in range(hp.epochs):
             perm = torch.randperm(b, generator=generator)
-            kls = []
             for start in range(0, b, hp.minibatch):
                 idx = perm[start : start + hp.minibatch]
                 obs = {k: v[idx] for k, v in batch["obs"].items()}
                 dist, value = self.policy.distribution(obs)
                 logp = dist.log_prob(batch["actions"][idx]).sum(-1)
                 ratio = torch.exp(logp - batch["log_probs"][idx])
+                if n_mb > 0:
+                    # KL-adaptive lr on the drift so far (rsl_rl style, per minibatch); the first
+                    # minibatch sees the rollout policy itself (KL = 0 by construction) and is skipped,
+                    # else every epoch of a one-minibatch update would raise the lr regardless
+                    with torch.no_grad():
+                        kl = ((ratio - 1) - (logp - batch["log_probs"][idx])).mean().item()
+                    kls.append(kl)
+                    if kl > 2 * hp.kl_target:
+                        self.lr = max(hp.lr_min, self.lr / 1.5)
+                    elif kl < hp.kl_target / 2:
+                        self.lr = min(hp.lr_max, self.lr * 1.5)
+                    self._set_lr()
                 a = adv[idx]
                 pg = -torch.min(ratio * a, torch.clamp(ratio, 1 - hp.clip, 1 + hp.clip) * a).mean()
                 v_loss = 0.5 * (value - ret_n[idx]).pow(2).mean()
@@ -82,22 +94,13 @@ class PPO:
                 nn.utils.clip_grad_norm_(self.policy.parameters(), hp.max_grad_norm)
                 self.optimizer.step()
                 with torch.no_grad():
-                    log_ratio = logp - batch["log_probs"][idx]
-                    kl = ((ratio - 1) - log_ratio).mean().item()
-                    kls.append(kl)
                     stats["clip_frac"] += ((ratio - 1).abs() > hp.clip).float().mean().item()
                 stats["policy_loss"] += pg.item()
                 stats["value_loss"] += v_loss.item()
                 stats["entropy"] += ent.item()
-                stats["approx_kl"] += kl
                 n_mb += 1
-            mean_kl = sum(kls) / len(kls)
-            if mean_kl > 2 * hp.kl_target:
-                self.lr = max(hp.lr_min, self.lr / 1.5)
-            elif mean_kl < hp.kl_target / 2:
-                self.lr = min(hp.lr_max, self.lr * 1.5)
-            self._set_lr()
         out = {k: v / max(n_mb, 1) for k, v in stats.items()}
+        out["approx_kl"] = sum(kls) / len(kls) if kls else 0.0  # KL(rollout ‖ current) before each step
         with torch.no_grad():
             pred = self.denorm_value(self._values(batch["obs"]))
             var = batch["returns"].var()
