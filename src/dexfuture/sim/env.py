@@ -7,10 +7,16 @@ Contract (rsl_rl / Playground style):
   *truncated* episode so the learner can bootstrap its value. ``terminated`` = failure or instability
   (no bootstrap); ``truncated`` = success (end of the reference reached) or time-out.
 - Observations are named groups: ``proprio (N, 2·83)``, ``target (N, 900)``, ``privileged (N, 2·20)``.
-- Action per hand (28, in [−1, 1]): wrist force (3) and torque (3), scaled to N / N·m, then 22 finger
-  joint position-target commands, EMA-smoothed. Full action = [right, left]. Joint commands are
-  *deltas* on the previous targets by default (a = 0 holds the grasp the episode starts in), or, with
-  ``joint_action="absolute"``, positions mapped onto the joint ranges (ManipTrans' parametrisation).
+- Action per hand (28, in [−1, 1], EMA-smoothed; full action = [right, left]): wrist (6) then 22 finger
+  joint commands. ``action_base="target"`` (default) makes the action a *residual on the target*:
+  a = 0 sends the wrist drive to the target's next wrist pose and the fingers to its joint angles plus
+  ``grasp_squeeze`` on the flexion joints (a recorded contact grasp presses with zero force); the
+  action offsets them by ≤ ``wrist_pos_scale`` m / ``wrist_rot_scale`` rad / ``joint_residual_scale``
+  rad. Without a target (source ``none``), or with ``action_base="current"``, the same action is
+  relative to the current state: wrist offset from the current pose, finger *deltas* on the previous
+  targets (a = 0 holds still), or ``joint_action="absolute"`` (targets mapped onto the joint ranges,
+  ManipTrans' parametrisation). ``wrist_action="pose"`` (default) commands the impedance wrist drive of
+  :mod:`dexfuture.sim.physics`; ``"force"`` commands a wrench (N, N·m; DESIGN §7), never residual.
 - Reward: the named terms of :mod:`dexfuture.sim.reward` against the reference frame reached; every
   term's mean is in ``info["reward_terms"]``.
 - No NaN leaves the env: an unstable episode (NaN, exploding velocities) is ended, reported in

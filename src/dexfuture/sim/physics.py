@@ -1,8 +1,15 @@
 """Actuation and stepping of the bimanual scene at the control rate.
 
-Action per hand = wrist force/torque (6, world frame, N and N·m) + 22 finger joint position targets
-(rad). The wrist is a gravity-compensated free body (``gravcomp`` on every hand body), so the wrench
-only has to move the hand (and whatever it holds); it is applied through ``xfrc_applied`` at the palm.
+Per hand: 22 finger joint position targets (rad) and a wrist command. The palm is a gravity-compensated
+free body (``gravcomp`` on every hand body) driven in one of two ways (``SceneConfig.wrist_drive``):
+
+- ``"impedance"`` (default): the palm is welded by a soft equality constraint to a mocap goal pose —
+  a Cartesian impedance (time constant ``wrist_time_constant``, critically damped) that MuJoCo
+  evaluates at every physics step, like a position-controlled arm carrying the hand. The command is
+  the goal pose; :func:`drive_wrench` reads back the wrench the drive applies.
+- ``"wrench"``: the command is a wrist force/torque (world frame, N and N·m) in ``xfrc_applied``,
+  held for the control step (:func:`wrist_pd_wrench` is a PD helper for it).
+
 :class:`BatchedSim` steps N independent scenes with a thread pool; MuJoCo releases the GIL inside
 ``mj_step``, so the physics of different envs runs in parallel on the available cores.
 """
