@@ -72,6 +72,8 @@ def build_parser() -> argparse.ArgumentParser:
                     help="pose: goal of the impedance wrist drive (default); force: wrist wrench")
     tp.add_argument("--action-base", default="target", choices=["target", "current"],
                     help="what a = 0 means: track the target's next state (default) or hold still")
+    tp.add_argument("--thresholds", default="train", choices=["train", "test"],
+                    help="failure thresholds that end training episodes: train = test × 1.5 (default), or test")
     tp.add_argument("--epochs", type=int, default=5, help="PPO epochs per iteration")
     tp.add_argument("--lr", type=float, default=3e-4, help="initial learning rate (KL-adaptive)")
     tp.add_argument("--kl-target", type=float, default=0.008)
@@ -212,7 +214,8 @@ def _cmd_train_policy(args) -> None:
         tasks=tuple(resolve_tasks(args.tasks)) if args.tasks != "all" else (), iterations=args.iterations,
         horizon=args.horizon, num_envs=args.num_envs, seed=args.seed, checkpoint_every=args.checkpoint_every,
         ppo=PPOHyperParams(minibatch=args.minibatch, epochs=args.epochs, lr=args.lr, kl_target=args.kl_target),
-        env={"wrist_action": args.wrist_action, "action_base": args.action_base}, torch_threads=args.torch_threads,
+        env={"wrist_action": args.wrist_action, "action_base": args.action_base, "thresholds": args.thresholds},
+        torch_threads=args.torch_threads,
     )  # fmt: skip
     runner = PPORunner(cfg, resume=not args.no_resume)
     rows = runner.train()
