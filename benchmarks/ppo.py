@@ -1,6 +1,6 @@
 """PPO speed figures (prints them; not a test).
 
-    python benchmarks/ppo.py --data DATASET [--envs 32] [--iterations 3]
+    python benchmarks/ppo.py --data DATASET [--envs 32] [--iterations 3] [--epochs 5] [--minibatch 512]
 
 - PPO env steps/s while training (rollout + update), per policy arch, on this machine's cores;
 - rollout-only env steps/s (env + policy inference);
@@ -40,6 +40,7 @@ def main() -> None:
     ap.add_argument("--envs", type=int, default=32)
     ap.add_argument("--iterations", type=int, default=3)
     ap.add_argument("--minibatch", type=int, default=512)
+    ap.add_argument("--epochs", type=int, default=5)
     args = ap.parse_args()
     print(f"cores: {os.cpu_count()}  torch threads: {torch.get_num_threads()}")
     for arch in ("mlp", "linktf"):
@@ -52,12 +53,12 @@ def main() -> None:
         try:
             cfg = TrainConfig(data=args.data, out=out, arch=arch, num_envs=args.envs, horizon=32,
                               iterations=args.iterations, checkpoint_every=10**6, split="all",
-                              ppo=PPOHyperParams(minibatch=args.minibatch))  # fmt: skip
+                              ppo=PPOHyperParams(minibatch=args.minibatch, epochs=args.epochs))  # fmt: skip
             rows = PPORunner(cfg, resume=False).train(progress=False)
             sps = np.mean([r["steps_per_s"] for r in rows[1:] or rows])
             roll = np.mean([r["rollout_steps_per_s"] for r in rows[1:] or rows])
             print(f"[{arch}] PPO training: {sps:,.0f} env steps/s overall, {roll:,.0f} env steps/s in rollouts "
-                  f"({args.envs} envs, horizon 32, 5 epochs, minibatch {args.minibatch})")  # fmt: skip
+                  f"({args.envs} envs, horizon 32, {args.epochs} epochs, minibatch {args.minibatch})")  # fmt: skip
         finally:
             shutil.rmtree(out, ignore_errors=True)
 
