@@ -18,7 +18,14 @@ import numpy as np
 
 from dexfuture.metrics import EpisodeMetrics, FailureThresholds, tracking_errors
 from dexfuture.sim.entities import EntitySpec
-from dexfuture.sim.physics import WristPDGains, apply_controls, is_unstable, sync_kinematics, wrist_pd_wrench
+from dexfuture.sim.physics import (
+    WristPDGains,
+    apply_controls,
+    control_step,
+    is_unstable,
+    sync_kinematics,
+    wrist_pd_wrench,
+)  # fmt: skip
 from dexfuture.sim.scene import Scene, SceneConfig
 from dexfuture.targets import LiveState, Reference
 
@@ -67,17 +74,15 @@ def replay_pd(frames: Mapping[str, np.ndarray], meta: Mapping, config: FloorConf
         r = ref.index(t)
         fingers = frames["joint_pos"][t] + squeeze
         if impedance:
-            scene.set_wrist_goal(data, r.wrist_pos, r.wrist_quat)
-            apply_controls(scene, data, fingers, np.zeros((2, 6)))
-            mujoco.mj_step(m, data, scene.config.physics_substeps)
-        else:
+            control_step(scene, data, fingers, wrist_goal=(r.wrist_pos, r.wrist_quat))
+        else:  # a PD wrench re-evaluated at every physics step (at the control rate it is unstable)
             for _ in range(scene.config.physics_substeps):
                 wrench = wrist_pd_wrench(
                     scene, data, r.wrist_pos, r.wrist_quat, r.wrist_lin_vel, r.wrist_ang_vel, config.gains
                 )
                 apply_controls(scene, data, fingers, wrench)
                 mujoco.mj_step(m, data)
-        sync_kinematics(m, data)
+            sync_kinematics(m, data)
         if is_unstable(data):
             unstable = True
             break

@@ -35,6 +35,27 @@ def apply_controls(scene: Scene, data: mujoco.MjData, finger_targets: np.ndarray
     data.xfrc_applied[scene.wrist_body_ids] = wrist_wrench
 
 
+def control_step(
+    scene: Scene,
+    data: mujoco.MjData,
+    finger_targets: np.ndarray,
+    *,
+    wrist_wrench: np.ndarray | None = None,
+    wrist_goal: tuple[np.ndarray, np.ndarray] | None = None,
+) -> None:
+    """One control step of one scene: finger targets (2, 22) and either a wrench (2, 6) held for the
+    step or the impedance goal (pos (2, 3), quat (2, 4) xyzw), then ``physics_substeps`` physics steps
+    and the kinematics sync (state reads after it describe the new state)."""
+    if wrist_goal is not None:
+        scene.set_wrist_goal(data, *wrist_goal)
+    apply_controls(scene, data, finger_targets, _NO_WRENCH if wrist_wrench is None else wrist_wrench)
+    mujoco.mj_step(scene.model, data, scene.config.physics_substeps)
+    sync_kinematics(scene.model, data)
+
+
+_NO_WRENCH = np.zeros((2, 6))
+
+
 @dataclass(frozen=True)
 class WristPDGains:
     """Critically-damped-ish PD on the wrist pose; gains sized for a 0.3 kg hand holding ≤ 0.3 kg."""
@@ -140,14 +161,12 @@ class BatchedSim:
         return self.datas[i]
 
     def _step_chunk(self, idx: range, finger_targets: np.ndarray, wrist_wrench, wrist_goal) -> None:
-        zero = np.zeros((2, 6))
         for i in idx:
-            s, d = self.scenes[i], self.datas[i]
-            if wrist_goal is not None:
-                s.set_wrist_goal(d, wrist_goal[0][i], wrist_goal[1][i])
-            apply_controls(s, d, finger_targets[i], zero if wrist_wrench is None else wrist_wrench[i])
-            mujoco.mj_step(s.model, d, self.substeps)
-            sync_kinematics(s.model, d)
+            control_step(
+                self.scenes[i], self.datas[i], finger_targets[i],
+                wrist_wrench=None if wrist_wrench is None else wrist_wrench[i],
+                wrist_goal=None if wrist_goal is None else (wrist_goal[0][i], wrist_goal[1][i]),
+            )  # fmt: skip
 
     def step(self, finger_targets: np.ndarray, wrist_wrench: np.ndarray | None = None, wrist_goal=None) -> None:
         """Advance every env one control step (pass exactly one of ``wrist_wrench``, ``wrist_goal``)."""
