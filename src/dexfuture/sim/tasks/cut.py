@@ -23,8 +23,9 @@ import numpy as np
 
 from dexfuture.data.demos.script import DemoScript, Pose
 from dexfuture.data.demos.trajectory import smooth_window
-from dexfuture.geometry.rotations import mat_to_quat, quat_mul, quat_rotate
+from dexfuture.geometry.rotations import mat_to_quat, quat_mul
 from dexfuture.sim.entities import EntitySpec, Primitive
+from dexfuture.sim.scene import TABLE_TOP_Z
 from dexfuture.sim.tasks.base import TaskSpec, register_task
 from dexfuture.sim.tasks.common import (
     LEFT,
@@ -37,9 +38,16 @@ from dexfuture.sim.tasks.common import (
     standard_timeline,
     uniform,
 )  # fmt: skip
-from dexfuture.sim.tasks.helpers import footprint_gap, hand_extent, with_joints
+from dexfuture.sim.tasks.helpers import above_table, footprint_gap, hand_extent, with_joints
 
 WOOD = (0.35, 0.22, 0.12, 1.0)
+# Knife power grip, in the right hand's frame (x to the fingers, y out of the palm, z to the thumb side):
+GRIP_X = 0.10  # m, handle axis this far along the fingers from the wrist (just past the MCP joints)
+PALM_SURFACE_Y = 0.0115  # m, the palm capsules' volar surface
+GRIP_CLEARANCE = 0.002  # m, open-hand gap between the palm and the handle
+GRIP_Z = -0.01  # m, handle centre across the palm (index MCP at +0.026, pinky at −0.031)
+GRIP_THUMB = 0.95  # thumb opposition of the pre-shape (closes over the handle)
+APPLE_PALM_TILT = (0.8, 1.0)  # rad from horizontal: the left hand's claw on the apple (at 0.5–0.6 it rolls away)
 STEEL = (0.78, 0.80, 0.84, 1.0)
 
 
@@ -100,7 +108,7 @@ def _left_grasp(s: DemoScript, obj: EntitySpec, obj_rest: Pose, rng: np.random.G
     else:
         # apple: a claw from its upper left side, fingers curled over its left flank, thumb on the far side
         r = obj.meta["radius"]
-        a = uniform(rng, 0.5, 0.6)  # palm tilt from horizontal
+        a = uniform(rng, *APPLE_PALM_TILT)  # palm tilt from horizontal
         f = np.array([0.0, np.cos(a), -np.sin(a)])
         v = np.array([0.0, -np.sin(a), -np.cos(a)])
         touch = np.array([uniform(rng, 0.005, 0.015), r * np.sin(a), r * np.cos(a)])
@@ -131,13 +139,15 @@ def generate_cut(scene, entities: list[EntitySpec], rng: np.random.Generator, *,
         obj_xy[1] += 0.005
         obj_rest = s.place(1, obj_xy)
 
-    # Right grasp: palm down over the handle, fingers across it (towards +y of the world), thumb back.
+    # Right grasp: a power grip, the handle across the palm at the base of the fingers (knife x along the
+    # hand's thumb side, the edge towards the fingertips), closed with the knife high above the table so
+    # the fingers wrap around it. The knife starts in this grip: a knife lying flat on the table cannot be
+    # grasped by closing the fingers around it (the table stops them above the handle; it slips out).
     hr = knife.meta["handle_radius"]
-    handle_axis = quat_rotate(q_knife, np.array([1.0, 0.0, 0.0]))
-    fingers_dir = np.cross([0, 0, 1], handle_axis)  # horizontal, perpendicular to the handle, to the left
-    q_wrist = hand_frame(fingers_dir, [0, 0, -1])
-    wrist_world = Pose.of(knife_rest.pos - fingers_dir * 0.075 + np.array([0, 0, hr + 0.0135]), q_wrist)
-    s.grasp(RIGHT, knife_rest.inverse().compose(wrist_world), preshape(curl=0.1, thumb_opposition=0.9))
+    s.place(0, (0.0, -0.3), q_knife, z=TABLE_TOP_Z + 0.4)
+    knife_axes_in_hand = np.stack([[0.0, 0.0, 1.0], [0.0, 1.0, 0.0], [-1.0, 0.0, 0.0]], axis=1)
+    knife_in_hand = Pose.of([GRIP_X, PALM_SURFACE_Y + hr + GRIP_CLEARANCE, GRIP_Z], mat_to_quat(knife_axes_in_hand))
+    s.grasp(RIGHT, knife_in_hand.inverse(), preshape(curl=0.1, thumb_opposition=GRIP_THUMB), include_table=False)
     _left_grasp(s, obj, obj_rest, rng)
 
     # The blade comes down right of the left hand (−y), leaving a slice of 1.5–2.5 cm of bread or a
@@ -155,8 +165,7 @@ def generate_cut(scene, entities: list[EntitySpec], rng: np.random.Generator, *,
     stroke_hz = uniform(rng, 0.9, 1.4)
     use_s = n_strokes / stroke_hz
     times = standard_timeline(s, rng, use_s=use_s)
-    for h in (RIGHT, LEFT):
-        grasp_and_hold(s, h, times)
+    grasp_and_hold(s, LEFT, times)
 
     # Object: slides a few cm towards the knife during the approach (never onto the knife lying on the
     # table), held still during the cut.
@@ -188,23 +197,25 @@ def generate_cut(scene, entities: list[EntitySpec], rng: np.random.Generator, *,
     behind = min(uniform(rng, 0.01, 0.02), bl - amp - 0.015)
     knife_origin_cut = (obj_cut.pos + np.array([0, cut_offset_y, surf + edge_depth - press])
                         - cut_dir * (blade_center_x + behind))  # fmt: skip
-    lift = Pose(knife_rest.pos + [0, 0, 0.10], quat_mul(rot([0, 0, 1], knife_yaw), rot([1, 0, 0], np.pi / 4)))
+    # in hand from the first frame: 8 cm above where it would lie, half rolled towards upright
+    q_half = quat_mul(rot([0, 0, 1], knife_yaw), rot([1, 0, 0], np.pi / 4))
+    start = above_table(s, RIGHT, knife, Pose(knife_rest.pos + [0, 0, 0.08], q_half))
+    s.place(0, start.pos, start.quat, z=start.pos[2])
     above = Pose(knife_origin_cut + [0, 0, 0.05], q_cut)
     on_top = Pose(knife_origin_cut, q_cut)
-    rest_above = Pose(knife_rest.pos + [0, 0, 0.04], knife_rest.quat)
     t_a, t_u, t_r, t_l = times["approach"], times["use"], times["retreat"], times["release"]
-    s.key_entity(RIGHT, times["grasp"], knife_rest)
-    s.key_entity(RIGHT, t_a, knife_rest)
-    s.key_entity(RIGHT, t_a + 0.2 * (t_u - t_a), rest_above)
-    s.key_entity(RIGHT, t_a + 0.55 * (t_u - t_a), lift)
+    s.key_entity(RIGHT, 0.0, start)
+    s.key_entity(RIGHT, t_a, start)
     s.key_entity(RIGHT, t_u - 0.25, above)
     s.key_entity(RIGHT, t_u, on_top)
     s.key_entity(RIGHT, t_r, on_top)
-    s.key_entity(RIGHT, t_r + 0.25 * (t_l - t_r), above)
-    s.key_entity(RIGHT, t_r + 0.6 * (t_l - t_r), lift)
-    s.key_entity(RIGHT, t_r + 0.85 * (t_l - t_r), rest_above)
-    s.key_entity(RIGHT, t_l, knife_rest)
-    lift_away(s, RIGHT, times, knife_rest)
+    s.key_entity(RIGHT, t_r + 0.3 * (t_l - t_r), above)
+    s.key_entity(RIGHT, t_l, start)
+    s.key_entity(RIGHT, times["end"], start)
+    closed = s.grasps[RIGHT].closed_joints
+    s.key_fingers(RIGHT, 0.0, closed)
+    s.key_fingers(RIGHT, times["end"], closed)
+    s.hold(RIGHT, 0.0, times["end"] + 1.0)
 
     t0, t1 = times["use"], times["retreat"]
     ramp = min(0.25, 0.3 * (t1 - t0))
@@ -216,7 +227,8 @@ def generate_cut(scene, entities: list[EntitySpec], rng: np.random.Generator, *,
 
     s.add_wrist_offset(RIGHT, saw)
     s.params.update(n_strokes=n_strokes, stroke_amplitude_m=amp, press_m=press, slide_m=float(-slide[1]),
-                    cut_offset_m=float(cut_offset_y))  # fmt: skip
+                    cut_offset_m=float(cut_offset_y),
+                    grasp_contacts={h: dict(s.grasps[h].result.contacts) for h in (RIGHT, LEFT)})  # fmt: skip
     return s.build(times["end"])
 
 

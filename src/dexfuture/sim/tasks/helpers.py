@@ -11,7 +11,7 @@ from dexfuture.data.demos.script import DemoScript, Pose
 from dexfuture.geometry.rotations import mat_to_quat, quat_rotate
 from dexfuture.sim.entities import EntitySpec
 from dexfuture.sim.hands.mano import DOF_NAMES
-from dexfuture.sim.scene import HAND_ENTITY_SLOT
+from dexfuture.sim.scene import HAND_ENTITY_SLOT, TABLE_TOP_Z
 from dexfuture.sim.tasks.common import LEFT, preshape, uniform
 
 _GEOM_FROMTO = np.zeros(6)
@@ -141,6 +141,20 @@ def hand_points_in_entity(script: DemoScript, hand: int, n_per_geom: int = 5) ->
             pts.append(inv.pos + quat_rotate(inv.quat, p))
             rad.append(m.geom_size[gid, 0])
     return np.array(pts), np.array(rad)
+
+
+def lowest_point(s: DemoScript, hand: int, entity: EntitySpec, quat) -> float:
+    """Lowest z (relative to the entity origin) of the entity and the hand holding it, for orientation quat."""
+    pts, rad = hand_points_in_entity(s, hand)
+    verts = entity.surface_vertices(512)
+    z = np.concatenate([quat_rotate(np.asarray(quat), verts)[:, 2], quat_rotate(np.asarray(quat), pts)[:, 2] - rad])
+    return float(z.min())
+
+
+def above_table(s: DemoScript, hand: int, entity: EntitySpec, pose: Pose, clear: float = 0.02) -> Pose:
+    """``pose`` raised if needed so the entity and the hand holding it stay ``clear`` above the table."""
+    z_min = TABLE_TOP_Z + clear - lowest_point(s, hand, entity, pose.quat)
+    return Pose(np.array([pose.pos[0], pose.pos[1], max(pose.pos[2], z_min)]), pose.quat)
 
 
 def kinematic_clearance(scene, demo, *, stride: int = 2) -> float:

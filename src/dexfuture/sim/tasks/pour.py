@@ -21,6 +21,12 @@ from dexfuture.sim.tasks.base import TaskSpec, register_task
 from dexfuture.sim.tasks.common import LEFT, RIGHT, hand_frame, preshape, rot, standard_timeline, uniform
 from dexfuture.sim.tasks.helpers import back_away, hold_then_open, min_entity_distance, with_joints
 
+MUG_HEIGHT = (0.108, 0.118)  # m; lower mugs put the handle's upper arm too low for the index-finger hook
+INDEX_MCP_Z = 0.026  # m, index MCP on the thumb side of the palm centre (hand frame z, sim/hands/mano.py)
+INDEX_RADIUS = 0.0095  # m, index proximal phalanx
+GRIP_ALONG = (0.105, 0.115)  # m, handle bar this far along the fingers from the wrist (on the proximal phalanges)
+GRIP_OUT = (0.016, 0.018)  # m, and this far out of the palm (resting on them)
+PINKY_CLEAR_Z = 0.048  # m, lowest grip height at which the little finger's palm ray clears the table
 CERAMIC = ((0.90, 0.88, 0.82, 1.0), (0.25, 0.45, 0.70, 1.0), (0.80, 0.35, 0.25, 1.0), (0.35, 0.60, 0.40, 1.0))
 
 
@@ -30,7 +36,7 @@ def make_mug(rng: np.random.Generator, *, name: str = "mug", type: str = "tool")
     Bottom disc + ring of thin boxes (the wall) + handle of three capsules (two arms leaving the wall,
     one vertical bar). ``meta`` has radius (outer), height, wall thickness and the handle bar position."""
     radius = uniform(rng, 0.036, 0.044)
-    height = uniform(rng, 0.090, 0.105)
+    height = uniform(rng, *MUG_HEIGHT)
     wall = uniform(rng, 0.004, 0.006)
     n_wall = int(rng.integers(8, 13))
     colour = CERAMIC[int(rng.integers(len(CERAMIC)))]
@@ -61,13 +67,16 @@ def handle_grasp(hand: int, mug: EntitySpec, rng: np.random.Generator) -> tuple[
     """Wrist pose in the mug frame and pre-shape for a power grip on the handle bar (handle at +x):
     palm on the outside of the bar facing the mug, fingers horizontal along the bar's side (right hand
     towards local +y, left hand towards −y, so both thumbs point up), a little below the bar's middle."""
-    zl, zh = mug.meta["handle_z"]
-    # high enough that the little finger clears the table, which is the lower limit for low mugs
-    bar = np.array([mug.meta["bar_x"], 0.0, max(0.5 * (zl + zh) + uniform(rng, -0.004, 0.006), 0.053)])
+    _, zh = mug.meta["handle_z"]
+    # the index finger right under the upper arm, so the mug hangs on it when lifted (a grip lower on the
+    # vertical bar holds it by friction alone and it slides out); never so low the little finger meets
+    # the table
+    index_top = INDEX_MCP_Z + INDEX_RADIUS + uniform(rng, 0.001, 0.003)
+    bar = np.array([mug.meta["bar_x"], 0.0, max(zh - mug.meta["bar_radius"] - index_top, PINKY_CLEAR_Z)])
     side = 1.0 if hand == RIGHT else -1.0
     fingers = np.array([0.0, side, 0.0])
     volar = np.array([-1.0, 0.0, 0.0])
-    wrist = bar - uniform(rng, 0.085, 0.100) * fingers - uniform(rng, 0.020, 0.024) * volar
+    wrist = bar - uniform(rng, *GRIP_ALONG) * fingers - uniform(rng, *GRIP_OUT) * volar
     shape = with_joints(preshape(curl=0.1, thumb_opposition=uniform(rng, 0.3, 0.8)), thumb1x=uniform(rng, 0.0, 0.4))
     return Pose.of(wrist, hand_frame(fingers, volar)), shape
 

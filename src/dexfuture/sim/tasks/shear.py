@@ -33,7 +33,7 @@ from dexfuture.sim.hands.mano import DOF_NAMES
 from dexfuture.sim.scene import TABLE_TOP_Z
 from dexfuture.sim.tasks.base import TaskSpec, register_task
 from dexfuture.sim.tasks.common import LEFT, RIGHT, preshape, rot, standard_timeline, uniform
-from dexfuture.sim.tasks.helpers import edge_grasp, first_clear, hand_points_in_entity
+from dexfuture.sim.tasks.helpers import above_table, edge_grasp, first_clear
 
 STEEL = (0.80, 0.82, 0.86, 1.0)
 PLASTIC = (0.85, 0.20, 0.18, 1.0)
@@ -161,20 +161,6 @@ def _scissors_in_paper(paper: EntitySpec, s_cut: float, gamma: float, r0: float)
     return Pose.of(pivot, mat_to_quat(np.stack([x_s, y_s, np.cross(x_s, y_s)], axis=1)))
 
 
-def _lowest(s: DemoScript, hand: int, entity: EntitySpec, quat) -> float:
-    """Lowest z (relative to the entity origin) of the entity and the hand holding it, for orientation quat."""
-    pts, rad = hand_points_in_entity(s, hand)
-    verts = entity.surface_vertices(512)
-    z = np.concatenate([quat_rotate(np.asarray(quat), verts)[:, 2], quat_rotate(np.asarray(quat), pts)[:, 2] - rad])
-    return float(z.min())
-
-
-def _above_table(s: DemoScript, hand: int, entity: EntitySpec, pose: Pose, clear: float = 0.02) -> Pose:
-    """``pose`` raised if needed so the entity and the hand holding it stay ``clear`` above the table."""
-    z_min = TABLE_TOP_Z + clear - _lowest(s, hand, entity, pose.quat)
-    return Pose(np.array([pose.pos[0], pose.pos[1], max(pose.pos[2], z_min)]), pose.quat)
-
-
 def generate_shear(scene, entities: list[EntitySpec], rng: np.random.Generator, *, task: str, seed: int,
                    variant: str):  # fmt: skip
     """A shear demo (re-drawn from the same rng if the kinematic check finds an interpenetration)."""
@@ -243,7 +229,7 @@ def _generate_shear(scene, entities: list[EntitySpec], rng: np.random.Generator,
     away = [uniform(rng, -0.03, 0.0), uniform(rng, 0.015, 0.035), 0.0] if variant == "a" else \
         [uniform(rng, 0.0, 0.03), uniform(rng, 0.01, 0.02), uniform(rng, -0.01, 0.01)]  # fmt: skip
     start_pos = center + quat_rotate(q_paper, away) - [0.0, 0.0, uniform(rng, 0.02, 0.04) if variant == "a" else 0.0]
-    paper_start = _above_table(s, LEFT, paper, Pose.of(start_pos, q_start))
+    paper_start = above_table(s, LEFT, paper, Pose.of(start_pos, q_start))
     s.place(1, paper_start.pos, paper_start.quat, z=paper_start.pos[2])
     s.key_entity(LEFT, 0.0, paper_start)
     s.key_entity(LEFT, t_a, paper_start)
@@ -275,7 +261,7 @@ def _generate_shear(scene, entities: list[EntitySpec], rng: np.random.Generator,
         aside = sc_world(paper_use, s_line - uniform(rng, 0.0, 0.02), gammas[0], (0.0, 0.0, -0.008))
         aside = Pose(aside.pos - quat_rotate(q_paper, [0.0, 0.0, uniform(rng, 0.03, 0.05)]), aside.quat)  # nearer
     sc_start = Pose(aside.pos, quat_mul(rot([0, 0, 1], uniform(rng, -0.1, 0.1)), aside.quat))
-    sc_start = _above_table(s, RIGHT, scissors, sc_start)
+    sc_start = above_table(s, RIGHT, scissors, sc_start)
     s.place(0, sc_start.pos, sc_start.quat, z=sc_start.pos[2])
     s.key_entity(RIGHT, 0.0, sc_start)
     s.key_entity(RIGHT, t_a + 0.3 * (t_u - t_a), sc_start)
@@ -297,10 +283,10 @@ def _generate_shear(scene, entities: list[EntitySpec], rng: np.random.Generator,
         pull_off = (-0.03, 0.0, -((blade_len - r0) * np.tan(gammas[-1]) + 0.012))
     else:  # the table is close below: the left hand lifts the sheet off the blades instead
         pull_off = (-0.02, 0.0, -0.005)
-    pull = _above_table(s, RIGHT, scissors, sc_world(paper_use, s_last, gammas[-1], pull_off))
+    pull = above_table(s, RIGHT, scissors, sc_world(paper_use, s_last, gammas[-1], pull_off))
     s.key_entity(RIGHT, t_r + 0.45, pull)
     away = [0.0, 0.0, -0.02] if variant == "a" else [-uniform(rng, 0.02, 0.04), 0.0, 0.0]
-    back = _above_table(s, RIGHT, scissors, Pose(pull.pos + away, pull.quat))
+    back = above_table(s, RIGHT, scissors, Pose(pull.pos + away, pull.quat))
     s.key_entity(RIGHT, t_l + 0.3, back)
     s.key_entity(RIGHT, t_end, back)
 
