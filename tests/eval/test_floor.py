@@ -22,6 +22,18 @@ def test_floor_replay_gives_finite_metrics():
     assert not row["unstable"]
 
 
+@pytest.mark.parametrize("task", ["cut_bread", "cut_apple", "pour_mug"])
+def test_tool_grasps_hold_through_the_lift_in_physics(task):
+    """Regression for grasps that did not hold in physics (knife picked off the table, mug held by
+    three fingertips: both slipped out at the lift, PD floor 0 %): with the grasps as they are now the
+    PD floor carries tool and object through the whole demo on these seeds."""
+    for seed in (0, 1):
+        scene, demo = make_demo(task, seed, scene_config(64))
+        frames, _, _ = record_demo(scene, demo)
+        row = replay_pd(frames, {"task": task, "seed": seed, "entities": [e.to_json() for e in scene.entities]})
+        assert row["success"], (task, seed, row["failed_at"], row["frames"])
+
+
 def _hands_raised(wrist_drive: str):
     """cut_bread seed 0 with both hands 10 cm above their grasps (holding nothing)."""
     scene, demo = make_demo("cut_bread", 0, replace(scene_config(64), wrist_drive=wrist_drive))

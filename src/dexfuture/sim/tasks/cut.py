@@ -1,9 +1,12 @@
 """Cut: the right hand saws a knife across the top of an object the left hand holds down.
 
 Counterparts of OakInk2 ``083f7@0`` (chop knife / bread) and ``9fc3e@0`` (fruit knife / apple).
-The knife lies flat on the table with its handle gripped from above; it is lifted, rolled so the blade
-stands vertical over the object, sawn back and forth along the blade with the edge on the object's
-top surface (a few mm of pressure), then put back and released. The left hand holds the object on its
+The knife starts in the right hand's power grip (handle across the palm at the base of the fingers,
+edge towards the fingertips), held above where it would lie on the table, half rolled; it is brought
+over the object with the blade vertical, sawn back and forth along the blade with the edge on the
+object's top surface (a few mm of pressure), then lifted back. (A knife lying flat on the table cannot
+be picked up by closing the fingers round it: the table stops them above the handle and it slips out
+at the lift — the PD floor scored 0 % on both tasks that way.) The left hand holds the object on its
 far-left side and slides it towards the knife before the cut:
 
 * bread: palm flat on the top of the loaf's left end, fingers hooked over the end face, thumb rolled

@@ -2,8 +2,10 @@
 
 Counterpart of OakInk2 ``1292e@0`` (mug / mug). Both mugs stand on the table with their handles
 facing outwards (the right mug's to the right, the left mug's to the left). Each hand takes its mug by
-the handle in a power grip: palm on the outside of the handle bar, fingers wrapped round the bar into
-the gap between bar and wall, thumb on top. The left hand lifts its mug a little and brings it towards
+the handle in a hook grip: the bar lies on the proximal phalanges, the fingers wrap round it into the
+gap between bar and wall, and the index finger sits right under the handle's upper arm, so a lifted mug
+hangs on it (a grip lower on the vertical bar holds by friction only: the mug slid out at the lift and
+the PD floor scored 0 %). The left hand lifts its mug a little and brings it towards
 the middle; the right hand lifts its mug over to the receiving mug, tilts it 60–110° towards it with
 the pouring lip just above the receiving rim, holds (pouring), tilts back, puts the mug down where it
 came from and lets go; the left hand puts its mug down too.
@@ -64,9 +66,9 @@ def make_mug(rng: np.random.Generator, *, name: str = "mug", type: str = "tool")
 
 
 def handle_grasp(hand: int, mug: EntitySpec, rng: np.random.Generator) -> tuple[Pose, np.ndarray]:
-    """Wrist pose in the mug frame and pre-shape for a power grip on the handle bar (handle at +x):
-    palm on the outside of the bar facing the mug, fingers horizontal along the bar's side (right hand
-    towards local +y, left hand towards −y, so both thumbs point up), a little below the bar's middle."""
+    """Wrist pose in the mug frame and pre-shape for a hook grip on the handle bar (handle at +x): palm
+    on the outside of the bar facing the mug, fingers horizontal along the bar's side (right hand towards
+    local +y, left hand towards −y, so both thumbs point up), the index finger under the upper arm."""
     _, zh = mug.meta["handle_z"]
     # the index finger right under the upper arm, so the mug hangs on it when lifted (a grip lower on the
     # vertical bar holds it by friction alone and it slides out); never so low the little finger meets
