@@ -72,9 +72,12 @@ def test_bad_input_is_one_clear_line(argv, needle, capsys):
 def test_train_then_eval_policy_cli(tiny_dataset, tmp_path, capsys):
     run = tmp_path / "run"
     argv = ["train", "policy", "--data", str(tiny_dataset), "--arch", "mlp", "--target", "demo", "--out", str(run)]
-    argv += ["--iterations", "1", "--num-envs", "2", "--horizon", "8", "--minibatch", "8", "--wrist-action", "pose"]
+    argv += ["--iterations", "1", "--num-envs", "2", "--horizon", "8", "--minibatch", "8", "--wrist-action", "pose",
+             "--init-log-std", "-2"]  # fmt: skip
     assert main(argv) == 0
     assert (run / "latest").is_file() and (run / "metrics.jsonl").is_file()
+    policy_cfg = json.loads((run / (run / "latest").read_text().strip() / "policy" / "config.json").read_text())
+    assert policy_cfg["init_log_std"] == -2.0
     out = tmp_path / "eval"
     assert main(["eval", "policy", "--ckpt", str(run), "--data", str(tiny_dataset), "--split", "all",
                  "--episodes", "1", "--out", str(out)]) == 0  # fmt: skip

@@ -77,6 +77,8 @@ def build_parser() -> argparse.ArgumentParser:
     tp.add_argument("--epochs", type=int, default=5, help="PPO epochs per iteration")
     tp.add_argument("--lr", type=float, default=3e-4, help="initial learning rate (KL-adaptive)")
     tp.add_argument("--kl-target", type=float, default=0.008)
+    tp.add_argument("--init-log-std", type=float, default=None,
+                    help="initial log std of the Gaussian policy, in action units (default: PolicyConfig's, -1)")
     tp.add_argument("--torch-threads", type=int, default=0, help="0 = torch default")
 
     ev = sub.add_parser("eval", help="evaluation").add_subparsers(dest="eval_cmd", required=True)
@@ -216,6 +218,7 @@ def _cmd_train_policy(args) -> None:
         ppo=PPOHyperParams(minibatch=args.minibatch, epochs=args.epochs, lr=args.lr, kl_target=args.kl_target),
         env={"wrist_action": args.wrist_action, "action_base": args.action_base, "thresholds": args.thresholds},
         torch_threads=args.torch_threads,
+        policy={} if args.init_log_std is None else {"init_log_std": args.init_log_std},
     )  # fmt: skip
     runner = PPORunner(cfg, resume=not args.no_resume)
     rows = runner.train()
