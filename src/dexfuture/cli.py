@@ -78,7 +78,7 @@ def build_parser() -> argparse.ArgumentParser:
     tp.add_argument("--lr", type=float, default=3e-4, help="initial learning rate (KL-adaptive)")
     tp.add_argument("--kl-target", type=float, default=0.008)
     tp.add_argument("--init-log-std", type=float, default=None,
-                    help="initial log std of the Gaussian policy, in action units (default: PolicyConfig's, -1)")
+                    help="initial log std of the Gaussian policy, in action units (default: PolicyConfig's, -2)")
     tp.add_argument("--torch-threads", type=int, default=0, help="0 = torch default")
 
     ev = sub.add_parser("eval", help="evaluation").add_subparsers(dest="eval_cmd", required=True)

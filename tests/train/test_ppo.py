@@ -54,7 +54,7 @@ def test_policy_save_load_identical(arch, tmp_path):
     a1 = policy.act(obs, deterministic=True)
     a2 = again.act(obs, deterministic=True)
     torch.testing.assert_close(a1, a2, rtol=0, atol=0)
-    assert torch.all(policy.log_std == -1.0)
+    assert torch.all(policy.log_std == policy.config.init_log_std)
     cfg = json.loads((path / "config.json").read_text())
     cfg["schema_version"] = 99
     (path / "config.json").write_text(json.dumps(cfg))

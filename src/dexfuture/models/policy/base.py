@@ -30,7 +30,7 @@ class PolicyConfig:
     arch: str = "linktf"  # linktf | mlp
     obs_dims: dict = field(default_factory=lambda: dict(OBS_DIMS))
     action_dim: int = ACTION_DIM
-    init_log_std: float = -1.0
+    init_log_std: float = -2.0  # std 0.135 of the action scale (A/B in docs/policies.md: -1 hurt)
     # per-link transformer (DESIGN §7)
     d_model: int = 64
     num_layers: int = 4
