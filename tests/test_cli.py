@@ -126,3 +126,15 @@ def test_comparison_table_has_a_row_per_method_and_a_column_per_task():
     assert table[0].endswith("| t1 | t2 |") and len(table) == 4
     assert table[2].startswith("| a | 2 | 50.0 | 2.00 |") and table[2].endswith("| 100 | 0 |")
     assert table[3].endswith("| 0 | – |")
+
+
+def test_compare_labels_checkpoint_folders_by_run_and_keeps_them_unique():
+    from dexfuture.cli import _policy_label
+
+    a = "/r/linktf_demo/checkpoints/iter_000350/policy"
+    assert _policy_label(a, {}) == "linktf_demo@iter_000350"
+    assert _policy_label("/r/linktf_none/checkpoints/iter_000060/policy", {"linktf_demo@iter_000350": []}) == (
+        "linktf_none@iter_000060"
+    )
+    assert _policy_label(a, {"linktf_demo@iter_000350": []}) == "linktf_demo@iter_000350 (2)"
+    assert _policy_label("bundled:mlp_demo", {}) == "mlp_demo"

@@ -311,6 +311,22 @@ def _run_bundled_policies(out: Path, per_task: int) -> None:
     ))  # fmt: skip
 
 
+def _policy_label(spec: str, taken) -> str:
+    """Table row name of a policy spec: the bundled name, else the folder name — or, for a checkpoint's
+    ``.../<run>/checkpoints/iter_N/policy`` folder, ``<run>@iter_N``; made unique against ``taken``."""
+    if spec.startswith("bundled:"):
+        name = spec.split(":", 1)[1]
+    else:
+        path = Path(spec)
+        name = path.name
+        if name == "policy" and path.parent.parent.name == "checkpoints":
+            name = f"{path.parent.parent.parent.name}@{path.parent.name}"
+    label, k = name, 2
+    while label in taken:
+        label, k = f"{name} ({k})", k + 1
+    return label
+
+
 def _cmd_eval_compare(args) -> dict[str, list[dict]]:
     """The PD floor and each policy on the same episodes → one comparison table (markdown)."""
     from dexfuture.eval.tables import comparison_markdown
@@ -323,7 +339,7 @@ def _cmd_eval_compare(args) -> dict[str, list[dict]]:
     results = {"PD floor": _cmd_floor(ns(data=args.data, split=args.split, max_episodes_per_task=args.episodes,
                                          csv=None, markdown=None))}  # fmt: skip
     for spec in specs:
-        name = spec.split(":", 1)[1] if spec.startswith("bundled:") else Path(spec).name
+        name = _policy_label(spec, taken=results)
         out = str(Path(args.out) / name) if args.out else None
         results[name] = _cmd_eval_policy(ns(ckpt=spec, data=args.data, target=None, tasks="all", split=args.split,
                                             episodes=args.episodes, out=out))  # fmt: skip
