@@ -28,6 +28,7 @@ from dexfuture.data.demos.script import DemoScript, Pose
 from dexfuture.data.demos.trajectory import smooth_window
 from dexfuture.geometry.rotations import mat_to_quat, quat_mul
 from dexfuture.sim.entities import EntitySpec, Primitive
+from dexfuture.sim.hands.mano import PALM_RADIUS
 from dexfuture.sim.scene import TABLE_TOP_Z
 from dexfuture.sim.tasks.base import TaskSpec, register_task
 from dexfuture.sim.tasks.common import (
@@ -46,8 +47,7 @@ from dexfuture.sim.tasks.helpers import above_table, footprint_gap, hand_extent,
 WOOD = (0.35, 0.22, 0.12, 1.0)
 # Knife power grip, in the right hand's frame (x to the fingers, y out of the palm, z to the thumb side):
 GRIP_X = 0.10  # m, handle axis this far along the fingers from the wrist (just past the MCP joints)
-PALM_SURFACE_Y = 0.0115  # m, the palm capsules' volar surface
-GRIP_CLEARANCE = 0.002  # m, open-hand gap between the palm and the handle
+GRIP_CLEARANCE = 0.002  # m, open-hand gap between the palm's volar surface (PALM_RADIUS) and the handle
 GRIP_Z = -0.01  # m, handle centre across the palm (index MCP at +0.026, pinky at −0.031)
 GRIP_THUMB = 0.95  # thumb opposition of the pre-shape (closes over the handle)
 APPLE_PALM_TILT = (0.8, 1.0)  # rad from horizontal: the left hand's claw on the apple (at 0.5–0.6 it rolls away)
@@ -149,7 +149,7 @@ def generate_cut(scene, entities: list[EntitySpec], rng: np.random.Generator, *,
     hr = knife.meta["handle_radius"]
     s.place(0, (0.0, -0.3), q_knife, z=TABLE_TOP_Z + 0.4)
     knife_axes_in_hand = np.stack([[0.0, 0.0, 1.0], [0.0, 1.0, 0.0], [-1.0, 0.0, 0.0]], axis=1)
-    knife_in_hand = Pose.of([GRIP_X, PALM_SURFACE_Y + hr + GRIP_CLEARANCE, GRIP_Z], mat_to_quat(knife_axes_in_hand))
+    knife_in_hand = Pose.of([GRIP_X, PALM_RADIUS + hr + GRIP_CLEARANCE, GRIP_Z], mat_to_quat(knife_axes_in_hand))
     s.grasp(RIGHT, knife_in_hand.inverse(), preshape(curl=0.1, thumb_opposition=GRIP_THUMB), include_table=False)
     _left_grasp(s, obj, obj_rest, rng)
 
@@ -170,8 +170,8 @@ def generate_cut(scene, entities: list[EntitySpec], rng: np.random.Generator, *,
     times = standard_timeline(s, rng, use_s=use_s)
     grasp_and_hold(s, LEFT, times)
 
-    # Object: slides a few cm towards the knife during the approach (never onto the knife lying on the
-    # table), held still during the cut.
+    # Object: slides a few cm towards the knife during the approach (staying clear of the knife's resting
+    # footprint below its start pose), held still during the cut.
     slide = np.array([0.0, -uniform(rng, 0.01, 0.04), 0.0])
     while slide[1] < 0 and footprint_gap(knife, knife_rest, obj, Pose(obj_rest.pos + slide, obj_rest.quat)) < 0.015:
         slide[1] = min(0.0, slide[1] + 0.005)

@@ -19,13 +19,12 @@ from dexfuture.data.demos.script import DemoScript, Pose
 from dexfuture.data.demos.trajectory import PoseTrack
 from dexfuture.geometry.rotations import quat_mul, quat_rotate
 from dexfuture.sim.entities import EntitySpec, Primitive
+from dexfuture.sim.hands.mano import FINGER_GEOMETRY
 from dexfuture.sim.tasks.base import TaskSpec, register_task
 from dexfuture.sim.tasks.common import LEFT, RIGHT, hand_frame, preshape, rot, standard_timeline, uniform
 from dexfuture.sim.tasks.helpers import back_away, hold_then_open, min_entity_distance, with_joints
 
 MUG_HEIGHT = (0.108, 0.118)  # m; lower mugs put the handle's upper arm too low for the index-finger hook
-INDEX_MCP_Z = 0.026  # m, index MCP on the thumb side of the palm centre (hand frame z, sim/hands/mano.py)
-INDEX_RADIUS = 0.0095  # m, index proximal phalanx
 GRIP_ALONG = (0.105, 0.115)  # m, handle bar this far along the fingers from the wrist (on the proximal phalanges)
 GRIP_OUT = (0.016, 0.018)  # m, and this far out of the palm (resting on them)
 PINKY_CLEAR_Z = 0.048  # m, lowest grip height at which the little finger's palm ray clears the table
@@ -73,7 +72,8 @@ def handle_grasp(hand: int, mug: EntitySpec, rng: np.random.Generator) -> tuple[
     # the index finger right under the upper arm, so the mug hangs on it when lifted (a grip lower on the
     # vertical bar holds it by friction alone and it slides out); never so low the little finger meets
     # the table
-    index_top = INDEX_MCP_Z + INDEX_RADIUS + uniform(rng, 0.001, 0.003)
+    index = FINGER_GEOMETRY["index"]  # MCP height on the thumb side of the palm centre, proximal radius
+    index_top = index.mcp_pos[2] + index.radii[0] + uniform(rng, 0.001, 0.003)
     bar = np.array([mug.meta["bar_x"], 0.0, max(zh - mug.meta["bar_radius"] - index_top, PINKY_CLEAR_Z)])
     side = 1.0 if hand == RIGHT else -1.0
     fingers = np.array([0.0, side, 0.0])
