@@ -22,12 +22,15 @@ def test_floor_replay_gives_finite_metrics():
     assert not row["unstable"]
 
 
-@pytest.mark.parametrize("task", ["cut_bread", "cut_apple", "pour_mug"])
-def test_tool_grasps_hold_through_the_lift_in_physics(task):
+@pytest.mark.parametrize(
+    "task, seeds", [("cut_bread", (0, 1)), ("cut_apple", (0, 1)), ("pour_mug", (0, 1)), ("shear_paper_b", (2, 4))]
+)
+def test_tool_grasps_hold_through_the_lift_in_physics(task, seeds):
     """Regression for grasps that did not hold in physics (knife picked off the table, mug held by
-    three fingertips: both slipped out at the lift, PD floor 0 %): with the grasps as they are now the
-    PD floor carries tool and object through the whole demo on these seeds."""
-    for seed in (0, 1):
+    three fingertips, hanging sheet touched by one pad first and knocked out: all slipped out at the
+    first steps or the lift, PD floor 0 %): with the grasps as they are now the PD floor carries tool
+    and object through the whole demo on these seeds."""
+    for seed in seeds:
         scene, demo = make_demo(task, seed, scene_config(64))
         frames, _, _ = record_demo(scene, demo)
         row = replay_pd(frames, {"task": task, "seed": seed, "entities": [e.to_json() for e in scene.entities]})

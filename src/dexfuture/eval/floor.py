@@ -19,6 +19,7 @@ import numpy as np
 from dexfuture.metrics import EpisodeMetrics, FailureThresholds, tracking_errors
 from dexfuture.sim.entities import EntitySpec
 from dexfuture.sim.physics import (
+    GRASP_SQUEEZE,
     WristPDGains,
     apply_controls,
     control_step,
@@ -33,7 +34,7 @@ from dexfuture.targets import LiveState, Reference
 @dataclass(frozen=True)
 class FloorConfig:
     gains: WristPDGains = WristPDGains()  # used with SceneConfig(wrist_drive="wrench")
-    grasp_squeeze: float = 0.15  # rad added to the reference flexion angles (0 = replay the reference as is)
+    grasp_squeeze: float = GRASP_SQUEEZE  # rad added to the reference flexion angles (0 = replay the reference as is)
     thresholds: FailureThresholds = FailureThresholds.test()
     scene: SceneConfig = SceneConfig()
 

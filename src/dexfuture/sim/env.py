@@ -35,7 +35,7 @@ from dexfuture.control.target_sources import DemoTargets, TargetSource
 from dexfuture.geometry.rotations import axis_angle_to_quat, quat_mul, wxyz_to_xyzw
 from dexfuture.metrics import EpisodeMetrics, FailureThresholds, tracking_errors
 from dexfuture.sim.entities import EntitySpec
-from dexfuture.sim.physics import BatchedSim, drive_wrench, is_unstable, sync_kinematics
+from dexfuture.sim.physics import GRASP_SQUEEZE, BatchedSim, drive_wrench, is_unstable, sync_kinematics
 from dexfuture.sim.reward import RewardConfig, reward_terms
 from dexfuture.sim.scene import HAND_ENTITY_SLOT, TABLE_TOP_Z, Scene, SceneConfig
 from dexfuture.targets import TARGET_DIM, LiveState, Reference, TargetBuilder
@@ -62,7 +62,7 @@ class EnvConfig:
     #                               "absolute" = a ↦ joint range (ManipTrans' parametrisation)
     joint_delta_scale: float = 0.08  # rad per control step at |a| = 1 (delta mode)
     joint_residual_scale: float = 0.3  # rad of offset from the target's joint angles at |a| = 1 (base "target")
-    grasp_squeeze: float = 0.15  # rad added to the target's flexion angles (a grasp at contact holds nothing)
+    grasp_squeeze: float = GRASP_SQUEEZE  # rad added to the target's flexion angles (a grasp at contact holds nothing)
     wrist_force_scale: float = 15.0  # N at |a| = 1 (force mode)
     wrist_torque_scale: float = 0.6  # N·m at |a| = 1 (force mode)
     wrist_pos_scale: float = 0.03  # m of offset from the base wrist position at |a| = 1 (pose mode)

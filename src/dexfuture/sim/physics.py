@@ -27,6 +27,10 @@ import numpy as np
 from dexfuture.geometry.rotations import quat_conj, quat_mul, quat_rotate, quat_to_axis_angle, wxyz_to_xyzw
 from dexfuture.sim.scene import Scene
 
+# rad added to a recorded grasp's flexion angles when it is driven in physics: a grasp recorded at
+# contact presses with zero force (env, PD floor and the demo's grasp settling all use it)
+GRASP_SQUEEZE = 0.15
+
 
 def apply_controls(scene: Scene, data: mujoco.MjData, finger_targets: np.ndarray, wrist_wrench: np.ndarray) -> None:
     """Write finger targets (2, 22) rad into ``ctrl`` and wrist wrenches (2, 6) [force, torque] into

@@ -82,12 +82,16 @@ class DemoScript:
         self.entity_rest[slot] = pose
         return pose
 
-    def grasp(self, hand: int, wrist_in_entity: Pose, open_joints: np.ndarray, **close_kw) -> HandGrasp:
+    def grasp(
+        self, hand: int, wrist_in_entity: Pose, open_joints: np.ndarray, *, standoff: bool = True, **close_kw
+    ) -> HandGrasp:
         """Place hand ``hand``'s wrist at ``wrist_in_entity`` relative to its resting entity and close
-        the fingers from ``open_joints`` until they touch it."""
+        the fingers from ``open_joints`` until they touch it. ``standoff`` first backs the open hand
+        out of any penetration; a grasp that is exact by construction (a pinch) turns it off."""
         slot = HAND_ENTITY_SLOT[hand]
         data = self.posed_data(hand, self.entity_rest[slot].compose(wrist_in_entity), open_joints)
-        wrist_in_entity = self._clear_standoff(data, hand, slot, wrist_in_entity)
+        if standoff:
+            wrist_in_entity = self._clear_standoff(data, hand, slot, wrist_in_entity)
         res = close_fingers(self.scene, data, hand, open_joints, entity_slots=(slot,), **close_kw)
         g = HandGrasp(wrist_in_entity, np.asarray(open_joints, float), res.joint_pos, res)
         self.grasps[hand] = g

@@ -210,11 +210,12 @@ def frame_quat(x, z) -> np.ndarray:
     return mat_to_quat(np.stack([x, np.cross(z, x), z], axis=1))
 
 
-def edge_grasp(s: DemoScript, plate: EntitySpec, rng: np.random.Generator, *, flip: bool = False) -> None:
+def edge_grasp(s: DemoScript, plate: EntitySpec, rng: np.random.Generator) -> None:
     """Left hand on a thin plate's +y edge (plate half extents in ``meta``): palm facing the edge,
-    fingers along it (towards +x, or −x with ``flip``) and curled behind the plate (−z face; +z with
-    ``flip``), thumb on the other face. The plate leans into the curled fingers by 30–45°. Compute it
-    with the plate high in the air: the table is an obstacle of the closure."""
+    fingers along it (towards +x) and curled behind the plate (−z face), thumb on the other face. The
+    plate leans into the curled fingers by 30–45°, so it must lie on them (a horizontal sheet, a
+    tilted board); a hanging sheet needs :func:`pinch_grasp`. Compute it with the plate high in the
+    air: the table is an obstacle of the closure."""
     a, b, c = plate.meta["half_extents"]
     beta = uniform(rng, 0.5, 0.75)
     cb, sb = np.cos(beta), np.sin(beta)
@@ -223,7 +224,46 @@ def edge_grasp(s: DemoScript, plate: EntitySpec, rng: np.random.Generator, *, fl
     edge = np.array([uniform(rng, -0.45, -0.1) * a, b, 0.0])
     p_hand = np.array([0.07, uniform(rng, 0.03, 0.037), -0.0355 - c - 0.001])
     pos = edge - r_hand @ p_hand
-    if flip:  # half turn about the plate's y axis
-        turn = np.diag([-1.0, 1.0, -1.0])
-        pos, r_hand = turn @ pos, turn @ r_hand
     s.grasp(LEFT, Pose.of(pos, mat_to_quat(r_hand)), preshape(curl=0.2, thumb_opposition=uniform(rng, 0.5, 0.7)))
+
+
+# Thumb-index pad pinch of the MANO hand: with these joint angles the distal pads of thumb and index
+# face each other 0.4 mm apart, 8–9 mm from the tips, and flexing either finger closes the gap (found
+# offline by minimising the pad gap's error with both constraints as penalties). Middle, ring and
+# little finger stay tucked out of the way.
+PINCH_JOINTS = dict(index1z=0.892, index2=0.892, index3=0.446, thumb1x=-0.263, thumb1y=-0.003, thumb1z=0.509,
+                    thumb2z=0.203, thumb3=0.473, middle1z=1.2, middle2=1.3, middle3=0.8,
+                    ring1z=1.2, ring2=1.3, ring3=0.8, pinky1z=1.2, pinky2=1.3, pinky3=0.8)  # fmt: skip
+PINCH_GAP = 0.0004  # m between the pads: a 1 mm sheet is squeezed 0.3 mm into each
+
+
+def pinch_grasp(s: DemoScript, plate: EntitySpec, rng: np.random.Generator, hand: int = LEFT) -> None:
+    """``hand`` pinches a thin plate near its +y edge between the thumb and index pads, the pads
+    opposite each other across the plate. A hanging sheet is held by friction alone: the two contacts
+    must face each other and exist from the first frame (a 5 g sheet that one pad touches first is
+    knocked out before the other arrives), so the plate's mid-plane is put halfway between the pads
+    of the fixed pinch (:data:`PINCH_JOINTS`, pads :data:`PINCH_GAP` apart) and each pad starts
+    0.3 mm into it. The +z face is on the index side; the pinch sits 1.2–2 cm in from the edge,
+    within 5 % of the edge's middle (the centre of mass hangs under it: a two-pad pinch has little
+    torsional grip), the hand turned up to ±0.3 rad about the pinch axis."""
+    a, b, _ = plate.meta["half_extents"]
+    m = s.scene.model
+    h = s.scene.hands[hand]
+    pinch = with_joints(preshape(curl=0.3, thumb_opposition=1.0), **PINCH_JOINTS)
+    data = s.posed_data(hand, Pose.of([0.0, 0.0, 0.0]), pinch)  # hand frame = world
+    pads = [int(np.flatnonzero(m.geom_bodyid == data.body(h.prefix + f).id)[0]) for f in ("thumb3", "index3")]
+    mujoco.mj_geomDistance(m, data, pads[0], pads[1], 0.1, _GEOM_FROMTO)
+    thumb_pad, index_pad = _GEOM_FROMTO[:3].copy(), _GEOM_FROMTO[3:].copy()
+    mid = 0.5 * (thumb_pad + index_pad)
+    z = (index_pad - thumb_pad) / np.linalg.norm(index_pad - thumb_pad)  # across the plate
+    to_palm = data.site(h.prefix + "palm_center").xpos - mid
+    y = to_palm - (to_palm @ z) * z
+    y /= np.linalg.norm(y)
+    roll = uniform(rng, -0.3, 0.3)
+    y = np.cos(roll) * y + np.sin(roll) * np.cross(z, y)
+    x = np.cross(y, z)
+    edge_point = mid + uniform(rng, 0.012, 0.02) * y  # where the plate's +y edge crosses the pinch
+    centre = edge_point - b * y - uniform(rng, -0.05, 0.05) * a * x
+    wrist_in_plate = Pose.of(centre, mat_to_quat(np.stack([x, y, z], axis=1))).inverse()
+    # the pads already press in: closing stops at once and marks them as touching
+    s.grasp(hand, wrist_in_plate, pinch, standoff=False, fingers=("thumb", "index"), margin=-0.0002)

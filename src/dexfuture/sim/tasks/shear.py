@@ -3,7 +3,8 @@
 Counterparts of OakInk2 ``e1fa6@0`` (scissors / paper) and ``9bb17@5`` (scissors / paper, second
 variant, held out). Both hands hold their entities from the first frame (the OakInk2 primitives start
 with scissors and paper already in hand): the thumb and the middle finger pass through the scissors'
-rings, the left hand holds the sheet by one edge (thumb on one face, fingers curled behind it).
+rings, the left hand holds the sheet by one edge: lying on the curled fingers with the thumb on top in
+``shear_paper``, pinched between the thumb and index pads in ``shear_paper_b`` (it hangs).
 
 Kinematic scissors cannot close, so cutting is modelled as the open blades straddling the sheet — one
 blade on each side of the paper plane, the paper edge entering the V a centimetre or two in front of
@@ -33,7 +34,7 @@ from dexfuture.sim.hands.mano import DOF_NAMES
 from dexfuture.sim.scene import TABLE_TOP_Z
 from dexfuture.sim.tasks.base import TaskSpec, register_task
 from dexfuture.sim.tasks.common import LEFT, RIGHT, preshape, rot, standard_timeline, uniform
-from dexfuture.sim.tasks.helpers import above_table, edge_grasp, first_clear
+from dexfuture.sim.tasks.helpers import above_table, edge_grasp, first_clear, pinch_grasp
 
 STEEL = (0.80, 0.82, 0.86, 1.0)
 PLASTIC = (0.85, 0.20, 0.18, 1.0)
@@ -194,7 +195,10 @@ def _generate_shear(scene, entities: list[EntitySpec], rng: np.random.Generator,
     s.place(0, (0.0, -0.3), (0.0, 0.0, 0.0, 1.0), z=TABLE_TOP_Z + 0.4)
     s.place(1, (0.1, 0.3), q_paper, z=TABLE_TOP_Z + 0.4)
     s.grasp(RIGHT, scissors_in_hand(scissors).inverse(), _grip_joints())
-    edge_grasp(s, paper, rng, flip=(variant == "b"))
+    if variant == "a":  # lying on the curled fingers
+        edge_grasp(s, paper, rng)
+    else:  # hanging: friction alone holds it, the pads must face each other
+        pinch_grasp(s, paper, rng)
 
     # Cut: crossing point, snips along the edge, blade-line angle (steering in variant b).
     r0 = uniform(rng, 0.012, 0.02)
