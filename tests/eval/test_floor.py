@@ -23,13 +23,20 @@ def test_floor_replay_gives_finite_metrics():
 
 
 @pytest.mark.parametrize(
-    "task, seeds", [("cut_bread", (0, 1)), ("cut_apple", (0, 1)), ("pour_mug", (0, 1)), ("shear_paper_b", (2, 4))]
+    "task, seeds",
+    [
+        ("cut_bread", (0, 1)),
+        ("cut_apple", (0, 1)),
+        ("pour_mug", (0, 1)),
+        ("shear_paper_b", (2, 4)),
+        ("wipe_board_big", (3, 6)),
+    ],
 )
 def test_tool_grasps_hold_through_the_lift_in_physics(task, seeds):
     """Regression for grasps that did not hold in physics (knife picked off the table, mug held by
-    three fingertips, hanging sheet touched by one pad first and knocked out: all slipped out at the
-    first steps or the lift, PD floor 0 %): with the grasps as they are now the PD floor carries tool
-    and object through the whole demo on these seeds."""
+    three fingertips, hanging sheet touched by one pad first and knocked out, tilted board pivoting
+    out of its edge grip: all slipped out at the first steps or the lift): with the grasps as they
+    are now the PD floor carries tool and object through the whole demo on these seeds."""
     for seed in seeds:
         scene, demo = make_demo(task, seed, scene_config(64))
         frames, _, _ = record_demo(scene, demo)

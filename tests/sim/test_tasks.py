@@ -42,11 +42,13 @@ def test_task_demo_is_valid_and_plausible(name, seed):
 
 @pytest.mark.parametrize("name", sorted(PAPER_TASKS & set(registered_tasks())))
 def test_task_renders_hands_in_view(name):
-    """Pixels at the projected link positions change when the hands are removed from the scene."""
+    """Pixels at the projected link positions change when the hands are removed from the scene. The
+    entities are moved out of the view in both renders: a held board hides the fingers curled behind
+    it, which says nothing about the camera model."""
     scene, demo = make_demo(name, 0, scene_config(224))
     data = mujoco.MjData(scene.model)
     t = int(np.flatnonzero(demo.phase == PHASES.index("use"))[0])
-    kw = dict(joint_pos=demo.joint_pos[t], entity_pos=demo.entity_pos[t], entity_quat=demo.entity_quat[t])
+    kw = dict(joint_pos=demo.joint_pos[t], entity_pos=demo.entity_pos[t] + [0, 0, 5.0], entity_quat=demo.entity_quat[t])
     with EgoRenderer(scene.model) as r:
         scene.set_configuration(data, wrist_pos=demo.wrist_pos[t], wrist_quat=demo.wrist_quat[t], **kw)
         uv = scene.project(scene.read_pose(data)["link_pos"]).reshape(-1, 2)

@@ -210,14 +210,17 @@ def frame_quat(x, z) -> np.ndarray:
     return mat_to_quat(np.stack([x, np.cross(z, x), z], axis=1))
 
 
-def edge_grasp(s: DemoScript, plate: EntitySpec, rng: np.random.Generator) -> None:
+def edge_grasp(
+    s: DemoScript, plate: EntitySpec, rng: np.random.Generator, *, lean: tuple[float, float] = (0.5, 0.75)
+) -> None:
     """Left hand on a thin plate's +y edge (plate half extents in ``meta``): palm facing the edge,
     fingers along it (towards +x) and curled behind the plate (−z face), thumb on the other face. The
-    plate leans into the curled fingers by 30–45°, so it must lie on them (a horizontal sheet, a
-    tilted board); a hanging sheet needs :func:`pinch_grasp`. Compute it with the plate high in the
-    air: the table is an obstacle of the closure."""
+    plate leans into the curled fingers by ``lean`` rad (default 30–45°), so it must lie on them (a
+    horizontal sheet, a tilted board); a hanging sheet needs :func:`pinch_grasp`. A heavy plate needs
+    a steeper lean (more of its weight on the fingers): a 150–250 g board at 30–45° pivots out of the
+    grip at once. Compute it with the plate high in the air: the table is an obstacle of the closure."""
     a, b, c = plate.meta["half_extents"]
-    beta = uniform(rng, 0.5, 0.75)
+    beta = uniform(rng, *lean)
     cb, sb = np.cos(beta), np.sin(beta)
     plate_axes_in_hand = np.stack([[1, 0, 0], [0, -cb, -sb], [0, sb, -cb]], axis=1)
     r_hand = plate_axes_in_hand.T  # hand axes in plate coordinates (columns)

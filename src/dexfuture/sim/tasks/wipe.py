@@ -162,7 +162,7 @@ def _generate_wipe(scene, entities: list[EntitySpec], rng: np.random.Generator, 
         alpha = uniform(rng, np.deg2rad(20), np.deg2rad(60))
         q_use = _board_quat(yaw, alpha)
         s.place(1, (0.1, 0.1), q_use, z=TABLE_TOP_Z + 0.3)  # grasp computed well above the table
-        edge_grasp(s, board, rng)
+        edge_grasp(s, board, rng, lean=(0.95, 1.05))  # at 0.5–0.75 the board pivots out at frame 0
         board_use = _held_board_pose(s, board, q_use, x_clear + uniform(rng, 0.0, 0.03), uniform(rng, -0.06, -0.02),
                                      uniform(rng, 0.015, 0.035))  # fmt: skip
         q0 = _board_quat(yaw + uniform(rng, -0.1, 0.1), uniform(rng, 0.05, 0.25))
