@@ -68,40 +68,23 @@ def build_parser() -> argparse.ArgumentParser:
     tp.add_argument("--seed", type=int, default=0)
     tp.add_argument("--checkpoint-every", type=int, default=10)
     tp.add_argument("--no-resume", action="store_true")
-    tp.add_argument(
-        "--wrist-action",
-        default="pose",
-        choices=["pose", "force"],
-        help="pose: goal of the impedance wrist drive (default); force: wrist wrench",
-    )
-    tp.add_argument(
-        "--action-base",
-        default="target",
-        choices=["target", "current"],
-        help="what a = 0 means: track the target's next state (default) or hold still",
-    )
-    tp.add_argument(
-        "--thresholds",
-        default="train",
-        choices=["train", "test"],
-        help="failure thresholds that end training episodes: train = test × 1.5 (default), or test",
-    )
+    tp.add_argument("--wrist-action", default="pose", choices=["pose", "force"],
+                    help="pose: goal of the impedance wrist drive (default); force: wrist wrench")
+    tp.add_argument("--action-base", default="target", choices=["target", "current"],
+                    help="what a = 0 means: track the target's next state (default) or hold still")
+    tp.add_argument("--thresholds", default="train", choices=["train", "test"],
+                    help="failure thresholds that end training episodes: train = test × 1.5 (default), or test")
     tp.add_argument("--epochs", type=int, default=5, help="PPO epochs per iteration")
     tp.add_argument("--lr", type=float, default=3e-4, help="initial learning rate (KL-adaptive)")
     tp.add_argument("--kl-target", type=float, default=0.008)
-    tp.add_argument(
-        "--init-log-std",
-        type=float,
-        default=None,
-        help="initial log std of the Gaussian policy, in action units (default: PolicyConfig's, -2)",
-    )
+    tp.add_argument("--init-log-std", type=float, default=None,
+                    help="initial log std of the Gaussian policy, in action units (default: PolicyConfig's, -2)")
     tp.add_argument("--torch-threads", type=int, default=0, help="0 = torch default")
 
     ev = sub.add_parser("eval", help="evaluation").add_subparsers(dest="eval_cmd", required=True)
     ep = ev.add_parser("policy", help="SR, E_t, E_r, E_j, E_ft per task on held-out demos")
-    ep.add_argument(
-        "--ckpt", required=True, help="bundled:NAME, policy folder, checkpoint folder, or run folder (uses latest)"
-    )
+    ep.add_argument("--ckpt", required=True,
+                    help="bundled:NAME, policy folder, checkpoint folder, or run folder (uses latest)")
     ep.add_argument("--data", required=True)
     ep.add_argument("--target", default=None, choices=["demo", "none"], help="default: the one it was trained with")
     _add_tasks_arg(ep)
@@ -121,12 +104,8 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--out", default="runs/main", help="output directory")
     r.add_argument("--per-task", type=int, default=2)
     r.add_argument("--image-size", type=int, default=224)
-    r.add_argument(
-        "--eval-per-task",
-        type=int,
-        default=2,
-        help="held-out demos per task the bundled policies are evaluated on (0 = skip)",
-    )
+    r.add_argument("--eval-per-task", type=int, default=2,
+                   help="held-out demos per task the bundled policies are evaluated on (0 = skip)")
     return parser
 
 

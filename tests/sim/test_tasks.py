@@ -65,24 +65,21 @@ def test_task_renders_hands_in_view(name):
 def test_pinch_pads_face_each_other_and_flexion_closes_them():
     """The fixed thumb-index pinch (shear_paper_b's hanging sheet): distal pads PINCH_GAP apart near
     the tips, and flexing either finger narrows the gap (the env's grasp squeeze presses them in)."""
-    from dexfuture.data.demos.script import DemoScript, Pose
-    from dexfuture.sim.tasks.common import LEFT, preshape
-    from dexfuture.sim.tasks.helpers import PINCH_GAP, PINCH_JOINTS, with_joints
+    from dexfuture.data.demos.script import DemoScript
+    from dexfuture.sim.tasks.common import LEFT
+    from dexfuture.sim.tasks.helpers import PINCH_GAP, pinch_joints, pinch_pads
 
     scene, _ = make_demo("shear_paper_b", 0, scene_config(64))
     s = DemoScript(scene, scene.entities, task="shear_paper_b", seed=0)
-    m, hand = scene.model, scene.hands[LEFT]
-    pads = [int(np.flatnonzero(m.geom_bodyid == m.body(hand.prefix + f).id)[0]) for f in ("thumb3", "index3")]
-    q = with_joints(preshape(curl=0.3, thumb_opposition=1.0), **PINCH_JOINTS)
-    fromto = np.zeros(6)
+    hand = scene.hands[LEFT]
+    q = pinch_joints()
 
     def gap(joints):
-        data = s.posed_data(LEFT, Pose.of([0.0, 0.0, 0.0]), joints)
-        return mujoco.mj_geomDistance(m, data, pads[0], pads[1], 0.1, fromto), data
+        return pinch_pads(s, LEFT, joints)[2]
 
-    g0, data = gap(q)
+    thumb, index, g0, data = pinch_pads(s, LEFT, q)
     assert abs(g0 - PINCH_GAP) < 1e-4  # the joint angles are rounded to 1 mrad
-    for finger, pad in (("thumb", fromto[:3].copy()), ("index", fromto[3:].copy())):
+    for finger, pad in (("thumb", thumb), ("index", index)):
         assert np.linalg.norm(pad - data.site(f"{hand.prefix}{finger}_tip").xpos) < 0.01  # pad, not knuckle
         flex = np.array([float(n.startswith(f"j_{finger}")) for n in hand.dof_names]) * hand.flexion_mask
-        assert gap(q + 0.05 * flex)[0] < g0 - 0.001, finger
+        assert gap(q + 0.05 * flex) < g0 - 0.001, finger

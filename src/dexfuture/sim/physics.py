@@ -28,7 +28,7 @@ from dexfuture.geometry.rotations import quat_conj, quat_mul, quat_rotate, quat_
 from dexfuture.sim.scene import Scene
 
 # rad added to a recorded grasp's flexion angles when it is driven in physics: a grasp recorded at
-# contact presses with zero force (env, PD floor and the demo's grasp settling all use it)
+# contact presses with zero force (the env and the PD floor both use it)
 GRASP_SQUEEZE = 0.15
 
 

@@ -240,6 +240,24 @@ PINCH_JOINTS = dict(index1z=0.892, index2=0.892, index3=0.446, thumb1x=-0.263, t
 PINCH_GAP = 0.0004  # m between the pads: a 1 mm sheet is squeezed 0.3 mm into each
 
 
+def pinch_joints() -> np.ndarray:
+    """The (22,) joint angles of the fixed pinch."""
+    return with_joints(preshape(curl=0.3, thumb_opposition=1.0), **PINCH_JOINTS)
+
+
+def pinch_pads(s: DemoScript, hand: int, joints: np.ndarray) -> tuple[np.ndarray, np.ndarray, float, mujoco.MjData]:
+    """Closest points of the thumb and index distal pads (hand frame, m) with the fingers at
+    ``joints``, their signed gap (m, < 0 when they overlap) and the posed data (wrist at the origin:
+    hand frame = world)."""
+    m = s.scene.model
+    prefix = s.scene.hands[hand].prefix
+    data = s.posed_data(hand, Pose.of([0.0, 0.0, 0.0]), joints)
+    thumb, index = (int(np.flatnonzero(m.geom_bodyid == data.body(prefix + f).id)[0]) for f in ("thumb3", "index3"))
+    fromto = np.zeros(6)
+    gap = mujoco.mj_geomDistance(m, data, thumb, index, 0.1, fromto)
+    return fromto[:3], fromto[3:], gap, data
+
+
 def pinch_grasp(s: DemoScript, plate: EntitySpec, rng: np.random.Generator, hand: int = LEFT) -> None:
     """``hand`` pinches a thin plate near its +y edge between the thumb and index pads, the pads
     opposite each other across the plate. A hanging sheet is held by friction alone: the two contacts
@@ -250,16 +268,11 @@ def pinch_grasp(s: DemoScript, plate: EntitySpec, rng: np.random.Generator, hand
     within 5 % of the edge's middle (the centre of mass hangs under it: a two-pad pinch has little
     torsional grip), the hand turned up to ±0.3 rad about the pinch axis."""
     a, b, _ = plate.meta["half_extents"]
-    m = s.scene.model
-    h = s.scene.hands[hand]
-    pinch = with_joints(preshape(curl=0.3, thumb_opposition=1.0), **PINCH_JOINTS)
-    data = s.posed_data(hand, Pose.of([0.0, 0.0, 0.0]), pinch)  # hand frame = world
-    pads = [int(np.flatnonzero(m.geom_bodyid == data.body(h.prefix + f).id)[0]) for f in ("thumb3", "index3")]
-    mujoco.mj_geomDistance(m, data, pads[0], pads[1], 0.1, _GEOM_FROMTO)
-    thumb_pad, index_pad = _GEOM_FROMTO[:3].copy(), _GEOM_FROMTO[3:].copy()
+    pinch = pinch_joints()
+    thumb_pad, index_pad, _, data = pinch_pads(s, hand, pinch)
     mid = 0.5 * (thumb_pad + index_pad)
     z = (index_pad - thumb_pad) / np.linalg.norm(index_pad - thumb_pad)  # across the plate
-    to_palm = data.site(h.prefix + "palm_center").xpos - mid
+    to_palm = data.site(s.scene.hands[hand].prefix + "palm_center").xpos - mid
     y = to_palm - (to_palm @ z) * z
     y /= np.linalg.norm(y)
     roll = uniform(rng, -0.3, 0.3)
