@@ -74,6 +74,10 @@ def build_parser() -> argparse.ArgumentParser:
                     help="what a = 0 means: track the target's next state (default) or hold still")
     tp.add_argument("--thresholds", default="train", choices=["train", "test"],
                     help="failure thresholds that end training episodes: train = test × 1.5 (default), or test")
+    tp.add_argument("--first-frame-start", type=float, default=0.0,
+                    help="probability that a training episode starts at frame 0 instead of a random frame")
+    tp.add_argument("--task-sampling", default="uniform", choices=["uniform", "failure"],
+                    help="new training episodes: uniform over demos, or tasks weighted by recent failure rate")
     tp.add_argument("--epochs", type=int, default=5, help="PPO epochs per iteration")
     tp.add_argument("--lr", type=float, default=3e-4, help="initial learning rate (KL-adaptive)")
     tp.add_argument("--kl-target", type=float, default=0.008)
@@ -216,7 +220,9 @@ def _cmd_train_policy(args) -> None:
         tasks=tuple(resolve_tasks(args.tasks)) if args.tasks != "all" else (), iterations=args.iterations,
         horizon=args.horizon, num_envs=args.num_envs, seed=args.seed, checkpoint_every=args.checkpoint_every,
         ppo=PPOHyperParams(minibatch=args.minibatch, epochs=args.epochs, lr=args.lr, kl_target=args.kl_target),
-        env={"wrist_action": args.wrist_action, "action_base": args.action_base, "thresholds": args.thresholds},
+        env={"wrist_action": args.wrist_action, "action_base": args.action_base, "thresholds": args.thresholds,
+             **({"first_frame_start": args.first_frame_start} if args.first_frame_start else {}),
+             **({"task_sampling": args.task_sampling} if args.task_sampling != "uniform" else {})},
         torch_threads=args.torch_threads,
         policy={} if args.init_log_std is None else {"init_log_std": args.init_log_std},
     )  # fmt: skip

@@ -47,8 +47,10 @@ def test_env_contract_every_task(suite_dataset):
 
 
 def _train(data, out, iterations, resume=True):
+    # failure-weighted task sampling and frame-0 starts: their state (per-task success) must resume too
     cfg = TrainConfig(data=str(data), out=str(out), arch="mlp", num_envs=4, horizon=8, iterations=iterations,
-                      checkpoint_every=2, split="all", seed=3, ppo=PPOHyperParams(minibatch=16, epochs=2))  # fmt: skip
+                      checkpoint_every=2, split="all", seed=3, ppo=PPOHyperParams(minibatch=16, epochs=2),
+                      env={"task_sampling": "failure", "first_frame_start": 0.3})  # fmt: skip
     return PPORunner(cfg, resume=resume).train(progress=False)
 
 
@@ -60,8 +62,44 @@ def test_resume_continues_identically(suite_dataset, tmp_path):
     for a, b in zip(straight[2:], resumed):
         for key in ("reward/total", "policy_loss", "value_loss", "approx_kl", "lr"):
             assert a[key] == b[key], key
+        assert {k: v for k, v in a.items() if k.startswith("task_prob/")} == {
+            k: v for k, v in b.items() if k.startswith("task_prob/")}
+    assert any(k.startswith("task_prob/") for k in resumed[-1])
     lines = (tmp_path / "b" / "metrics.jsonl").read_text().splitlines()
     assert len(lines) == 4 and "reward/entity_pos" in json.loads(lines[-1])
+
+
+def test_failure_weighted_task_sampling_and_frame0_starts(suite_dataset):
+    ds = DemoDataset(suite_dataset)
+    episodes = load_episodes(ds)
+    cfg = EnvConfig(num_envs=1, random_start=True, task_sampling="failure", first_frame_start=0.25, seed=5)
+    env = TrackingEnv(episodes, cfg)
+    env.task_success[:] = 1.0
+    env.task_success[env.tasks.index("stir_bowl")] = 0.0  # the one failing task gets (1 + floor) / (n·floor + 1)
+    probs = env.task_sampling_probs()
+    floor = cfg.failure_floor
+    assert probs["stir_bowl"] == pytest.approx((1 + floor) / (len(env.tasks) * floor + 1))
+    assert sum(probs.values()) == pytest.approx(1.0)
+    drawn = [episodes[env._sample_episode()].task for _ in range(4000)]
+    assert drawn.count("stir_bowl") / len(drawn) == pytest.approx(probs["stir_bowl"], abs=0.03)
+    starts = []
+    for _ in range(200):
+        env._reset_envs(np.array([0]))
+        starts.append(int(env.start_frame[0]))
+    frac0 = np.mean(np.array(starts) == 0)
+    assert 0.15 < frac0 < 0.35, frac0  # 0.25 asked; uniform starts alone land on frame 0 < 1 % of the time
+    # finished episodes move their task's running success rate toward 0 / 1
+    env.task_success[:] = 0.5
+    before = env.task_success.copy()
+    for _ in range(40):
+        env.step(np.ones((1, ACTION_DIM)))  # a saturated action fails fast
+    done_tasks = {row["task"] for row in env.completed}
+    assert done_tasks and any(env.task_success[env.tasks.index(t)] < before[env.tasks.index(t)] for t in done_tasks)
+    with pytest.raises(ValueError, match="task_sampling"):
+        EnvConfig(task_sampling="hard")
+    with pytest.raises(ValueError, match="first_frame_start"):
+        EnvConfig(first_frame_start=1.5)
+    env.close()
 
 
 def test_pose_mode_wrist_holds_still(suite_dataset):

@@ -52,6 +52,12 @@ class EnvConfig:
     num_envs: int = 8
     random_start: bool = False  # training option: start at a random reference state
     start_margin: int = 40  # a random start leaves at least this many frames of reference
+    first_frame_start: float = 0.0  # with random_start: probability that a reset starts at frame 0 anyway
+    #                                 (evaluation starts there; uniform starts hit it 1 / (T - margin) of the time)
+    task_sampling: str = "uniform"  # new episode: "uniform" over episodes, or "failure": task ∝ its recent
+    #                                 failure rate + failure_floor, then uniform within the task
+    failure_floor: float = 0.25
+    failure_ema: float = 0.02  # weight of each finished episode in its task's running success rate
     lookahead: int = 1  # target = reference frame t + lookahead
     ema: float = 0.6  # weight of the new action in the exponential moving average
     # what an action of 0 means: "target" = go to the target's next wrist pose and joint angles (the action
@@ -75,10 +81,16 @@ class EnvConfig:
 
     def __post_init__(self) -> None:
         choices = {"action_base": ("target", "current"), "wrist_action": ("pose", "force"),
+                   "task_sampling": ("uniform", "failure"),
                    "joint_action": ("delta", "absolute")}  # fmt: skip
         for name, allowed in choices.items():
             if getattr(self, name) not in allowed:
                 raise ValueError(f"EnvConfig.{name} must be one of {allowed}, got {getattr(self, name)!r}")
+        if not 0.0 <= self.first_frame_start <= 1.0:
+            raise ValueError(f"EnvConfig.first_frame_start must be in [0, 1], got {self.first_frame_start}")
+        if self.failure_floor <= 0.0 or not 0.0 < self.failure_ema <= 1.0:
+            raise ValueError(f"EnvConfig.failure_floor must be > 0 and failure_ema in (0, 1], "
+                             f"got {self.failure_floor}, {self.failure_ema}")  # fmt: skip
 
     @property
     def scene_config(self) -> SceneConfig:
@@ -150,6 +162,9 @@ class TrackingEnv:
         self._squeeze = config.grasp_squeeze * np.stack([h.flexion_mask for h in self.hands])  # (2, 22) rad
         self._target_ref: Reference | None = None  # the target source's reference at frame + lookahead
         self.completed: list[dict] = []  # metrics rows of finished episodes (drained by the caller)
+        self.tasks = sorted({ep.task for ep in self.episodes})
+        self._episodes_of_task = {t: np.flatnonzero([ep.task == t for ep in self.episodes]) for t in self.tasks}
+        self.task_success = np.full(len(self.tasks), 0.5)  # running success rate per task (failure sampling)
 
     # ---- episodes and scenes ------------------------------------------------------------------
     def _scene(self, episode: int) -> Scene:
@@ -180,13 +195,15 @@ class TrackingEnv:
     def _reset_envs(self, ids: np.ndarray, new_episode: bool = True) -> None:
         for i in ids:
             if new_episode:
-                self.episode_of_env[i] = self.rng.integers(0, len(self.episodes))
+                self.episode_of_env[i] = self._sample_episode()
             ep = self.episodes[int(self.episode_of_env[i])]
             scene = self._scene(int(self.episode_of_env[i]))
             data = self.sim.replace(int(i), scene)
             start = 0
             if self.config.random_start and ep.length > self.config.start_margin + 1:
                 start = int(self.rng.integers(0, ep.length - self.config.start_margin))
+                if self.config.first_frame_start > 0 and self.rng.random() < self.config.first_frame_start:
+                    start = 0
             self._set_reference_state(scene, data, ep.frames, start)
             self.frame[i] = start
             self.start_frame[i] = start
@@ -199,6 +216,21 @@ class TrackingEnv:
             self.joint_targets[i] = np.clip(ep.frames["joint_pos"][start] + self._squeeze, self._lo, self._hi)
         self.metrics.reset(np.isin(np.arange(self.num_envs), ids))
         self.target_source.reset(self, np.asarray(ids))
+
+    def _sample_episode(self) -> int:
+        if self.config.task_sampling == "uniform":
+            return int(self.rng.integers(0, len(self.episodes)))
+        weight = 1.0 - self.task_success + self.config.failure_floor
+        task = int(self.rng.choice(len(self.tasks), p=weight / weight.sum()))
+        members = self._episodes_of_task[self.tasks[task]]
+        return int(members[self.rng.integers(0, len(members))])
+
+    def task_sampling_probs(self) -> dict[str, float]:
+        """Probability that a new episode is of each task (for logs)."""
+        if self.config.task_sampling == "uniform":
+            return {t: len(self._episodes_of_task[t]) / len(self.episodes) for t in self.tasks}
+        weight = 1.0 - self.task_success + self.config.failure_floor
+        return dict(zip(self.tasks, (weight / weight.sum()).tolist()))
 
     @staticmethod
     def _set_reference_state(scene: Scene, data: mujoco.MjData, frames: Mapping, t: int) -> None:
@@ -351,6 +383,8 @@ class TrackingEnv:
                 row = dict(rows[i], task=ep.task, episode=ep.index, env=int(i), unstable=bool(unstable[i]))
                 row["success"] = bool(succeeded[i])
                 self.completed.append(row)
+                k = self.tasks.index(ep.task)
+                self.task_success[k] += self.config.failure_ema * (float(succeeded[i]) - self.task_success[k])
             self._reset_envs(ids)
             fresh = self._observe()
             obs = {k: np.where(done[:, None], fresh[k], v) for k, v in obs.items()}
@@ -372,7 +406,7 @@ class TrackingEnv:
             "episode_of_env": self.episode_of_env.copy(), "frame": self.frame.copy(),
             "start_frame": self.start_frame.copy(), "steps": self.steps.copy(),
             "smoothed": self.smoothed.copy(), "prev_action": self.prev_action.copy(),
-            "joint_targets": self.joint_targets.copy(),
+            "joint_targets": self.joint_targets.copy(), "task_success": self.task_success.copy(),
             "metrics": {"steps": m.steps.copy(), "failed_at": m.failed_at.copy(),
                         "sums": {k: v.copy() for k, v in m._sums.items()}},
             "physics": physics,
@@ -384,6 +418,8 @@ class TrackingEnv:
         self.rng.bit_generator.state = state["rng"]
         for name in ("episode_of_env", "frame", "start_frame", "steps", "smoothed", "prev_action", "joint_targets"):
             setattr(self, name, np.array(state[name], copy=True))
+        if "task_success" in state:  # absent from checkpoints written before failure-weighted sampling
+            self.task_success = np.array(state["task_success"], copy=True)
         self.metrics.steps = np.array(state["metrics"]["steps"], copy=True)
         self.metrics.failed_at = np.array(state["metrics"]["failed_at"], copy=True)
         self.metrics._sums = {k: np.array(v, copy=True) for k, v in state["metrics"]["sums"].items()}

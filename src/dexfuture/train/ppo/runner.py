@@ -8,6 +8,7 @@ Run folder layout::
       tb/                    TensorBoard events (if tensorboard is installed)
       checkpoints/iter_000010/   policy/ (config.json + model.safetensors + tracking.json) + training_state.pt
       latest -> checkpoints/iter_XXXXXX (a text file naming it)
+      resumes.jsonl          one line per resume: iteration, git commit, the config it went on with
 """
 
 from __future__ import annotations
@@ -114,6 +115,10 @@ class PPORunner:
         latest = self.run / "latest"
         if resume and latest.exists():
             self._load(self.run / latest.read_text().strip())
+            # the config may differ from config.json (new data, new options): keep a record of each resume
+            with open(self.run / "resumes.jsonl", "a") as f:
+                row = {"iteration": self.iteration, "git_commit": _git_commit(), "config": asdict(config)}
+                f.write(json.dumps(row, default=list) + "\n")
         else:
             self.run.mkdir(parents=True, exist_ok=True)
             cfg = asdict(config)
@@ -227,6 +232,10 @@ class PPORunner:
                 if done:
                     s = summarize(done)
                     stats.update({f"episode/{k}": v for k, v in s.items()})
+                    for task in sorted({row["task"] for row in done}):
+                        stats[f"episode_SR/{task}"] = summarize([r for r in done if r["task"] == task])["SR"]
+                if self.env.config.task_sampling != "uniform":
+                    stats.update({f"task_prob/{k}": v for k, v in self.env.task_sampling_probs().items()})
                 dt = time.perf_counter() - t0
                 stats.update(iteration=self.iteration, env_steps=self.env_steps,
                              steps_per_s=self.config.horizon * self.env.num_envs / dt,
