@@ -221,8 +221,7 @@ def _cmd_train_policy(args) -> None:
         horizon=args.horizon, num_envs=args.num_envs, seed=args.seed, checkpoint_every=args.checkpoint_every,
         ppo=PPOHyperParams(minibatch=args.minibatch, epochs=args.epochs, lr=args.lr, kl_target=args.kl_target),
         env={"wrist_action": args.wrist_action, "action_base": args.action_base, "thresholds": args.thresholds,
-             **({"first_frame_start": args.first_frame_start} if args.first_frame_start else {}),
-             **({"task_sampling": args.task_sampling} if args.task_sampling != "uniform" else {})},
+             "first_frame_start": args.first_frame_start, "task_sampling": args.task_sampling},
         torch_threads=args.torch_threads,
         policy={} if args.init_log_std is None else {"init_log_std": args.init_log_std},
     )  # fmt: skip

@@ -163,7 +163,7 @@ class TrackingEnv:
         self._target_ref: Reference | None = None  # the target source's reference at frame + lookahead
         self.completed: list[dict] = []  # metrics rows of finished episodes (drained by the caller)
         self.tasks = sorted({ep.task for ep in self.episodes})
-        self._episodes_of_task = {t: np.flatnonzero([ep.task == t for ep in self.episodes]) for t in self.tasks}
+        self._task_of_episode = np.array([self.tasks.index(ep.task) for ep in self.episodes])
         self.task_success = np.full(len(self.tasks), 0.5)  # running success rate per task (failure sampling)
 
     # ---- episodes and scenes ------------------------------------------------------------------
@@ -217,20 +217,23 @@ class TrackingEnv:
         self.metrics.reset(np.isin(np.arange(self.num_envs), ids))
         self.target_source.reset(self, np.asarray(ids))
 
-    def _sample_episode(self) -> int:
+    def _task_probs(self) -> np.ndarray:
+        """(num_tasks,) probability that a new episode is of each task."""
         if self.config.task_sampling == "uniform":
-            return int(self.rng.integers(0, len(self.episodes)))
+            return np.bincount(self._task_of_episode, minlength=len(self.tasks)) / len(self.episodes)
         weight = 1.0 - self.task_success + self.config.failure_floor
-        task = int(self.rng.choice(len(self.tasks), p=weight / weight.sum()))
-        members = self._episodes_of_task[self.tasks[task]]
-        return int(members[self.rng.integers(0, len(members))])
+        return weight / weight.sum()
 
     def task_sampling_probs(self) -> dict[str, float]:
         """Probability that a new episode is of each task (for logs)."""
+        return dict(zip(self.tasks, self._task_probs().tolist()))
+
+    def _sample_episode(self) -> int:
         if self.config.task_sampling == "uniform":
-            return {t: len(self._episodes_of_task[t]) / len(self.episodes) for t in self.tasks}
-        weight = 1.0 - self.task_success + self.config.failure_floor
-        return dict(zip(self.tasks, (weight / weight.sum()).tolist()))
+            return int(self.rng.integers(0, len(self.episodes)))
+        task = self.rng.choice(len(self.tasks), p=self._task_probs())
+        members = np.flatnonzero(self._task_of_episode == task)
+        return int(members[self.rng.integers(0, len(members))])
 
     @staticmethod
     def _set_reference_state(scene: Scene, data: mujoco.MjData, frames: Mapping, t: int) -> None:
@@ -383,7 +386,7 @@ class TrackingEnv:
                 row = dict(rows[i], task=ep.task, episode=ep.index, env=int(i), unstable=bool(unstable[i]))
                 row["success"] = bool(succeeded[i])
                 self.completed.append(row)
-                k = self.tasks.index(ep.task)
+                k = self._task_of_episode[int(self.episode_of_env[i])]
                 self.task_success[k] += self.config.failure_ema * (float(succeeded[i]) - self.task_success[k])
             self._reset_envs(ids)
             fresh = self._observe()
