@@ -8,7 +8,15 @@ from dexfuture.data.demos.base import record_demo
 from dexfuture.data.demos.generate import make_demo, scene_config
 from dexfuture.eval.floor import live_state, replay_pd
 from dexfuture.geometry.rotations import quat_mul
-from dexfuture.sim.physics import BatchedSim, apply_controls, sync_kinematics, wrist_pd_wrench
+from dexfuture.sim.physics import (
+    GRASP_SQUEEZE,
+    BatchedSim,
+    apply_controls,
+    control_step,
+    settle_grasp,
+    sync_kinematics,
+    wrist_pd_wrench,
+)  # fmt: skip
 
 
 def test_floor_replay_gives_finite_metrics():
@@ -120,3 +128,49 @@ def test_batched_sim_drives_impedance_goals():
     with pytest.raises(ValueError, match="exactly one"):
         sim.step(fingers)
     sim.close()
+
+
+def _held_start(settle_steps: int):
+    """shear_paper_b seed 2 at frame 0 (scissors and hanging sheet both in hand), settled or not."""
+    cfg = replace(scene_config(64), grasp_settle_steps=settle_steps)
+    scene, demo = make_demo("shear_paper_b", 2, cfg)
+    data = mujoco.MjData(scene.model)
+    scene.set_configuration(
+        data, wrist_pos=demo.wrist_pos[0], wrist_quat=demo.wrist_quat[0], joint_pos=demo.joint_pos[0],
+        entity_pos=demo.entity_pos[0], entity_quat=demo.entity_quat[0],
+    )  # fmt: skip
+    squeeze = GRASP_SQUEEZE * np.stack([h.flexion_mask for h in scene.hands])
+    fingers = demo.joint_pos[0] + squeeze
+    written = data.qpos.copy()
+    settle_grasp(scene, data, fingers, settle_steps)
+    return scene, demo, data, fingers, written
+
+
+def _grip_force(scene, data, slot: int) -> float:
+    """Total normal contact force (N) between the hands and the entity in ``slot``."""
+    ent = set(scene.entity_geoms(slot).tolist())
+    total, f = 0.0, np.zeros(6)
+    for i, c in enumerate(data.contact[: data.ncon]):
+        if (c.geom1 in ent) != (c.geom2 in ent):
+            mujoco.mj_contactForce(scene.model, data, i, f)
+            total += abs(f[0])
+    return total
+
+
+def test_settle_grasp_preloads_held_tools_without_moving_them():
+    scene, demo, data, fingers, written = _held_start(24)
+    held = [slice(a, a + 7) for a in (*scene.wrist_qpos_adr, *scene.entity_qpos_adr)]
+    for s in held:  # palms and entities exactly where the frame put them, at rest
+        np.testing.assert_array_equal(data.qpos[s], written[s])
+    assert np.all(data.qvel == 0.0)
+    _, _, raw, _, _ = _held_start(0)
+    # the settled grasps carry load; the kinematic ones touch with (almost) no force
+    for slot in (0, 1):
+        assert _grip_force(scene, data, slot) > 0.2 > _grip_force(scene, raw, slot), slot
+    # and the tools move less over the first control steps (zero-residual fingers, wrists at the reference)
+    drops = []
+    for d in (data, raw):
+        for _ in range(8):
+            control_step(scene, d, fingers, wrist_goal=(demo.wrist_pos[0], demo.wrist_quat[0]))
+        drops.append(np.linalg.norm(d.xpos[scene.entity_body_ids] - demo.entity_pos[0], axis=-1))
+    assert np.all(drops[0] < 0.8 * drops[1]), drops  # measured: scissors 4.5 vs 12.7 mm, sheet 10.4 vs 14.1 mm

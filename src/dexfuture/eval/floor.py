@@ -24,6 +24,7 @@ from dexfuture.sim.physics import (
     apply_controls,
     control_step,
     is_unstable,
+    settle_grasp,
     sync_kinematics,
     wrist_pd_wrench,
 )  # fmt: skip
@@ -66,10 +67,12 @@ def replay_pd(frames: Mapping[str, np.ndarray], meta: Mapping, config: FloorConf
         entity_pos=frames["entity_pos"][0, :n_ent],
         entity_quat=frames["entity_quat"][0, :n_ent],
     )
+    squeeze = config.grasp_squeeze * np.stack([h.flexion_mask for h in scene.hands])
+    lo, hi = (np.stack([getattr(h, k) for h in scene.hands]) for k in ("dof_lower", "dof_upper"))
+    settle_grasp(scene, data, np.clip(frames["joint_pos"][0] + squeeze, lo, hi), scene.config.grasp_settle_steps)
     metrics = EpisodeMetrics(1, config.thresholds)
     unstable = False
     reached = 0
-    squeeze = config.grasp_squeeze * np.stack([h.flexion_mask for h in scene.hands])
     impedance = scene.wrist_goal_mocap_ids is not None
     for t in range(1, t_len):
         r = ref.index(t)

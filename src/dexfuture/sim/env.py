@@ -35,7 +35,14 @@ from dexfuture.control.target_sources import DemoTargets, TargetSource
 from dexfuture.geometry.rotations import axis_angle_to_quat, quat_mul, wxyz_to_xyzw
 from dexfuture.metrics import EpisodeMetrics, FailureThresholds, tracking_errors
 from dexfuture.sim.entities import EntitySpec
-from dexfuture.sim.physics import GRASP_SQUEEZE, BatchedSim, drive_wrench, is_unstable, sync_kinematics
+from dexfuture.sim.physics import (
+    GRASP_SQUEEZE,
+    BatchedSim,
+    drive_wrench,
+    is_unstable,
+    settle_grasp,
+    sync_kinematics,
+)  # fmt: skip
 from dexfuture.sim.reward import RewardConfig, reward_terms
 from dexfuture.sim.scene import HAND_ENTITY_SLOT, TABLE_TOP_Z, Scene, SceneConfig
 from dexfuture.targets import TARGET_DIM, LiveState, Reference, TargetBuilder
@@ -204,7 +211,8 @@ class TrackingEnv:
                 start = int(self.rng.integers(0, ep.length - self.config.start_margin))
                 if self.config.first_frame_start > 0 and self.rng.random() < self.config.first_frame_start:
                     start = 0
-            self._set_reference_state(scene, data, ep.frames, start)
+            self.joint_targets[i] = np.clip(ep.frames["joint_pos"][start] + self._squeeze, self._lo, self._hi)
+            self._set_reference_state(scene, data, ep.frames, start, self.joint_targets[i])
             self.frame[i] = start
             self.start_frame[i] = start
             self.steps[i] = 0
@@ -213,7 +221,6 @@ class TrackingEnv:
                 a[:, 6:] = 2 * (ep.frames["joint_pos"][start] - self._lo) / (self._hi - self._lo) - 1
             self.smoothed[i] = a.reshape(-1)
             self.prev_action[i] = self.smoothed[i]
-            self.joint_targets[i] = np.clip(ep.frames["joint_pos"][start] + self._squeeze, self._lo, self._hi)
         self.metrics.reset(np.isin(np.arange(self.num_envs), ids))
         self.target_source.reset(self, np.asarray(ids))
 
@@ -236,13 +243,18 @@ class TrackingEnv:
         return int(members[self.rng.integers(0, len(members))])
 
     @staticmethod
-    def _set_reference_state(scene: Scene, data: mujoco.MjData, frames: Mapping, t: int) -> None:
+    def _set_reference_state(
+        scene: Scene, data: mujoco.MjData, frames: Mapping, t: int, finger_targets: np.ndarray
+    ) -> None:
+        """Reference frame ``t`` as the sim state: pose, grasps settled onto ``finger_targets`` (2, 22)
+        rad (:func:`settle_grasp`), then the reference velocities."""
         n = scene.num_entities
         scene.set_configuration(
             data, wrist_pos=frames["wrist_pos"][t], wrist_quat=frames["wrist_quat"][t],
             joint_pos=frames["joint_pos"][t], entity_pos=frames["entity_pos"][t, :n],
             entity_quat=frames["entity_quat"][t, :n], forward=False,
         )  # fmt: skip
+        settle_grasp(scene, data, finger_targets, scene.config.grasp_settle_steps)
         # start with the reference velocities (zero at frame 0 of a demo)
         for h in range(2):
             a = scene.wrist_dof_adr[h]
@@ -255,7 +267,7 @@ class TrackingEnv:
             data.qvel[a : a + 3] = frames["entity_lin_vel"][t, e]
             rot = data.xmat[scene.entity_body_ids[e]].reshape(3, 3)
             data.qvel[a + 3 : a + 6] = rot.T @ frames["entity_ang_vel"][t, e]
-        data.ctrl[scene.actuator_ids.reshape(-1)] = frames["joint_pos"][t].reshape(-1)
+        data.ctrl[scene.actuator_ids.reshape(-1)] = np.asarray(finger_targets).reshape(-1)
         mujoco.mj_forward(scene.model, data)
 
     # ---- state --------------------------------------------------------------------------------

@@ -60,6 +60,30 @@ def control_step(
 _NO_WRENCH = np.zeros((2, 6))
 
 
+def settle_grasp(scene: Scene, data: mujoco.MjData, finger_targets: np.ndarray, physics_steps: int) -> None:
+    """Pre-load the grasps of a pose just written kinematically (``Scene.set_configuration``).
+
+    A recorded grasp touches its tool with zero force, so from rest the tool starts falling while the
+    finger PD builds up the squeeze. Here the fingers close on ``finger_targets`` (2, 22) rad for
+    ``physics_steps`` physics steps while both palms and every entity are held at the written pose
+    (their free joints reset after each step): the fingers stop where contact balances the PD, and
+    the tool starts held. Afterwards all velocities are zero and kinematics are current; the caller
+    sets the start velocities."""
+    if physics_steps <= 0:
+        return
+    held = [slice(a, a + 7) for a in (*scene.wrist_qpos_adr, *scene.entity_qpos_adr)]
+    held_dofs = np.concatenate([np.arange(a, a + 6) for a in (*scene.wrist_dof_adr, *scene.entity_dof_adr)])
+    pose = data.qpos.copy()
+    data.ctrl[scene.actuator_ids.reshape(-1)] = np.asarray(finger_targets).reshape(-1)
+    for _ in range(physics_steps):
+        mujoco.mj_step(scene.model, data)
+        for s in held:
+            data.qpos[s] = pose[s]
+        data.qvel[held_dofs] = 0.0
+    data.qvel[:] = 0.0
+    mujoco.mj_forward(scene.model, data)
+
+
 @dataclass(frozen=True)
 class WristPDGains:
     """Critically-damped-ish PD on the wrist pose; gains sized for a 0.3 kg hand holding ≤ 0.3 kg."""

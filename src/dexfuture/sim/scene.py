@@ -44,6 +44,10 @@ class SceneConfig:
     # hand; "wrench" = a free palm moved only by ``xfrc_applied`` (the DESIGN's wrist force/torque)
     wrist_drive: str = "impedance"
     wrist_time_constant: float = 0.02  # s, weld solref: stiffness of the impedance drive
+    # physics steps that a kinematically written start pose is settled for (palms and entities held in
+    # place while the fingers close on their targets), so a grasp starts with its contact force; without
+    # it a tool held in the air at frame 0 falls before the squeeze builds up (0 = no settling)
+    grasp_settle_steps: int = 24
     extra: dict = field(default_factory=dict, compare=False)
 
     @property
