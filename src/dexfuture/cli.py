@@ -81,6 +81,8 @@ def build_parser() -> argparse.ArgumentParser:
     tp.add_argument("--epochs", type=int, default=5, help="PPO epochs per iteration")
     tp.add_argument("--lr", type=float, default=3e-4, help="initial learning rate (KL-adaptive)")
     tp.add_argument("--kl-target", type=float, default=0.008)
+    tp.add_argument("--max-log-std", type=float, default=None,
+                    help="ceiling on the policy's log std, kept after every update (fine-tuning with less noise)")
     tp.add_argument("--init-log-std", type=float, default=None,
                     help="initial log std of the Gaussian policy, in action units (default: PolicyConfig's, -2)")
     tp.add_argument("--torch-threads", type=int, default=0, help="0 = torch default")
@@ -223,6 +225,7 @@ def _cmd_train_policy(args) -> None:
         env={"wrist_action": args.wrist_action, "action_base": args.action_base, "thresholds": args.thresholds,
              "first_frame_start": args.first_frame_start, "task_sampling": args.task_sampling},
         torch_threads=args.torch_threads,
+        max_log_std=args.max_log_std,
         policy={} if args.init_log_std is None else {"init_log_std": args.init_log_std},
     )  # fmt: skip
     runner = PPORunner(cfg, resume=not args.no_resume)

@@ -8,6 +8,7 @@ import pytest
 from dexfuture.control.target_sources import make_target_source
 from dexfuture.data.dataset import DatasetWriter, DemoDataset
 from dexfuture.data.demos.generate import iter_demos
+from dexfuture.models.policy import load_policy
 from dexfuture.sim.entities import NUM_ANCHORS
 from dexfuture.sim.env import ACTION_DIM, OBS_DIMS, EnvConfig, TrackingEnv, load_episodes
 from dexfuture.sim.tasks import registered_tasks
@@ -46,11 +47,13 @@ def test_env_contract_every_task(suite_dataset):
         env.close()
 
 
-def _train(data, out, iterations, resume=True):
-    # failure-weighted task sampling and frame-0 starts: their state (per-task success) must resume too
+def _train(data, out, iterations, resume=True, max_log_std=-2.05):
+    # failure-weighted task sampling and frame-0 starts: their state (per-task success) must resume too;
+    # the log-std ceiling (below the initial -2) is applied at start, after each update and on resume
     cfg = TrainConfig(data=str(data), out=str(out), arch="mlp", num_envs=4, horizon=8, iterations=iterations,
                       checkpoint_every=2, split="all", seed=3, ppo=PPOHyperParams(minibatch=16, epochs=2),
-                      env={"task_sampling": "failure", "first_frame_start": 0.3})  # fmt: skip
+                      env={"task_sampling": "failure", "first_frame_start": 0.3},
+                      max_log_std=max_log_std)  # fmt: skip
     return PPORunner(cfg, resume=resume).train(progress=False)
 
 
@@ -67,6 +70,16 @@ def test_resume_continues_identically(suite_dataset, tmp_path):
     assert any(k.startswith("task_prob/") for k in resumed[-1])
     lines = (tmp_path / "b" / "metrics.jsonl").read_text().splitlines()
     assert len(lines) == 4 and "reward/entity_pos" in json.loads(lines[-1])
+
+
+def test_max_log_std_lowers_the_noise_of_a_resumed_run(suite_dataset, tmp_path):
+    first = _train(suite_dataset, tmp_path / "r", 2, max_log_std=None)
+    assert all(r["action_std"] > np.exp(-2.05) for r in first)  # init -2, no ceiling
+    resumed = _train(suite_dataset, tmp_path / "r", 4, max_log_std=-3.0)
+    assert [r["iteration"] for r in resumed] == [3, 4]
+    assert all(r["action_std"] <= np.exp(-3.0) + 1e-6 for r in resumed)  # the rollouts already ran below it
+    policy = load_policy(tmp_path / "r" / "checkpoints" / "iter_000004" / "policy")
+    assert float(policy.log_std.max()) <= -3.0
 
 
 def test_failure_weighted_task_sampling_and_frame0_starts(suite_dataset):
