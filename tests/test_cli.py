@@ -95,10 +95,12 @@ def test_train_then_eval_policy_cli(tiny_dataset, tmp_path, capsys):
                  "--episodes", "1"]) == 0  # fmt: skip
     assert "target=demo" in capsys.readouterr().out
     table = tmp_path / "compare.md"
+    cmp = tmp_path / "compare"
     assert main(["eval", "compare", "--data", str(tiny_dataset), "--policies", str(moved), "--split", "all",
-                 "--episodes", "1", "--markdown", str(table)]) == 0  # fmt: skip
+                 "--episodes", "1", "--markdown", str(table), "--out", str(cmp), "--no-video"]) == 0  # fmt: skip
     lines = table.read_text().splitlines()
     assert lines[2].startswith("| PD floor | 1 |") and lines[3].startswith("| moved_policy | 1 |")
+    assert (cmp / "moved_policy" / "eval.csv").is_file() and not (cmp / "moved_policy" / "videos").exists()
 
 
 def test_bundled_policies_load_and_act():

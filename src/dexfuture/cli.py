@@ -97,6 +97,7 @@ def build_parser() -> argparse.ArgumentParser:
     ep.add_argument("--split", default="heldout", choices=["train", "heldout", "all"])
     ep.add_argument("--episodes", type=int, default=5, help="episodes per task")
     ep.add_argument("--out", default=None, help="folder for eval.csv and one mp4 per task")
+    ep.add_argument("--no-video", action="store_true", help="with --out: write eval.csv only (rendering is slow)")
 
     ec = ev.add_parser("compare", help="PD floor and several policies on the same held-out demos, one table")
     ec.add_argument("--data", required=True)
@@ -105,6 +106,7 @@ def build_parser() -> argparse.ArgumentParser:
     ec.add_argument("--episodes", type=int, default=5, help="episodes per task")
     ec.add_argument("--out", default=None, help="folder for each policy's eval.csv and videos")
     ec.add_argument("--markdown", default=None, help="write the comparison table here")
+    ec.add_argument("--no-video", action="store_true", help="with --out: write eval.csv files only")
 
     r = sub.add_parser("run", help="main job: demos of every task, contact sheet, video, tracking floor")
     r.add_argument("--out", default="runs/main", help="output directory")
@@ -276,7 +278,8 @@ def _cmd_eval_policy(args) -> list[dict]:
     tasks = None if args.tasks == "all" else args.tasks.split(",")
     episodes = load_episodes(ds, split=None if args.split == "all" else args.split, tasks=tasks)
     cfg = EvalConfig(episodes_per_task=args.episodes, target=target,
-                     video_dir=str(Path(args.out) / "videos") if args.out else None)  # fmt: skip
+                     video_dir=str(Path(args.out) / "videos") if args.out and not getattr(args, "no_video", False)
+                     else None)  # fmt: skip
     rows = evaluate_policy(policy, episodes, cfg, env_config=env_config)
     print(f"policy {pdir} (target={target}), {len(rows)} episodes")
     print(floor_markdown(group_by_task(rows), rows))
@@ -315,7 +318,7 @@ def _run_bundled_policies(out: Path, per_task: int) -> None:
                                      image_size=64, overwrite=True, workers=os.cpu_count() or 1))  # fmt: skip
     _cmd_eval_compare(argparse.Namespace(
         data=str(heldout), policies=",".join(f"bundled:{n}" for n in names), split="heldout", episodes=per_task,
-        out=str(out / "policies"), markdown=str(out / "policies.md"),
+        out=str(out / "policies"), markdown=str(out / "policies.md"), no_video=False,
     ))  # fmt: skip
 
 
@@ -350,7 +353,7 @@ def _cmd_eval_compare(args) -> dict[str, list[dict]]:
         name = _policy_label(spec, taken=results)
         out = str(Path(args.out) / name) if args.out else None
         results[name] = _cmd_eval_policy(ns(ckpt=spec, data=args.data, target=None, tasks="all", split=args.split,
-                                            episodes=args.episodes, out=out))  # fmt: skip
+                                            episodes=args.episodes, out=out, no_video=args.no_video))  # fmt: skip
     table = comparison_markdown({k: summarize(v) for k, v in results.items()}, results)
     if args.markdown:
         Path(args.markdown).parent.mkdir(parents=True, exist_ok=True)
