@@ -223,11 +223,11 @@ def _cmd_train_policy(args) -> None:
         data=args.data, out=args.out, target=args.target, arch=args.arch,
         tasks=tuple(resolve_tasks(args.tasks)) if args.tasks != "all" else (), iterations=args.iterations,
         horizon=args.horizon, num_envs=args.num_envs, seed=args.seed, checkpoint_every=args.checkpoint_every,
-        ppo=PPOHyperParams(minibatch=args.minibatch, epochs=args.epochs, lr=args.lr, kl_target=args.kl_target),
+        ppo=PPOHyperParams(minibatch=args.minibatch, epochs=args.epochs, lr=args.lr, kl_target=args.kl_target,
+                           max_log_std=args.max_log_std),
         env={"wrist_action": args.wrist_action, "action_base": args.action_base, "thresholds": args.thresholds,
              "first_frame_start": args.first_frame_start, "task_sampling": args.task_sampling},
         torch_threads=args.torch_threads,
-        max_log_std=args.max_log_std,
         policy={} if args.init_log_std is None else {"init_log_std": args.init_log_std},
     )  # fmt: skip
     runner = PPORunner(cfg, resume=not args.no_resume)
@@ -278,8 +278,7 @@ def _cmd_eval_policy(args) -> list[dict]:
     tasks = None if args.tasks == "all" else args.tasks.split(",")
     episodes = load_episodes(ds, split=None if args.split == "all" else args.split, tasks=tasks)
     cfg = EvalConfig(episodes_per_task=args.episodes, target=target,
-                     video_dir=str(Path(args.out) / "videos") if args.out and not getattr(args, "no_video", False)
-                     else None)  # fmt: skip
+                     video_dir=str(Path(args.out) / "videos") if args.out and not args.no_video else None)  # fmt: skip
     rows = evaluate_policy(policy, episodes, cfg, env_config=env_config)
     print(f"policy {pdir} (target={target}), {len(rows)} episodes")
     print(floor_markdown(group_by_task(rows), rows))

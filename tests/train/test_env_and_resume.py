@@ -51,9 +51,9 @@ def _train(data, out, iterations, resume=True, max_log_std=-2.05):
     # failure-weighted task sampling and frame-0 starts: their state (per-task success) must resume too;
     # the log-std ceiling (below the initial -2) is applied at start, after each update and on resume
     cfg = TrainConfig(data=str(data), out=str(out), arch="mlp", num_envs=4, horizon=8, iterations=iterations,
-                      checkpoint_every=2, split="all", seed=3, ppo=PPOHyperParams(minibatch=16, epochs=2),
-                      env={"task_sampling": "failure", "first_frame_start": 0.3},
-                      max_log_std=max_log_std)  # fmt: skip
+                      checkpoint_every=2, split="all", seed=3,
+                      ppo=PPOHyperParams(minibatch=16, epochs=2, max_log_std=max_log_std),
+                      env={"task_sampling": "failure", "first_frame_start": 0.3})  # fmt: skip
     return PPORunner(cfg, resume=resume).train(progress=False)
 
 

@@ -67,8 +67,8 @@ def settle_grasp(scene: Scene, data: mujoco.MjData, finger_targets: np.ndarray, 
     finger PD builds up the squeeze. Here the fingers close on ``finger_targets`` (2, 22) rad for
     ``physics_steps`` physics steps while both palms and every entity are held at the written pose
     (their free joints reset after each step): the fingers stop where contact balances the PD, and
-    the tool starts held. Afterwards all velocities are zero and kinematics are current; the caller
-    sets the start velocities."""
+    the tool starts held. Afterwards all velocities are zero and the poses (``xpos``/``xmat``) are
+    current; the caller sets the start velocities and runs ``mj_forward``."""
     if physics_steps <= 0:
         return
     held = [slice(a, a + 7) for a in (*scene.wrist_qpos_adr, *scene.entity_qpos_adr)]
@@ -81,7 +81,7 @@ def settle_grasp(scene: Scene, data: mujoco.MjData, finger_targets: np.ndarray, 
             data.qpos[s] = pose[s]
         data.qvel[held_dofs] = 0.0
     data.qvel[:] = 0.0
-    mujoco.mj_forward(scene.model, data)
+    mujoco.mj_kinematics(scene.model, data)
 
 
 @dataclass(frozen=True)

@@ -25,6 +25,10 @@ class PPOHyperParams:
     lr_min: float = 1e-5
     lr_max: float = 1e-3
     kl_target: float = 0.008  # KL-adaptive schedule: lr ÷1.5 above 2×target, ×1.5 below target/2
+    # ceiling on the policy's learned log std, enforced when PPO takes the policy (a fresh start and every
+    # resume) and after every update; a no-op while the std is below it, so resume stays exact. Lowers the
+    # exploration noise when fine-tuning a policy whose std was set for training from scratch
+    max_log_std: float | None = None
 
 
 class PPO:
@@ -34,6 +38,12 @@ class PPO:
         self.lr = hp.lr
         self.optimizer = torch.optim.Adam(policy.parameters(), lr=hp.lr)
         self.value_norm = RunningNorm(1, clip=1e6)
+        self._cap_log_std()
+
+    def _cap_log_std(self) -> None:
+        if self.hp.max_log_std is not None:
+            with torch.no_grad():
+                self.policy.log_std.clamp_(max=self.hp.max_log_std)
 
     def state_dict(self) -> dict:
         return {"optimizer": self.optimizer.state_dict(), "value_norm": self.value_norm.state_dict(), "lr": self.lr}
@@ -99,6 +109,7 @@ class PPO:
                 stats["value_loss"] += v_loss.item()
                 stats["entropy"] += ent.item()
                 n_mb += 1
+        self._cap_log_std()
         out = {k: v / max(n_mb, 1) for k, v in stats.items()}
         out["approx_kl"] = sum(kls) / len(kls) if kls else 0.0  # KL(rollout ‖ current) before each step
         with torch.no_grad():

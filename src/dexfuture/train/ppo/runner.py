@@ -56,10 +56,6 @@ class TrainConfig:
     policy: dict = field(default_factory=dict)  # PolicyConfig overrides (e.g. ff_dim)
     env: dict = field(default_factory=dict)  # EnvConfig overrides (e.g. wrist_action="pose")
     torch_threads: int = 0
-    # ceiling on the policy's learned log std, enforced after loading and after every update (a no-op
-    # while the std is below it, so resume stays exact): lowers exploration noise when fine-tuning a
-    # policy whose std was set for training from scratch
-    max_log_std: float | None = None
 
 
 def _git_commit() -> str:
@@ -113,7 +109,6 @@ class PPORunner:
         self.generator = torch.Generator().manual_seed(config.seed)
         self.policy = make_policy(PolicyConfig(arch=config.arch, **config.policy))
         self.ppo = PPO(self.policy, config.ppo)
-        self._cap_log_std()
         self.iteration = 0
         self.env_steps = 0
         self.obs = None
@@ -171,13 +166,7 @@ class PPORunner:
         self.obs = state["obs"]
         self.iteration = int(state["iteration"])
         self.env_steps = int(state["env_steps"])
-        self._cap_log_std()
         log.info("resumed from %s (iteration %d)", ckpt, self.iteration)
-
-    def _cap_log_std(self) -> None:
-        if self.config.max_log_std is not None:
-            with torch.no_grad():
-                self.policy.log_std.clamp_(max=self.config.max_log_std)
 
     # ---- one iteration -------------------------------------------------------------------------
     def rollout(self) -> tuple[dict, dict]:
@@ -236,8 +225,6 @@ class PPORunner:
                 batch, stats = self.rollout()
                 t_roll = time.perf_counter() - t0
                 stats.update(self.ppo.update(batch, self.generator))
-                self._cap_log_std()
-                stats["action_std"] = float(self.policy.log_std.detach().exp().mean())  # after the ceiling
                 self.iteration += 1
                 self.env_steps += self.config.horizon * self.env.num_envs
                 done = self.env.completed
