@@ -22,11 +22,11 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from dexfuture.geometry.rotations import quat_angle, quat_conj, quat_mul, quat_normalize
-from dexfuture.sim.hands.base import TIP_ORDER
+from dexfuture.spec.hands import TIP_ORDER
 from dexfuture.targets import LiveState, Reference
 
 if TYPE_CHECKING:
-    from dexfuture.sim.hands import Hand
+    from dexfuture.spec.hands import Hand
 
 GRACE_STEPS = 8
 SUCCESS_MARGIN_STEPS = 4  # success = reaching the end of the reference minus 4 steps

@@ -45,13 +45,8 @@ from dexfuture.sim.physics import (
 )  # fmt: skip
 from dexfuture.sim.reward import RewardConfig, reward_terms
 from dexfuture.sim.scene import HAND_ENTITY_SLOT, TABLE_TOP_Z, Scene, SceneConfig
+from dexfuture.spec.layout import ACTION_DIM, HAND_ACTION_DIM, OBS_DIMS, PRIVILEGED_DIM, PROPRIO_DIM  # noqa: F401
 from dexfuture.targets import TARGET_DIM, LiveState, Reference, TargetBuilder
-
-HAND_ACTION_DIM = 6 + 22
-ACTION_DIM = 2 * HAND_ACTION_DIM
-PROPRIO_DIM = 2 * (22 + 22 + 4 + 3 + 3 + 1 + HAND_ACTION_DIM)
-PRIVILEGED_DIM = 2 * (3 + 4 + 3 + 3 + 1 + 5 + 1)
-OBS_DIMS = {"proprio": PROPRIO_DIM, "target": TARGET_DIM, "privileged": PRIVILEGED_DIM}
 
 
 @dataclass(frozen=True)

@@ -20,7 +20,7 @@ from safetensors.torch import load_file, save_file
 from torch import nn
 
 from dexfuture.models.normalizer import RunningNorm
-from dexfuture.sim.env import ACTION_DIM, OBS_DIMS
+from dexfuture.spec.layout import ACTION_DIM, OBS_DIMS
 
 POLICY_SCHEMA_VERSION = 1
 

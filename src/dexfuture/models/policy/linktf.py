@@ -14,8 +14,8 @@ from torch import nn
 
 from dexfuture.models.layers.blocks import PreNormBlock
 from dexfuture.models.policy.base import ActorCritic, PolicyConfig, register_arch
-from dexfuture.sim.env import PRIVILEGED_DIM, PROPRIO_DIM
-from dexfuture.targets import target_slice
+from dexfuture.spec.layout import PRIVILEGED, PRIVILEGED_DIM, PROPRIO_DIM
+from dexfuture.spec.target_layout import target_slice
 
 CURRENT_BLOCKS = (
     "delta_wrist_pos", "wrist_lin_vel", "delta_wrist_lin_vel", "wrist_quat", "delta_wrist_quat", "wrist_ang_vel",
@@ -24,7 +24,7 @@ CURRENT_BLOCKS = (
 )  # fmt: skip
 LINK_BLOCKS = ("delta_link_pos", "link_vel", "delta_link_vel")
 NUM_LINK_TOKENS = 27
-MASS_INDEX = 13  # entity mass inside each hand's privileged block (see TrackingEnv._observe)
+MASS = PRIVILEGED.index("entity_mass")  # the entity's mass inside each hand's privileged block
 
 
 def _indices(hand: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
@@ -84,7 +84,7 @@ class LinkTransformerPolicy(ActorCritic):
             seq.append(self.cur_proj(target[:, self.cur_idx[h]])[:, None])
             seq.append(self.link_proj(target[:, self.link_idx[h]]))  # (B, 27, d)
         for h in range(2):  # tool (right hand's entity), object (left hand's)
-            ent = torch.cat([target[:, self.bps_idx[h]], priv[:, h, MASS_INDEX : MASS_INDEX + 1]], -1)
+            ent = torch.cat([target[:, self.bps_idx[h]], priv[:, h, MASS]], -1)
             seq.append(self.entity_proj(ent)[:, None])
         return torch.cat(seq, 1) + self.token_embed
 

@@ -20,7 +20,7 @@ import mujoco
 import numpy as np
 
 from dexfuture.geometry.rotations import mat_to_quat, xyzw_to_wxyz
-from dexfuture.sim.hands.base import Hand, register_hand
+from dexfuture.spec.hands import Hand, register_hand
 
 FINGERS = ("index", "middle", "pinky", "ring")  # ArtiMano link order: index, middle, pinky, ring, thumb
 

@@ -1,4 +1,4 @@
-"""Hand descriptions and the hand registry.
+"""Hand descriptions and the hand registry (the embodiment constants every layer may read).
 
 A :class:`Hand` says everything the rest of the system needs to know about an embodiment without
 reading its MuJoCo model: link (body) names in the canonical token order, hinge DoF names and limits,
@@ -12,12 +12,20 @@ from __future__ import annotations
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from functools import cached_property
+from typing import TYPE_CHECKING
 
-import mujoco
 import numpy as np
+
+if TYPE_CHECKING:  # the builder works on MjSpec objects; describing a hand needs no MuJoCo
+    import mujoco
 
 SIDES = ("right", "left")
 TIP_ORDER = ("thumb", "index", "middle", "ring", "pinky")
+# The MANO topology every layout is sized for (DESIGN §2): per hand 28 links (link 0 = wrist/palm),
+# 22 finger hinge DoF, 5 fingertips. A hand with another topology needs new layouts (and versions).
+NUM_LINKS = 28
+NUM_JOINTS = 22
+NUM_TIPS = 5
 
 
 @dataclass(frozen=True)
