@@ -19,7 +19,7 @@ import numpy as np
 import torch
 
 from dexfuture.models.policy import PolicyConfig, make_policy
-from dexfuture.sim.env import OBS_DIMS
+from dexfuture.spec.layout import OBS_DIMS
 from dexfuture.train.ppo.algorithm import PPOHyperParams
 from dexfuture.train.ppo.runner import PPORunner, TrainConfig
 

@@ -22,9 +22,9 @@ import numpy as np  # noqa: E402
 
 from dexfuture.data.demos.base import record_demo  # noqa: E402
 from dexfuture.data.demos.generate import make_demo, scene_config  # noqa: E402
+from dexfuture.data.tasks import registered_tasks  # noqa: E402
 from dexfuture.sim.physics import BatchedSim  # noqa: E402
 from dexfuture.sim.render import EgoRenderer  # noqa: E402
-from dexfuture.sim.tasks import registered_tasks  # noqa: E402
 
 
 def _held_state(scene, demo, data, t):

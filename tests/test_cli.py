@@ -1,21 +1,25 @@
-"""End-to-end: CLI generates a tiny dataset, reads it back, renders sheet + video, runs the floor."""
+"""CLI: flags generated from the command configs, one-line errors before any work, and end-to-end: generate a
+tiny dataset, read it back, render sheet + video, run the floor, train, evaluate, compare."""
 
+import argparse
+import dataclasses
 import json
 import shutil
+import time
 
 import numpy as np
 import pytest
 import torch
 
 from dexfuture.assets import bundled_policies, bundled_policy
-from dexfuture.cli import main
-from dexfuture.data.dataset import DemoDataset
+from dexfuture.cli import commands, main
 from dexfuture.data.demos.base import record_demo
 from dexfuture.data.demos.generate import make_demo, scene_config
+from dexfuture.data.io import DemoDataset
 from dexfuture.eval.tables import comparison_markdown
 from dexfuture.metrics import summarize
-from dexfuture.models.policy import load_policy
-from dexfuture.sim.env import ACTION_DIM, OBS_DIMS
+from dexfuture.models.checkpoint import load_policy
+from dexfuture.spec.layout import ACTION_DIM, OBS_DIMS
 from dexfuture.targets import TARGET_DIM, Reference, TargetBuilder
 
 
@@ -140,3 +144,186 @@ def test_compare_labels_checkpoint_folders_by_run_and_keeps_them_unique():
     )
     assert _policy_label(a, {"linktf_demo@iter_000350": []}) == "linktf_demo@iter_000350 (2)"
     assert _policy_label("bundled:mlp_demo", {}) == "mlp_demo"
+
+
+# every subcommand's flags as users had them before the CLI was generated from configs (in --help order);
+# renaming one breaks scripts and docs, so a change here must be deliberate
+FLAGS = {
+    ("tasks",): [],
+    ("demos", "generate"): ["--tasks", "--per-task", "--seed", "--out", "--no-rgb", "--image-size", "--overwrite",
+                            "--workers"],
+    ("demos", "video"): ["--data", "--episode", "--out"],
+    ("demos", "sheet"): ["--data", "--out"],
+    ("demos", "check"): ["--tasks", "--seeds"],
+    ("floor",): ["--data", "--split", "--max-episodes-per-task", "--csv", "--markdown"],
+    ("train", "policy"): ["--data", "--target", "--arch", "--tasks", "--out", "--iterations", "--num-envs",
+                          "--horizon", "--minibatch", "--seed", "--checkpoint-every", "--no-resume", "--wrist-action",
+                          "--action-base", "--thresholds", "--first-frame-start", "--task-sampling", "--epochs",
+                          "--lr", "--kl-target", "--max-log-std", "--init-log-std", "--torch-threads"],
+    ("eval", "policy"): ["--ckpt", "--data", "--target", "--tasks", "--split", "--episodes", "--out", "--no-video"],
+    ("eval", "compare"): ["--data", "--policies", "--split", "--episodes", "--out", "--markdown", "--no-video"],
+    ("run",): ["--out", "--per-task", "--image-size", "--eval-per-task"],
+}  # fmt: skip
+REQUIRED = {"--out": {("demos", "generate"), ("demos", "video"), ("demos", "sheet"), ("train", "policy")},
+            "--data": {k for k in FLAGS if "--data" in FLAGS[k]}, "--ckpt": {("eval", "policy")},
+            "--policies": {("eval", "compare")}}  # fmt: skip
+CHOICES = {"--split": ["train", "heldout", "all"], "--target": ["demo", "none"], "--arch": ["linktf", "mlp"],
+           "--wrist-action": ["pose", "force"], "--action-base": ["target", "current"],
+           "--thresholds": ["train", "test"], "--task-sampling": ["uniform", "failure"]}  # fmt: skip
+
+
+def _leaf_parsers(parser, path=()):
+    subs = [a for a in parser._actions if isinstance(a, argparse._SubParsersAction)]
+    if not subs:
+        yield path, parser
+        return
+    for name, sub in subs[0].choices.items():
+        yield from _leaf_parsers(sub, (*path, name))
+
+
+def test_flags_choices_and_required_match_the_recorded_cli():
+    from dexfuture.cli import build_parser
+
+    leaves = dict(_leaf_parsers(build_parser()))
+    assert set(leaves) == set(FLAGS) == set(commands.COMMANDS)
+    for path, parser in leaves.items():
+        actions = [a for a in parser._actions if not isinstance(a, argparse._HelpAction)]
+        assert [a.option_strings[0] for a in actions] == FLAGS[path], path
+        for a in actions:
+            flag = a.option_strings[0]
+            assert a.required == (path in REQUIRED.get(flag, ())), (path, flag)
+            assert a.choices == CHOICES.get(flag), (path, flag)
+
+
+@pytest.mark.parametrize("path", list(FLAGS), ids=" ".join)
+def test_every_subcommand_has_help(path, capsys):
+    with pytest.raises(SystemExit) as exit_:
+        main([*path, "--help"])
+    assert exit_.value.code == 0
+    text = capsys.readouterr().out
+    assert text.startswith(f"usage: dexfuture {' '.join(path)}") and all(flag in text for flag in FLAGS[path])
+
+
+def test_cli_defaults_agree_with_the_library_configs():
+    """The CLI configs build the library's configs; their shared defaults must not drift apart."""
+    from dexfuture.cli import EvalPolicyCommand, GenerateCommand, TrainPolicyCommand
+    from dexfuture.data.demos.generate import GenerateConfig
+    from dexfuture.eval.rollout import EvalConfig
+    from dexfuture.sim.env import EnvConfig
+    from dexfuture.train.ppo.algorithm import PPOHyperParams
+    from dexfuture.train.ppo.runner import TrainConfig
+
+    def defaults(cls):
+        return {f.name: f.default for f in dataclasses.fields(cls) if f.default is not dataclasses.MISSING}
+
+    gen, train = defaults(GenerateCommand), defaults(TrainPolicyCommand)
+    for lib in (GenerateConfig, TrainConfig, PPOHyperParams, EnvConfig):
+        lib_defaults = defaults(lib)
+        cli = gen if lib is GenerateConfig else train
+        shared = set(cli) & set(lib_defaults) - {"tasks", "num_envs" if lib is EnvConfig else ""}
+        assert shared and {k: cli[k] for k in shared} == {k: lib_defaults[k] for k in shared}, lib.__name__
+    assert GenerateConfig().render is not GenerateCommand.__dataclass_fields__["no_rgb"].default
+    assert EvalPolicyCommand.__dataclass_fields__["episodes"].default == EvalConfig().episodes_per_task
+
+
+@pytest.mark.parametrize(
+    "argv, needle",
+    [
+        (["demos", "generate", "--per-task", "-1"], "--per-task must be ≥ 1, got -1"),
+        (["demos", "generate", "--image-size", "16"], "--image-size must be in [32, 1024], got 16"),
+        (["demos", "generate", "--workers", "0"], "--workers must be ≥ 1"),
+        (["demos", "generate", "--seed", "-3"], "--seed must be ≥ 0"),
+        (["demos", "video", "--data", "D", "--out", "V", "--episode", "-1"], "--episode must be ≥ 0"),
+        (["demos", "check", "--seeds", "0"], "--seeds must be ≥ 1"),
+        (["floor", "--data", "D", "--max-episodes-per-task", "-1"], "--max-episodes-per-task must be ≥ 0"),
+        *[(["train", "policy", "--data", "D", f"--{flag}", "0"], f"--{flag} must be ≥ 1, got 0")
+          for flag in ("iterations", "num-envs", "horizon", "minibatch", "epochs", "checkpoint-every")],
+        (["train", "policy", "--data", "D", "--num-envs", "-4"], "--num-envs must be ≥ 1, got -4"),
+        (["train", "policy", "--data", "D", "--first-frame-start", "1.5"], "--first-frame-start must be in"),
+        (["train", "policy", "--data", "D", "--lr", "0"], "--lr must be > 0"),
+        (["eval", "policy", "--ckpt", "C", "--data", "D", "--episodes", "-1"], "--episodes must be ≥ 1, got -1"),
+        (["eval", "policy", "--ckpt", "C", "--data", "D", "--episodes", "0"], "--episodes must be ≥ 1, got 0"),
+        (["eval", "compare", "--data", "D", "--policies", "bundled:mlp_demo", "--episodes", "0"], "--episodes"),
+        (["eval", "compare", "--data", "D", "--policies", ","], "--policies: give at least one policy"),
+        (["run", "--per-task", "0"], "--per-task must be ≥ 1"),
+        (["run", "--image-size", "2000"], "--image-size must be in"),
+        (["run", "--eval-per-task", "-1"], "--eval-per-task must be ≥ 0"),
+        (["floor", "--data", "D", "--split", "test"], "argument --split: invalid choice: 'test'"),
+        (["demos", "check", "--seeds", "x"], "argument --seeds: invalid int value: 'x'"),
+        (["demos", "check", "--episodes", "3"], "unrecognized arguments: --episodes 3"),
+        (["floor"], "the following arguments are required: --data"),
+    ],
+)  # fmt: skip
+def test_bad_values_fail_in_one_line_before_any_work(argv, needle, tmp_path, monkeypatch, capsys):
+    def no_work(cfg):
+        raise AssertionError(f"ran {type(cfg).__name__} despite a bad flag")
+
+    for path, (config_cls, _) in commands.COMMANDS.items():
+        monkeypatch.setitem(commands.COMMANDS, path, (config_cls, no_work))
+    if argv[:2] in (["demos", "generate"], ["train", "policy"], ["run"]):
+        argv = [*argv, "--out", str(tmp_path / "out")]
+    assert main(argv) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("dexfuture: error:") and needle in err and "\n" not in err
+    assert not (tmp_path / "out").exists()
+
+
+def test_configs_check_their_bounds_when_built_in_code_too(tmp_path):
+    from dexfuture.cli import EvalCompareCommand, GenerateCommand
+
+    with pytest.raises(ValueError, match="--per-task must be ≥ 1, got 0"):
+        GenerateCommand(out=tmp_path, per_task=0)
+    with pytest.raises(ValueError, match="--policies"):
+        EvalCompareCommand(data=tmp_path, policies=())
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        GenerateCommand(out=tmp_path).per_task = 3
+
+
+def test_compare_checks_every_policy_and_the_dataset_before_evaluating(tiny_dataset, tmp_path, monkeypatch,
+                                                                          capsys):  # fmt: skip
+    evaluated = []
+    monkeypatch.setattr(commands, "floor", lambda cfg: evaluated.append(cfg) or [])
+    monkeypatch.setattr(commands, "eval_policy", lambda cfg: evaluated.append(cfg) or [])
+    half = tmp_path / "half_policy"  # a folder with config.json but no weights
+    half.mkdir()
+    shutil.copy(bundled_policy("mlp_demo") / "config.json", half / "config.json")
+    cases = [
+        (tiny_dataset, f"bundled:linktf_demo,{tmp_path / 'nothing'},bundled:mlp_demo", "nothing: not a policy"),
+        (tiny_dataset, f"bundled:linktf_demo,bundled:mlp_demo,{half}", "(no model.safetensors)"),
+        (tiny_dataset, "bundled:linktf_demo,bundled:nope", "bundled:nope: no such bundled policy"),
+        (tmp_path / "no_dataset", "bundled:linktf_demo,bundled:mlp_demo", "dataset directory not found"),
+    ]
+    for data, policies, needle in cases:
+        t0 = time.perf_counter()
+        assert main(["eval", "compare", "--data", str(data), "--policies", policies, "--split", "all"]) == 2
+        assert time.perf_counter() - t0 < 5.0  # nothing was rolled out
+        err = capsys.readouterr().err.strip()
+        assert err.startswith("dexfuture: error:") and needle in err and "\n" not in err
+    assert evaluated == []
+    # all good: the floor first, then each policy, all on the same split and episode count
+    assert main(["eval", "compare", "--data", str(tiny_dataset), "--policies", "bundled:mlp_demo,bundled:mlp_demo",
+                 "--split", "all", "--episodes", "1"]) == 0  # fmt: skip
+    assert [type(c).__name__ for c in evaluated] == ["FloorCommand", "EvalPolicyCommand", "EvalPolicyCommand"]
+    floor_cfg, *policy_cfgs = evaluated
+    assert (floor_cfg.split, floor_cfg.max_episodes_per_task) == ("all", 1)
+    assert [(c.ckpt, c.split, c.episodes) for c in policy_cfgs] == [("bundled:mlp_demo", "all", 1)] * 2
+
+
+def test_run_calls_each_step_with_its_config(tmp_path, monkeypatch):
+    """The main job is the other commands run with configs (never parsed argv); all steps stubbed."""
+    from dexfuture.cli import RunCommand, run_main_job
+
+    calls = []
+    for name in ("generate", "sheet", "video", "floor", "eval_compare"):
+        monkeypatch.setattr(commands, name, lambda cfg, name=name: calls.append((name, cfg)))
+    assert run_main_job(RunCommand(out=tmp_path, per_task=3, image_size=64, eval_per_task=2)) == tmp_path
+    names = [name for name, _ in calls]
+    assert names == ["generate", "sheet", "video", "floor", "generate", "eval_compare"]
+    demos, _, _, floor_cfg, heldout, compare = (cfg for _, cfg in calls)
+    assert (demos.per_task, demos.image_size, demos.out, demos.no_rgb) == (3, 64, tmp_path / "demos", False)
+    assert (floor_cfg.split, floor_cfg.csv) == ("all", tmp_path / "floor.csv")
+    assert (heldout.per_task, heldout.no_rgb, heldout.out) == (10, True, tmp_path / "heldout_demos")
+    assert compare.policies == tuple(f"bundled:{n}" for n in bundled_policies()) and compare.episodes == 2
+    calls.clear()
+    run_main_job(RunCommand(out=tmp_path, eval_per_task=0))
+    assert [name for name, _ in calls] == ["generate", "sheet", "video", "floor"]

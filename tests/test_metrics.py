@@ -8,6 +8,8 @@ from scipy.spatial.transform import Rotation
 
 from dexfuture.metrics import (
     ERROR_SHAPES,
+    GRACE_STEPS,
+    SUCCESS_MARGIN_STEPS,
     EpisodeMetrics,
     FailureThresholds,
     episode_rows,
@@ -297,3 +299,54 @@ def test_episode_rows_roundtrip_into_summary():
     rows = episode_rows(m.finish(ref_length=np.array([17, 18])), task="wipe")
     assert [r["success"] for r in rows] == [True, False]
     assert group_by_task(rows)["wipe"]["SR"] == pytest.approx(50.0)
+
+
+# -- strict thresholds and the pinned step constants (DESIGN §6) ----------------------------------
+
+
+def _exactly_at(th: FailureThresholds):
+    """(label, errors) pairs: one criterion of one hand set exactly to its threshold."""
+    for hand in (0, 1):
+        for key, limit in (("entity_pos_err", th.entity_pos), ("entity_rot_err", th.entity_rot),
+                           ("level1_err", th.level1), ("level2_err", th.level2)):  # fmt: skip
+            e = zero_errors()
+            e[key][hand] = limit
+            yield f"{key}[{hand}]", e, key, (hand,)
+        for i, limit in enumerate(th.tips):
+            e = zero_errors()
+            e["tip_err"][hand, i] = limit
+            yield f"tip_err[{hand},{i}]", e, "tip_err", (hand, i)
+
+
+@pytest.mark.parametrize("th", [FailureThresholds.test(), FailureThresholds.train()], ids=["test", "train"])
+def test_error_exactly_at_a_threshold_does_not_fail(th):
+    """"An error strictly above its threshold fails": equality passes, the next float up fails."""
+    for label, e, key, idx in _exactly_at(th):
+        assert not failed(e, th), label
+        assert not failed(e, th, step=th.grace_steps), label
+        assert not any(np.any(v) for v in failure_terms(e, th).values()), label
+        e[key][idx] = np.nextafter(e[key][idx], np.inf)
+        assert failed(e, th), label
+        assert failed(e, th, step=th.grace_steps), label
+
+
+def test_error_exactly_at_threshold_in_an_episode_runs_to_success():
+    th = FailureThresholds.test()
+    m = EpisodeMetrics(1, th)
+    e = zero_errors()
+    e["entity_pos_err"][:] = th.entity_pos
+    e["tip_err"][:] = th.tips
+    e["level1_err"][:] = th.level1
+    for _ in range(30):
+        assert not m.update(e)[0]
+    assert m.finish(ref_length=30 + 1 + SUCCESS_MARGIN_STEPS)["success"][0]
+
+
+def test_step_constants_match_the_design():
+    """Grace 8 steps, success margin 4 steps (the env and the metrics read these, DESIGN §6)."""
+    assert GRACE_STEPS == 8 and FailureThresholds().grace_steps == GRACE_STEPS
+    assert SUCCESS_MARGIN_STEPS == 4
+    m = EpisodeMetrics(2)
+    res = m.finish(reached_step=np.array([40 - 1 - SUCCESS_MARGIN_STEPS, 40 - 2 - SUCCESS_MARGIN_STEPS]),
+                   ref_length=40)  # fmt: skip
+    np.testing.assert_array_equal(res["success"], [True, False])

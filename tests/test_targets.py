@@ -376,3 +376,80 @@ def test_interpolate_sparse_horizon_set_and_per_env_delta(rng):
         interpolate_references(refs, horizons[::-1], 1)
     with pytest.raises(ValueError):
         interpolate_references(refs, horizons[:-1], 1)
+
+
+# -- every block against its definition, with link- and hand-varying values ---------------------------
+
+
+def _canon(q):
+    q = np.asarray(q, dtype=np.float64) / np.linalg.norm(q)
+    return -q if q[3] < 0 else q
+
+
+def test_every_block_matches_its_definition_per_link_and_hand(builder):
+    """Random reference/live pair in which every link, hand and entity has its own values (the
+    hand-made pair gives all links one velocity, so an off-by-one link or a field read from the wrong
+    state would pass there). Each entry is recomputed here one link / hand at a time: reference values
+    come from the reference, deltas are ref − live, current-state terms from the live state."""
+    ref = random_state(np.random.default_rng(21))
+    live = random_state(np.random.default_rng(22), cls=LiveState)
+    bps = np.random.default_rng(23).normal(size=(2, 128))
+    tgt = builder.build(ref, live, bps).astype(np.float64)
+    # no two links share a velocity or position (else an index shift could go unseen)
+    for arr in (ref.link_vel, live.link_vel, ref.link_pos, live.link_pos):
+        assert np.min(np.abs(np.diff(arr, axis=-2))) > 0
+
+    def get(name, hand):
+        return tgt[target_slice(name, hand)]
+
+    for h in (0, 1):
+        r = {k: np.asarray(v)[h] for k, v in ref.to_dict().items()}
+        c = {k: np.asarray(v)[h] for k, v in live.to_dict().items()}
+        expect = {
+            "delta_wrist_pos": r["wrist_pos"] - c["wrist_pos"],
+            "wrist_lin_vel": r["wrist_lin_vel"],
+            "delta_wrist_lin_vel": r["wrist_lin_vel"] - c["wrist_lin_vel"],
+            "wrist_quat": _canon(r["wrist_quat"]),
+            "delta_wrist_quat": (Rotation.from_quat(c["wrist_quat"]) * Rotation.from_quat(r["wrist_quat"]).inv())
+            .as_quat(canonical=True),
+            "wrist_ang_vel": r["wrist_ang_vel"],
+            "delta_wrist_ang_vel": r["wrist_ang_vel"] - c["wrist_ang_vel"],
+            "delta_link_pos": np.concatenate([r["link_pos"][k] - c["link_pos"][k] for k in range(1, 28)]),
+            "link_vel": np.concatenate([r["link_vel"][k] for k in range(1, 28)]),
+            "delta_link_vel": np.concatenate([r["link_vel"][k] - c["link_vel"][k] for k in range(1, 28)]),
+            "delta_entity_pos": r["entity_pos"] - c["entity_pos"],
+            "entity_lin_vel": r["entity_lin_vel"],
+            "delta_entity_lin_vel": r["entity_lin_vel"] - c["entity_lin_vel"],
+            "entity_quat": _canon(r["entity_quat"]),
+            "delta_entity_quat": (Rotation.from_quat(c["entity_quat"]) * Rotation.from_quat(r["entity_quat"]).inv())
+            .as_quat(canonical=True),
+            "entity_ang_vel": r["entity_ang_vel"],
+            "delta_entity_ang_vel": r["entity_ang_vel"] - c["entity_ang_vel"],
+            "entity_link_dist": np.array([np.linalg.norm(c["entity_pos"] - c["link_pos"][k]) for k in range(28)]),
+            "tip_entity_dist": r["tip_entity_dist"],
+            "entity_bps": bps[h],
+        }
+        assert set(expect) == {n for n, _ in TARGET_FIELDS}
+        for name, value in expect.items():
+            np.testing.assert_allclose(get(name, h), value, rtol=1e-5, atol=1e-6, err_msg=f"{name}, hand {h}")
+
+
+def test_reference_terms_ignore_the_live_state_and_deltas_follow_it(builder):
+    """Moving only the live state changes only deltas and current-state terms; moving only the
+    reference leaves the current-state terms alone."""
+    ref = random_state(np.random.default_rng(31))
+    live = random_state(np.random.default_rng(32), cls=LiveState)
+    other_live = random_state(np.random.default_rng(33), cls=LiveState)
+    bps = np.zeros((2, 128))
+    a = split_target(builder.build(ref, live, bps))
+    b = split_target(builder.build(ref, other_live, bps))
+    reference_only = ("wrist_lin_vel", "wrist_quat", "wrist_ang_vel", "link_vel", "entity_lin_vel",
+                      "entity_quat", "entity_ang_vel", "tip_entity_dist", "entity_bps")  # fmt: skip
+    for name, _ in TARGET_FIELDS:
+        if name in reference_only:
+            np.testing.assert_array_equal(a[name], b[name], err_msg=name)
+        else:
+            assert np.all(np.abs(a[name] - b[name]).reshape(2, -1).max(-1) > 1e-4), name
+    other_ref = random_state(np.random.default_rng(34))
+    c = split_target(builder.build(other_ref, live, bps))
+    np.testing.assert_array_equal(a["entity_link_dist"], c["entity_link_dist"])

@@ -13,7 +13,7 @@ import pytest
 import torch
 import zarr
 
-from dexfuture.data.dataset import DatasetError, DatasetWriter, DemoDataset, WindowDataset, write_json_atomic
+from dexfuture.data.io import DatasetError, DatasetWriter, DemoDataset, WindowDataset, write_json_atomic
 from dexfuture.data.schema import EPISODE_FIELDS, FRAME_FIELDS, SCHEMA_VERSION, FieldSpec, resolve_shape
 
 E, A = 2, 4

@@ -6,12 +6,13 @@ import numpy as np
 import pytest
 
 from dexfuture.control.target_sources import make_target_source
-from dexfuture.data.dataset import DatasetWriter, DemoDataset
 from dexfuture.data.demos.generate import iter_demos
-from dexfuture.models.policy import load_policy
+from dexfuture.data.io import DatasetWriter, DemoDataset
+from dexfuture.data.tasks import registered_tasks
+from dexfuture.models.checkpoint import load_policy
 from dexfuture.sim.entities import NUM_ANCHORS
-from dexfuture.sim.env import ACTION_DIM, OBS_DIMS, EnvConfig, TrackingEnv, load_episodes
-from dexfuture.sim.tasks import registered_tasks
+from dexfuture.sim.env import EnvConfig, TrackingEnv, load_episodes
+from dexfuture.spec.layout import ACTION_DIM, OBS_DIMS
 from dexfuture.train.ppo.algorithm import PPOHyperParams
 from dexfuture.train.ppo.runner import PPORunner, TrainConfig
 
@@ -31,11 +32,11 @@ def test_env_contract_every_task(suite_dataset):
     for k, task in enumerate(ds.task_names):
         wrist = ("pose", "force")[k % 2]  # both wrist drives, every code path of the action
         cfg = EnvConfig(num_envs=2, random_start=True, seed=1, wrist_action=wrist)
-        env = TrackingEnv(load_episodes(ds, tasks=[task]), cfg)
+        env = TrackingEnv(load_episodes(ds, tasks=[task]), cfg, make_target_source("demo"))
         obs = env.reset()
         assert {k: v.shape for k, v in obs.items()} == {k: (2, d) for k, d in OBS_DIMS.items()}
         rng = np.random.default_rng(0)
-        ends = 0
+        ends, rows = 0, []
         for _ in range(1000):  # 1000 random-action control steps per task (2 envs)
             obs, rew, term, trunc, info = env.step(rng.uniform(-1, 1, size=(2, ACTION_DIM)))
             assert rew.shape == (2,) and np.all(np.isfinite(rew)), task
@@ -43,7 +44,8 @@ def test_env_contract_every_task(suite_dataset):
             assert not np.any(term & trunc)
             assert set(info["reward_terms"]) >= {"wrist_pos", "entity_pos", "tip_thumb", "finger_power"}
             ends += int((term | trunc).sum())
-        assert ends > 0 and len(env.completed) == ends
+            rows += info["episodes"]
+        assert ends > 0 and len(rows) == ends
         env.close()
 
 
@@ -86,14 +88,14 @@ def test_failure_weighted_task_sampling_and_frame0_starts(suite_dataset):
     ds = DemoDataset(suite_dataset)
     episodes = load_episodes(ds)
     cfg = EnvConfig(num_envs=1, random_start=True, task_sampling="failure", first_frame_start=0.25, seed=5)
-    env = TrackingEnv(episodes, cfg)
+    env = TrackingEnv(episodes, cfg, make_target_source("demo"))
     env.task_success[:] = 1.0
     env.task_success[env.tasks.index("stir_bowl")] = 0.0  # the one failing task gets (1 + floor) / (n·floor + 1)
     probs = env.task_sampling_probs()
     floor = cfg.failure_floor
     assert probs["stir_bowl"] == pytest.approx((1 + floor) / (len(env.tasks) * floor + 1))
     assert sum(probs.values()) == pytest.approx(1.0)
-    drawn = [episodes[env._sample_episode()].task for _ in range(4000)]
+    drawn = [episodes[env.sampler.episode()].task for _ in range(4000)]
     assert drawn.count("stir_bowl") / len(drawn) == pytest.approx(probs["stir_bowl"], abs=0.03)
     starts = []
     for _ in range(200):
@@ -104,9 +106,10 @@ def test_failure_weighted_task_sampling_and_frame0_starts(suite_dataset):
     # finished episodes move their task's running success rate toward 0 / 1
     env.task_success[:] = 0.5
     before = env.task_success.copy()
+    done_tasks = set()
     for _ in range(40):
-        env.step(np.ones((1, ACTION_DIM)))  # a saturated action fails fast
-    done_tasks = {row["task"] for row in env.completed}
+        info = env.step(np.ones((1, ACTION_DIM)))[4]  # a saturated action fails fast
+        done_tasks |= {row["task"] for row in info["episodes"]}
     assert done_tasks and any(env.task_success[env.tasks.index(t)] < before[env.tasks.index(t)] for t in done_tasks)
     with pytest.raises(ValueError, match="task_sampling"):
         EnvConfig(task_sampling="hard")
@@ -118,7 +121,8 @@ def test_failure_weighted_task_sampling_and_frame0_starts(suite_dataset):
 def test_pose_mode_wrist_holds_still(suite_dataset):
     """Base "current": zero action keeps the wrist where it is (the impedance drive is stable)."""
     ds = DemoDataset(suite_dataset)
-    env = TrackingEnv(load_episodes(ds, tasks=["cut_bread"]), EnvConfig(num_envs=1, action_base="current"))
+    env = TrackingEnv(load_episodes(ds, tasks=["cut_bread"]), EnvConfig(num_envs=1, action_base="current"),
+                      make_target_source("demo"))
     env.reset()
     start = env.live_state().wrist_pos.copy()
     for _ in range(20):
@@ -127,7 +131,8 @@ def test_pose_mode_wrist_holds_still(suite_dataset):
     assert np.all(ang < 2.0), ang
     assert np.abs(env.live_state().wrist_pos - start).max() < 0.01
     with pytest.raises(ValueError, match="wrist_action"):
-        TrackingEnv(load_episodes(ds, tasks=["cut_bread"]), EnvConfig(num_envs=1, wrist_action="joint"))
+        TrackingEnv(load_episodes(ds, tasks=["cut_bread"]), EnvConfig(num_envs=1, wrist_action="joint"),
+                    make_target_source("demo"))
     with pytest.raises(ValueError, match="action_base"):
         EnvConfig(action_base="demo")
 
@@ -138,14 +143,15 @@ def test_target_base_zero_action_commands_the_next_reference(suite_dataset):
     the same action falls back to holding (delta) — the no-target policy gets no free tracking."""
     ds = DemoDataset(suite_dataset)
     episodes = load_episodes(ds, tasks=["stir_bowl"])
-    env = TrackingEnv(episodes, EnvConfig(num_envs=2, seed=3))
+    env = TrackingEnv(episodes, EnvConfig(num_envs=2, seed=3), make_target_source("demo"))
     env.reset()
     a = np.zeros((2, ACTION_DIM))
     a[:, 0] = 1.0  # right wrist +x
     env.step(a)
     ref = env.demo_reference(np.ones(2, np.int64))
     squeeze = env.config.grasp_squeeze * np.stack([h.flexion_mask for h in env.hands])
-    np.testing.assert_allclose(env.joint_targets, np.clip(ref.joint_pos + squeeze, env._lo, env._hi))
+    lo, hi = env.actions.lo, env.actions.hi
+    np.testing.assert_allclose(env.actions.joint_targets, np.clip(ref.joint_pos + squeeze, lo, hi))
     s, d = env.sim.scenes[0], env.sim.datas[0]
     goal = d.mocap_pos[s.wrist_goal_mocap_ids]
     shift = env.config.ema * env.config.wrist_pos_scale
@@ -153,8 +159,8 @@ def test_target_base_zero_action_commands_the_next_reference(suite_dataset):
     np.testing.assert_allclose(goal[1], ref.wrist_pos[0, 1], atol=1e-12)
     assert np.abs(env.live_state().wrist_pos[:, 1] - ref.wrist_pos[:, 1]).max() < 0.01  # it got there
 
-    blind = TrackingEnv(episodes, EnvConfig(num_envs=2, seed=3), target_source=make_target_source("none"))
+    blind = TrackingEnv(episodes, EnvConfig(num_envs=2, seed=3), make_target_source("none"))
     blind.reset()
-    before = blind.joint_targets.copy()
+    before = blind.actions.joint_targets.copy()
     blind.step(np.zeros((2, ACTION_DIM)))
-    np.testing.assert_array_equal(blind.joint_targets, before)
+    np.testing.assert_array_equal(blind.actions.joint_targets, before)

@@ -4,8 +4,10 @@ import numpy as np
 import pytest
 import torch
 
-from dexfuture.models.policy import PolicyConfig, load_policy, make_policy
-from dexfuture.sim.env import OBS_DIMS
+from dexfuture.models.checkpoint import load_policy, save_policy
+from dexfuture.models.policy import PolicyConfig, make_policy
+from dexfuture.sim.env import EnvConfig
+from dexfuture.spec.layout import OBS_DIMS
 from dexfuture.train.ppo.algorithm import PPO, PPOHyperParams
 from dexfuture.train.ppo.gae import compute_gae
 
@@ -46,7 +48,7 @@ def test_policy_save_load_identical(arch, tmp_path):
     policy.update_normalizers(obs)
     if arch == "linktf":
         assert policy.num_tokens == 61
-    path = policy.save(tmp_path / "p")
+    path = save_policy(tmp_path / "p", policy, env_config=EnvConfig(), target="demo")
     again = load_policy(path)
     for k in policy.norms:
         torch.testing.assert_close(again.norms[k].mean, policy.norms[k].mean, rtol=0, atol=0)

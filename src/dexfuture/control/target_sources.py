@@ -1,55 +1,45 @@
-"""Where the policy's target comes from, behind one interface (DESIGN §1).
+"""Where the policy's target comes from: the registered target sources (DESIGN §1).
 
-A target source returns the :class:`~dexfuture.targets.Reference` each env should track next (or
-``None`` for "no target"); the env composes the 900-D vector with the shared
+Every source implements :class:`dexfuture.target_source.TargetSource`: from the env's per-step
+:class:`~dexfuture.target_source.TargetView` it returns the :class:`~dexfuture.targets.Reference` each env
+should track next (or ``None`` for "no target"); the env composes the 900-D vector with the shared
 :class:`~dexfuture.targets.TargetBuilder`, so ``demo`` (privileged), ``none``, and later ``predicted``
-(DexFuture) and ``planned`` (CEM) sources all produce the same interface for the policy.
+(DexFuture) and ``planned`` (CEM) all give the policy the same interface.
 """
 
 from __future__ import annotations
 
 from collections.abc import Callable
-from typing import TYPE_CHECKING, Protocol
 
 import numpy as np
 
+from dexfuture.target_source import SourceNeeds, TargetSource, TargetView
 from dexfuture.targets import Reference
-
-if TYPE_CHECKING:
-    from dexfuture.sim.env import TrackingEnv
-
-
-class TargetSource(Protocol):
-    name: str
-
-    def reset(self, env: TrackingEnv, env_ids: np.ndarray) -> None:
-        """Called when envs ``env_ids`` start a new episode."""
-
-    def reference(self, env: TrackingEnv, frame: np.ndarray) -> Reference | None:
-        """Reference of every env at reference frame index ``frame`` (N,), or None for no target."""
 
 
 class DemoTargets:
     """Privileged oracle: the demonstration's own future state."""
 
     name = "demo"
+    needs = SourceNeeds(demo_reference=True)
 
-    def reset(self, env: TrackingEnv, env_ids: np.ndarray) -> None:
+    def reset(self, env_ids: np.ndarray, view: TargetView) -> None:
         pass
 
-    def reference(self, env: TrackingEnv, frame: np.ndarray) -> Reference:
-        return env.demo_reference(frame)
+    def reference(self, view: TargetView) -> Reference:
+        return view.demo_reference(view.target_frame)
 
 
 class NoTargets:
     """No target: the policy sees a zero target vector (the paper's 'no-target' row)."""
 
     name = "none"
+    needs = SourceNeeds()
 
-    def reset(self, env: TrackingEnv, env_ids: np.ndarray) -> None:
+    def reset(self, env_ids: np.ndarray, view: TargetView) -> None:
         pass
 
-    def reference(self, env: TrackingEnv, frame: np.ndarray) -> None:
+    def reference(self, view: TargetView) -> None:
         return None
 
 
@@ -60,6 +50,10 @@ def register_target_source(name: str, factory: Callable[..., TargetSource]) -> N
     if name in _SOURCES:
         raise ValueError(f"target source {name!r} registered twice")
     _SOURCES[name] = factory
+
+
+def registered_target_sources() -> list[str]:
+    return sorted(_SOURCES)
 
 
 def make_target_source(name: str, **kwargs) -> TargetSource:

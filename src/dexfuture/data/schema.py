@@ -2,8 +2,8 @@
 
 One format serves procedural demos, OakInk2 conversions and policy rollouts, so the
 set of fields, their per-frame shapes, dtypes and units is declared once here and
-both :class:`~dexfuture.data.dataset.DatasetWriter` and
-:class:`~dexfuture.data.dataset.DemoDataset` validate against it.
+both :class:`~dexfuture.data.io.DatasetWriter` and
+:class:`~dexfuture.data.io.DemoDataset` validate against it.
 
 Shapes are per frame (``per="frame"``; stored as ``(num_frames, *shape)``) or per
 episode (``per="episode"``; stored as ``(num_episodes, *shape)``). A shape entry is an

@@ -13,10 +13,11 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from dexfuture.control.target_sources import TargetSource, make_target_source
+from dexfuture.control.target_sources import make_target_source
 from dexfuture.eval.video import write_mp4
 from dexfuture.models.policy.base import ActorCritic
 from dexfuture.sim.env import EnvConfig, EpisodeData, TrackingEnv
+from dexfuture.target_source import TargetSource
 
 
 @dataclass(frozen=True)
@@ -49,8 +50,8 @@ def evaluate_policy(
         group = chosen[start : start + config.num_envs]
         cfg = replace(base, num_envs=len(group), random_start=False, thresholds="test")
         env = TrackingEnv(group, cfg, source)
-        env.episode_of_env = np.arange(len(group))  # one env per chosen episode, no resampling
-        obs = env.reset()
+        obs = env.reset(episodes=np.arange(len(group)))  # one env per chosen episode
+        done: list[dict] = []
         render = [config.video_dir is not None and ep.task not in videos_done for ep in group]
         for ep, r in zip(group, render):
             if r:
@@ -68,11 +69,11 @@ def evaluate_policy(
             for i in frames:
                 if active[i]:
                     frames[i].append(renderers[i].render(env.sim.datas[i]))
-            obs, _, term, trunc, _ = env.step(action)
+            obs, _, term, trunc, info = env.step(action)
+            done += info["episodes"]
             for row_i in np.flatnonzero((term | trunc) & active):
                 active[row_i] = False
-        # env.completed holds rows in completion order; match them back to episodes
-        done = env.completed
+        # rows come in completion order; match them back to episodes
         for row, ep in zip(_order(done, group), group):
             rows.append(dict(row, task=ep.task, seed=int(ep.meta.get("seed", -1)), episode=ep.index))
         for i, r in renderers.items():

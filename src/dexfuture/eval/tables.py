@@ -3,11 +3,11 @@
 from __future__ import annotations
 
 import csv
-import os
-import tempfile
+import io
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 
+from dexfuture.atomic import write_text_atomic
 from dexfuture.metrics import summarize
 
 
@@ -30,15 +30,12 @@ def floor_markdown(per_task: Mapping[str, Mapping], rows: Sequence[Mapping]) -> 
 
 def write_rows_csv(rows: Sequence[Mapping], out: str | Path) -> Path:
     out = Path(out)
-    out.parent.mkdir(parents=True, exist_ok=True)
     keys = list(dict.fromkeys(k for r in rows for k in r))
-    fd, tmp = tempfile.mkstemp(suffix=".csv", dir=out.parent)
-    with os.fdopen(fd, "w", newline="") as f:
-        w = csv.DictWriter(f, fieldnames=keys)
-        w.writeheader()
-        w.writerows(rows)
-    os.chmod(tmp, 0o644)  # mkstemp makes 0600 files
-    os.replace(tmp, out)
+    text = io.StringIO(newline="")
+    w = csv.DictWriter(text, fieldnames=keys)
+    w.writeheader()
+    w.writerows(rows)
+    write_text_atomic(out, text.getvalue())
     return out
 
 

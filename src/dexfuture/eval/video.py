@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import os
-import tempfile
 from collections.abc import Sequence
 from pathlib import Path
 
@@ -11,24 +9,17 @@ import imageio.v2 as imageio
 import numpy as np
 from PIL import Image, ImageDraw
 
-from dexfuture.data.dataset import DatasetError, DemoDataset
+from dexfuture.atomic import atomic_path
+from dexfuture.data.io import DatasetError, DemoDataset
 
 
 def write_mp4(frames_rgb: np.ndarray, out: str | Path, fps: float = 60.0) -> Path:
     """Write (T, H, W, 3) uint8 frames as an H.264 mp4 (atomically: temp file, then rename)."""
     out = Path(out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(suffix=".mp4", dir=out.parent)
-    os.close(fd)
-    try:
+    with atomic_path(out, suffix=".mp4") as tmp:
         with imageio.get_writer(tmp, fps=fps, codec="libx264", quality=7, macro_block_size=16) as w:
             for f in frames_rgb:
                 w.append_data(np.ascontiguousarray(f))
-        os.chmod(tmp, 0o644)  # mkstemp makes 0600 files
-        os.replace(tmp, out)
-    finally:
-        if os.path.exists(tmp):
-            os.remove(tmp)
     return out
 
 
@@ -76,8 +67,6 @@ def contact_sheet(
     for k, tile in enumerate(tiles):
         sheet.paste(tile, ((k % cols) * w, (k // cols) * h))
     out = Path(out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = out.with_suffix(".tmp.png")
-    sheet.save(tmp)
-    os.replace(tmp, out)
+    with atomic_path(out, suffix=".png") as tmp:
+        sheet.save(tmp)
     return out

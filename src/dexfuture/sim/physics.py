@@ -16,8 +16,9 @@ free body (``gravcomp`` on every hand body) driven in one of two ways (``SceneCo
 
 from __future__ import annotations
 
+import itertools
 import os
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 
@@ -166,8 +167,11 @@ class BatchedSim:
     ``step(finger_targets (N,2,22), wrist_wrench=(N,2,6) | wrist_goal=(pos (N,2,3), quat (N,2,4)))``
     applies the controls and advances each env by ``substeps`` physics steps: a wrench (held for the
     control step) for ``wrist_drive="wrench"`` scenes, or the goal pose of the impedance drive (the weld
-    that MuJoCo evaluates at every physics step) for ``wrist_drive="impedance"`` scenes. Work is split
-    into contiguous chunks, one per worker thread; MuJoCo releases the GIL inside ``mj_step``.
+    that MuJoCo evaluates at every physics step) for ``wrist_drive="impedance"`` scenes. The calling
+    thread and ``num_threads - 1`` pool threads take envs one at a time from a shared counter (scenes of
+    different tasks cost different times, so fixed chunks would leave a core idle); MuJoCo releases the
+    GIL inside ``mj_step``. An optional ``after(i, data)`` runs right after env ``i``'s step in the same
+    thread — the place for per-env reads, which then overlap with the other threads' physics.
     """
 
     def __init__(self, scenes: Sequence[Scene], *, num_threads: int | None = None):
@@ -175,9 +179,7 @@ class BatchedSim:
         self.datas = [mujoco.MjData(s.model) for s in self.scenes]
         self.substeps = self.scenes[0].config.physics_substeps
         self.num_threads = num_threads or min(len(self.scenes), os.cpu_count() or 1)
-        self._pool = ThreadPoolExecutor(self.num_threads) if self.num_threads > 1 else None
-        bounds = np.linspace(0, len(self.scenes), self.num_threads + 1).astype(int)
-        self._chunks = [range(bounds[i], bounds[i + 1]) for i in range(self.num_threads)]
+        self._pool = ThreadPoolExecutor(self.num_threads - 1) if self.num_threads > 1 else None
 
     def __len__(self) -> int:
         return len(self.scenes)
@@ -188,24 +190,32 @@ class BatchedSim:
         self.datas[i] = mujoco.MjData(scene.model)
         return self.datas[i]
 
-    def _step_chunk(self, idx: range, finger_targets: np.ndarray, wrist_wrench, wrist_goal) -> None:
-        for i in idx:
+    def _work(self, counter, finger_targets: np.ndarray, wrist_wrench, wrist_goal, after) -> None:
+        n = len(self.scenes)
+        while (i := next(counter)) < n:  # next() on itertools.count is atomic under the GIL
+            data = self.datas[i]
             control_step(
-                self.scenes[i], self.datas[i], finger_targets[i],
+                self.scenes[i], data, finger_targets[i],
                 wrist_wrench=None if wrist_wrench is None else wrist_wrench[i],
                 wrist_goal=None if wrist_goal is None else (wrist_goal[0][i], wrist_goal[1][i]),
             )  # fmt: skip
+            if after is not None:
+                after(i, data)
 
-    def step(self, finger_targets: np.ndarray, wrist_wrench: np.ndarray | None = None, wrist_goal=None) -> None:
+    def step(
+        self,
+        finger_targets: np.ndarray,
+        wrist_wrench: np.ndarray | None = None,
+        wrist_goal=None,
+        after: Callable[[int, mujoco.MjData], None] | None = None,
+    ) -> None:
         """Advance every env one control step (pass exactly one of ``wrist_wrench``, ``wrist_goal``)."""
         if (wrist_wrench is None) == (wrist_goal is None):
             raise ValueError("pass exactly one of wrist_wrench and wrist_goal")
-        if self._pool is None:
-            self._step_chunk(range(len(self.scenes)), finger_targets, wrist_wrench, wrist_goal)
-            return
-        futures = [
-            self._pool.submit(self._step_chunk, c, finger_targets, wrist_wrench, wrist_goal) for c in self._chunks
-        ]
+        counter = itertools.count()
+        args = (counter, finger_targets, wrist_wrench, wrist_goal, after)
+        futures = [self._pool.submit(self._work, *args) for _ in range(self.num_threads - 1)] if self._pool else []
+        self._work(*args)
         for f in futures:
             f.result()
 

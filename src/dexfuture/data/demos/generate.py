@@ -11,11 +11,12 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
-from dexfuture.data.dataset import DatasetWriter
 from dexfuture.data.demos.base import PlausibilityReport, record_demo
+from dexfuture.data.demos.tasks import get_generator
+from dexfuture.data.io import DatasetWriter
+from dexfuture.data.tasks import demo_split, get_task_info, registered_tasks
 from dexfuture.sim.entities import NUM_ANCHORS
 from dexfuture.sim.scene import DEFAULT_CAMERA, Scene, SceneConfig
-from dexfuture.sim.tasks import demo_split, get_task, registered_tasks
 
 log = logging.getLogger(__name__)
 
@@ -37,7 +38,7 @@ def resolve_tasks(names: Sequence[str] | str | None) -> list[str]:
         return registered_tasks()
     names = [n for n in (names.split(",") if isinstance(names, str) else names) if n]
     for n in names:
-        get_task(n)  # raises KeyError naming the registered tasks
+        get_task_info(n)  # raises KeyError naming the registered tasks
     return names
 
 
@@ -47,11 +48,11 @@ def scene_config(image_size: int) -> SceneConfig:
 
 def make_demo(task_name: str, seed: int, config: SceneConfig):
     """(scene, demo) for one seed of one task; all randomness comes from the seed."""
-    task = get_task(task_name)
+    generator = get_generator(task_name)  # KeyError for a task without one (a recorded task)
     rng = np.random.default_rng(_task_seed(task_name, seed))
-    entities = task.make_entities(rng)
+    entities = generator.make_entities(rng)
     scene = Scene(entities, config)
-    demo = task.generate(scene, entities, rng, seed=seed)
+    demo = generator.generate(scene, entities, rng, seed=seed)
     return scene, demo
 
 
@@ -65,7 +66,7 @@ def _one_demo(job: tuple[str, int, int, bool, int]) -> tuple[dict, dict, dict, P
     from dexfuture.sim.render import EgoRenderer
 
     name, task_index, seed, render, image_size = job
-    task = get_task(name)
+    task = get_task_info(name)
     scene, demo = make_demo(name, seed, scene_config(image_size))
     renderer = EgoRenderer(scene.model, height=image_size, width=image_size) if render else None
     try:
@@ -112,6 +113,8 @@ def iter_demos(
 def generate_dataset(out: str | Path, config: GenerateConfig, *, progress: bool = True) -> Path:
     """Generate ``config.per_task`` demos of each task into the dataset directory ``out``."""
     tasks = resolve_tasks(list(config.tasks))
+    for name in tasks:
+        get_generator(name)  # fail before writing anything if a task has no demo generator
     total = len(tasks) * config.per_task
     image = (config.image_size, config.image_size) if config.render else None
     with DatasetWriter(

@@ -2,6 +2,6 @@
 
 from dexfuture.models.policy import linktf as _linktf  # noqa: F401
 from dexfuture.models.policy import mlp as _mlp  # noqa: F401
-from dexfuture.models.policy.base import ActorCritic, PolicyConfig, load_policy, make_policy, register_arch
+from dexfuture.models.policy.base import ActorCritic, PolicyConfig, make_policy, register_arch
 
-__all__ = ["ActorCritic", "PolicyConfig", "load_policy", "make_policy", "register_arch"]
+__all__ = ["ActorCritic", "PolicyConfig", "make_policy", "register_arch"]

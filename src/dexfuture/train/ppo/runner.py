@@ -6,8 +6,9 @@ Run folder layout::
       config.json            resolved TrainConfig (+ git commit)
       metrics.jsonl          one line per iteration (every reward term, SR, KL, clip fraction, ...)
       tb/                    TensorBoard events (if tensorboard is installed)
-      checkpoints/iter_000010/   policy/ (config.json + model.safetensors + tracking.json) + training_state.pt
-      latest -> checkpoints/iter_XXXXXX (a text file naming it)
+      checkpoints/iter_000010/   policy/ (config.json + model.safetensors + tracking.json) + training_state.pt,
+                                 written as one atomic folder
+      latest -> checkpoints/iter_XXXXXX (a text file naming it, replaced atomically after the folder)
       resumes.jsonl          one line per resume: iteration, git commit, the config it went on with
 """
 
@@ -15,9 +16,8 @@ from __future__ import annotations
 
 import json
 import logging
-import os
+import shutil
 import subprocess
-import tempfile
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -26,16 +26,18 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
+from dexfuture.atomic import atomic_dir, write_text_atomic
 from dexfuture.control.target_sources import make_target_source
-from dexfuture.data.dataset import DemoDataset
+from dexfuture.data.io import DemoDataset
 from dexfuture.metrics import summarize
-from dexfuture.models.policy import PolicyConfig, load_policy, make_policy
-from dexfuture.sim.env import ACTION_DIM, EnvConfig, TrackingEnv, load_episodes
+from dexfuture.models.checkpoint import load_checkpoint, write_policy
+from dexfuture.models.policy import PolicyConfig, make_policy
+from dexfuture.sim.env import EnvConfig, TrackingEnv, load_episodes
+from dexfuture.spec.vec_env import VecEnv
 from dexfuture.train.ppo.algorithm import PPO, PPOHyperParams
 from dexfuture.train.ppo.gae import compute_gae
 
 log = logging.getLogger(__name__)
-TRACKING_FILE = "tracking.json"  # inside every saved policy folder
 
 
 @dataclass
@@ -93,18 +95,27 @@ class _Logger:
             self.tb.close()
 
 
+def make_env(config: TrainConfig) -> TrackingEnv:
+    """The tracking env a :class:`TrainConfig` describes: its dataset's episodes, env options and target source."""
+    dataset = DemoDataset(config.data)
+    episodes = load_episodes(
+        dataset, split=None if config.split in (None, "all") else config.split, tasks=config.tasks or None
+    )
+    env_cfg = EnvConfig(num_envs=config.num_envs, random_start=config.random_start, seed=config.seed, **config.env)
+    return TrackingEnv(episodes, env_cfg, make_target_source(config.target))
+
+
 class PPORunner:
-    def __init__(self, config: TrainConfig, *, resume: bool = True):
+    """PPO on a :class:`~dexfuture.spec.vec_env.VecEnv`: ``env`` is injected (default: :func:`make_env`)."""
+
+    def __init__(self, config: TrainConfig, *, env: VecEnv | None = None, resume: bool = True):
         self.config = config
         if config.torch_threads:
             torch.set_num_threads(config.torch_threads)
         self.run = Path(config.out)
-        dataset = DemoDataset(config.data)
-        episodes = load_episodes(
-            dataset, split=None if config.split in (None, "all") else config.split, tasks=config.tasks or None
-        )
-        env_cfg = EnvConfig(num_envs=config.num_envs, random_start=config.random_start, seed=config.seed, **config.env)
-        self.env = TrackingEnv(episodes, env_cfg, make_target_source(config.target))
+        self.env = env if env is not None else make_env(config)
+        self._episodes: list[dict] = []  # metric rows of the episodes that ended since the last log
+        self._env_log: dict[str, float] = {}
         torch.manual_seed(config.seed)
         self.generator = torch.Generator().manual_seed(config.seed)
         self.policy = make_policy(PolicyConfig(arch=config.arch, **config.policy))
@@ -127,36 +138,36 @@ class PPORunner:
             self.obs = self.env.reset()
 
     # ---- checkpoints --------------------------------------------------------------------------
-    def tracking_settings(self) -> dict:
-        """What a policy folder needs besides its weights to be evaluated alone: the target source and
-        the env overrides it was trained with, and how much training it has had."""
+    def checkpoint_meta(self) -> dict:
+        """Training progress recorded in every saved policy folder (``tracking.json``, beside the target
+        source, the fully resolved env config and the PPO hyper-parameters)."""
         c = self.config
-        return {"target": c.target, "env": dict(c.env), "arch": c.arch, "iteration": self.iteration,
-                "env_steps": self.env_steps, "tasks": list(c.tasks), "data": c.data, "seed": c.seed}  # fmt: skip
+        return {"arch": c.arch, "iteration": self.iteration, "env_steps": self.env_steps, "seed": c.seed,
+                "data": c.data, "tasks": list(c.tasks), "git_commit": _git_commit()}  # fmt: skip
 
     def save(self) -> Path:
+        """Write ``checkpoints/iter_N`` (policy folder + training state) as one atomic folder, then point
+        ``latest`` at it atomically: a kill at any moment leaves ``latest`` naming a complete checkpoint."""
         ckpt = self.run / "checkpoints" / f"iter_{self.iteration:06d}"
-        self.policy.save(ckpt / "policy", extra={TRACKING_FILE: self.tracking_settings()})
         state = {
             "iteration": self.iteration, "env_steps": self.env_steps, "ppo": self.ppo.state_dict(),
             "torch_rng": torch.get_rng_state(), "generator": self.generator.get_state(),
             "env": self.env.get_state(), "obs": self.obs,
         }  # fmt: skip
-        fd, tmp = tempfile.mkstemp(dir=ckpt, suffix=".pt")
-        os.close(fd)
-        torch.save(state, tmp)
-        os.replace(tmp, ckpt / "training_state.pt")
-        fd, tmp = tempfile.mkstemp(dir=self.run)
-        with os.fdopen(fd, "w") as f:
-            f.write(str(ckpt.relative_to(self.run)))
-        os.replace(tmp, self.run / "latest")
+        env_config = getattr(self.env, "config", None)  # None: an injected VecEnv that is not the tracking env
+        with atomic_dir(ckpt) as tmp:
+            write_policy(tmp / "policy", self.policy, target=self.config.target, ppo=asdict(self.config.ppo),
+                         env_config=env_config if isinstance(env_config, EnvConfig) else None,
+                         meta=self.checkpoint_meta())  # fmt: skip
+            torch.save(state, tmp / "training_state.pt")
+        write_text_atomic(self.run / "latest", str(ckpt.relative_to(self.run)))
         return ckpt
 
     def _load(self, ckpt: Path) -> None:
         state_path = ckpt / "training_state.pt"
         if not state_path.is_file():
             raise FileNotFoundError(f"{state_path}: missing (checkpoint incomplete?)")
-        self.policy = load_policy(ckpt / "policy")
+        self.policy = load_checkpoint(ckpt / "policy").policy
         self.ppo = PPO(self.policy, self.config.ppo)
         state = torch.load(state_path, weights_only=False)
         self.ppo.load_state_dict(state["ppo"])
@@ -166,14 +177,36 @@ class PPORunner:
         self.obs = state["obs"]
         self.iteration = int(state["iteration"])
         self.env_steps = int(state["env_steps"])
+        self._drop_abandoned_writes()
         log.info("resumed from %s (iteration %d)", ckpt, self.iteration)
+
+    def _drop_abandoned_writes(self) -> None:
+        """After a crash: remove half-written checkpoint folders (``.iter_N.*.tmp``, ``iter_N.old``) and
+        ``latest`` temporaries; keep one metrics row per iteration up to the checkpoint resumed from (the
+        later ones are about to be run again, and an attempt killed before its first checkpoint left rows
+        that a fresh start logged again)."""
+        ckpts = self.run / "checkpoints"
+        for leftover in [*ckpts.glob(".iter_*.tmp"), *ckpts.glob("iter_*.old")]:
+            shutil.rmtree(leftover, ignore_errors=True)
+        for leftover in self.run.glob(".latest.*.tmp"):
+            leftover.unlink(missing_ok=True)
+        metrics = self.run / "metrics.jsonl"
+        if not metrics.is_file():
+            return
+        lines = metrics.read_text().splitlines(keepends=True)
+        last = {}  # iteration → its last complete row (a line cut by the kill has no newline)
+        for line in lines:
+            if line.endswith("\n") and (it := json.loads(line).get("iteration", 0)) <= self.iteration:
+                last[it] = line
+        if list(last.values()) != lines:
+            write_text_atomic(metrics, "".join(last[it] for it in sorted(last)))
 
     # ---- one iteration -------------------------------------------------------------------------
     def rollout(self) -> tuple[dict, dict]:
         cfg, env = self.config, self.env
         t_len, n = cfg.horizon, env.num_envs
         obs_buf = {k: torch.zeros((t_len, n, v.shape[1])) for k, v in self.obs.items()}
-        actions = torch.zeros((t_len, n, ACTION_DIM))
+        actions = torch.zeros((t_len, n, env.action_dim))
         log_probs, values, rewards = (torch.zeros((t_len, n)) for _ in range(3))
         terminated, truncated = (torch.zeros((t_len, n), dtype=torch.bool) for _ in range(2))
         next_values = torch.zeros((t_len, n))
@@ -198,6 +231,8 @@ class PPORunner:
                 next_values[t] = torch.where(torch.from_numpy(trunc), v_final, 0.0)
             for k, v in info["reward_terms"].items():
                 term_sums[k] = term_sums.get(k, 0.0) + v / t_len
+            self._episodes += info.get("episodes", [])
+            self._env_log = info.get("log", {})
         with torch.no_grad():
             last_value = self.ppo.denorm_value(self.policy(_to_torch(self.obs))[2])
         adv, ret = compute_gae(
@@ -227,15 +262,13 @@ class PPORunner:
                 stats.update(self.ppo.update(batch, self.generator))
                 self.iteration += 1
                 self.env_steps += self.config.horizon * self.env.num_envs
-                done = self.env.completed
-                self.env.completed = []
+                done, self._episodes = self._episodes, []
                 if done:
                     s = summarize(done)
                     stats.update({f"episode/{k}": v for k, v in s.items()})
                     for task in sorted({row["task"] for row in done}):
                         stats[f"episode_SR/{task}"] = summarize([r for r in done if r["task"] == task])["SR"]
-                if self.env.config.task_sampling != "uniform":
-                    stats.update({f"task_prob/{k}": v for k, v in self.env.task_sampling_probs().items()})
+                stats.update(self._env_log)
                 dt = time.perf_counter() - t0
                 stats.update(iteration=self.iteration, env_steps=self.env_steps,
                              steps_per_s=self.config.horizon * self.env.num_envs / dt,

@@ -25,13 +25,8 @@ from __future__ import annotations
 import numpy as np
 
 from dexfuture.data.demos.script import DemoScript, Pose
-from dexfuture.data.demos.trajectory import smooth_window
-from dexfuture.geometry.rotations import mat_to_quat, quat_mul
-from dexfuture.sim.entities import EntitySpec, Primitive
-from dexfuture.sim.hands.mano import PALM_RADIUS
-from dexfuture.sim.scene import TABLE_TOP_Z
-from dexfuture.sim.tasks.base import TaskSpec, register_task
-from dexfuture.sim.tasks.common import (
+from dexfuture.data.demos.tasks.base import TaskGenerator, register_generator
+from dexfuture.data.demos.tasks.common import (
     LEFT,
     RIGHT,
     grasp_and_hold,
@@ -42,7 +37,12 @@ from dexfuture.sim.tasks.common import (
     standard_timeline,
     uniform,
 )  # fmt: skip
-from dexfuture.sim.tasks.helpers import above_table, footprint_gap, hand_extent, with_joints
+from dexfuture.data.demos.tasks.helpers import above_table, footprint_gap, hand_extent, with_joints
+from dexfuture.data.demos.trajectory import smooth_window
+from dexfuture.geometry.rotations import mat_to_quat, quat_mul
+from dexfuture.sim.entities import EntitySpec, Primitive
+from dexfuture.sim.hands.mano import PALM_RADIUS
+from dexfuture.sim.scene import TABLE_TOP_Z
 
 WOOD = (0.35, 0.22, 0.12, 1.0)
 # Knife power grip, in the right hand's frame (x to the fingers, y out of the palm, z to the thumb side):
@@ -243,15 +243,13 @@ def _knife_upright(cut_dir) -> np.ndarray:
     return mat_to_quat(np.stack([x, y, z], axis=1))
 
 
-register_task(TaskSpec(
-    name="cut_bread", paper_id="083f7@0", verb="cut", tool="chop knife", object="bread", split="train",
+register_generator(TaskGenerator(
+    name="cut_bread",
     make_entities=lambda rng: [_knife(rng, kind="chop"), _bread(rng)],
     generate=lambda scene, ents, rng, seed=0: generate_cut(scene, ents, rng, task="cut_bread", seed=seed),
-    description="saw a chop knife across a loaf held down by the left hand",
 ))  # fmt: skip
-register_task(TaskSpec(
-    name="cut_apple", paper_id="9fc3e@0", verb="cut", tool="fruit knife", object="apple", split="heldout",
+register_generator(TaskGenerator(
+    name="cut_apple",
     make_entities=lambda rng: [_knife(rng, kind="fruit"), _apple(rng)],
     generate=lambda scene, ents, rng, seed=0: generate_cut(scene, ents, rng, task="cut_apple", seed=seed),
-    description="saw a fruit knife across an apple held by the left hand",
 ))  # fmt: skip

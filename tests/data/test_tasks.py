@@ -6,8 +6,8 @@ import pytest
 
 from dexfuture.data.demos.base import PHASES, record_demo
 from dexfuture.data.demos.generate import make_demo, scene_config
+from dexfuture.data.tasks import demo_split, get_task_info, registered_tasks
 from dexfuture.sim.render import EgoRenderer
-from dexfuture.sim.tasks import demo_split, get_task, registered_tasks
 
 PAPER_TASKS = {
     "cut_bread", "cut_apple", "pour_mug", "wipe_board_big", "wipe_board_small", "shear_paper", "shear_paper_b",
@@ -31,7 +31,7 @@ def test_task_demo_is_valid_and_plausible(name, seed):
     frames, episode, report = record_demo(scene, demo)
     assert report.max_penetration_m < 0.01, f"hand–entity penetration {1000 * report.max_penetration_m:.1f} mm"
     assert report.max_attach_drift_m < 1e-6  # a held entity moves rigidly with its hand
-    if get_task(name).verb != "pour":
+    if get_task_info(name).verb != "pour":
         assert report.use_contact_fraction >= 0.5, "the tool must act on the object during the use phase"
     for key in ("link_pos", "link_vel", "link_uv", "entity_pos", "tip_entity_dist"):
         assert np.all(np.isfinite(frames[key])), key
@@ -66,8 +66,8 @@ def test_pinch_pads_face_each_other_and_flexion_closes_them():
     """The fixed thumb-index pinch (shear_paper_b's hanging sheet): distal pads PINCH_GAP apart near
     the tips, and flexing either finger narrows the gap (the env's grasp squeeze presses them in)."""
     from dexfuture.data.demos.script import DemoScript
-    from dexfuture.sim.tasks.common import LEFT
-    from dexfuture.sim.tasks.helpers import PINCH_GAP, pinch_joints, pinch_pads
+    from dexfuture.data.demos.tasks.common import LEFT
+    from dexfuture.data.demos.tasks.helpers import PINCH_GAP, pinch_joints, pinch_pads
 
     scene, _ = make_demo("shear_paper_b", 0, scene_config(64))
     s = DemoScript(scene, scene.entities, task="shear_paper_b", seed=0)

@@ -12,7 +12,7 @@ back and lets go. The left hand either
   from the first frame (the OakInk2 primitive starts with the board already picked up), or
 * ``flat``: pins the board, lying on the table, down at its near-left corner with its fingertips.
 
-The thin-plate :func:`~dexfuture.sim.tasks.helpers.edge_grasp` it uses is shared with the shear tasks.
+The thin-plate :func:`~dexfuture.data.demos.tasks.helpers.edge_grasp` it uses is shared with the shear tasks.
 """
 
 from __future__ import annotations
@@ -20,11 +20,8 @@ from __future__ import annotations
 import numpy as np
 
 from dexfuture.data.demos.script import DemoScript, Pose
-from dexfuture.geometry.rotations import quat_mul, quat_rotate, quat_slerp
-from dexfuture.sim.entities import EntitySpec, Primitive
-from dexfuture.sim.scene import TABLE_TOP_Z
-from dexfuture.sim.tasks.base import TaskSpec, register_task
-from dexfuture.sim.tasks.common import (
+from dexfuture.data.demos.tasks.base import TaskGenerator, register_generator
+from dexfuture.data.demos.tasks.common import (
     LEFT,
     RIGHT,
     grasp_and_hold,
@@ -35,7 +32,7 @@ from dexfuture.sim.tasks.common import (
     standard_timeline,
     uniform,
 )
-from dexfuture.sim.tasks.helpers import (
+from dexfuture.data.demos.tasks.helpers import (
     edge_grasp,
     first_clear,
     frame_quat,
@@ -43,6 +40,9 @@ from dexfuture.sim.tasks.helpers import (
     settle_hand,
     with_joints,
 )
+from dexfuture.geometry.rotations import quat_mul, quat_rotate, quat_slerp
+from dexfuture.sim.entities import EntitySpec, Primitive
+from dexfuture.sim.scene import TABLE_TOP_Z
 
 WOOD = (0.55, 0.36, 0.20, 1.0)
 BRISTLE = (0.20, 0.20, 0.22, 1.0)
@@ -322,15 +322,13 @@ def _slerp(q0, q1, t: float) -> np.ndarray:
     return quat_slerp(np.asarray(q0), np.asarray(q1), t)
 
 
-register_task(TaskSpec(
-    name="wipe_board_big", paper_id="817fb@0", verb="wipe", tool="big brush", object="whiteboard", split="train",
+register_generator(TaskGenerator(
+    name="wipe_board_big",
     make_entities=lambda rng: [_brush(rng, kind="big"), _whiteboard(rng)],
     generate=lambda scene, ents, rng, seed=0: generate_wipe(scene, ents, rng, task="wipe_board_big", seed=seed),
-    description="wipe a whiteboard held (tilted up or pinned flat) by the left hand with a big brush",
 ))  # fmt: skip
-register_task(TaskSpec(
-    name="wipe_board_small", paper_id="fc88d@0", verb="wipe", tool="small brush", object="whiteboard", split="train",
+register_generator(TaskGenerator(
+    name="wipe_board_small",
     make_entities=lambda rng: [_brush(rng, kind="small"), _whiteboard(rng)],
     generate=lambda scene, ents, rng, seed=0: generate_wipe(scene, ents, rng, task="wipe_board_small", seed=seed),
-    description="wipe a whiteboard held (tilted up or pinned flat) by the left hand with a small brush",
 ))  # fmt: skip

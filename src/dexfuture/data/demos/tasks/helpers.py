@@ -8,11 +8,11 @@ import numpy as np
 
 from dexfuture.data.demos.base import PHASES
 from dexfuture.data.demos.script import DemoScript, Pose
+from dexfuture.data.demos.tasks.common import LEFT, preshape, uniform
 from dexfuture.geometry.rotations import mat_to_quat, quat_rotate
 from dexfuture.sim.entities import EntitySpec
 from dexfuture.sim.hands.mano import DOF_NAMES
 from dexfuture.sim.scene import HAND_ENTITY_SLOT, TABLE_TOP_Z
-from dexfuture.sim.tasks.common import LEFT, preshape, uniform
 
 _GEOM_FROMTO = np.zeros(6)
 

@@ -28,13 +28,13 @@ from __future__ import annotations
 import numpy as np
 
 from dexfuture.data.demos.script import DemoScript, Pose
+from dexfuture.data.demos.tasks.base import TaskGenerator, register_generator
+from dexfuture.data.demos.tasks.common import LEFT, RIGHT, preshape, rot, standard_timeline, uniform
+from dexfuture.data.demos.tasks.helpers import above_table, edge_grasp, first_clear, pinch_grasp
 from dexfuture.geometry.rotations import mat_to_quat, quat_mul, quat_rotate
 from dexfuture.sim.entities import EntitySpec, Primitive
 from dexfuture.sim.hands.mano import DOF_NAMES
 from dexfuture.sim.scene import TABLE_TOP_Z
-from dexfuture.sim.tasks.base import TaskSpec, register_task
-from dexfuture.sim.tasks.common import LEFT, RIGHT, preshape, rot, standard_timeline, uniform
-from dexfuture.sim.tasks.helpers import above_table, edge_grasp, first_clear, pinch_grasp
 
 STEEL = (0.80, 0.82, 0.86, 1.0)
 PLASTIC = (0.85, 0.20, 0.18, 1.0)
@@ -308,17 +308,15 @@ def _generate_shear(scene, entities: list[EntitySpec], rng: np.random.Generator,
     return s.build(t_end)
 
 
-register_task(TaskSpec(
-    name="shear_paper", paper_id="e1fa6@0", verb="shear", tool="scissors", object="paper", split="train",
+register_generator(TaskGenerator(
+    name="shear_paper",
     make_entities=lambda rng: [_scissors(rng), _paper(rng)],
     generate=lambda scene, ents, rng, seed=0: generate_shear(scene, ents, rng, task="shear_paper", seed=seed,
                                                              variant="a"),
-    description="snip along the edge of a sheet held up by the left hand, scissors upright, away from the viewer",
 ))  # fmt: skip
-register_task(TaskSpec(
-    name="shear_paper_b", paper_id="9bb17@5", verb="shear", tool="scissors", object="paper", split="heldout",
+register_generator(TaskGenerator(
+    name="shear_paper_b",
     make_entities=lambda rng: [_scissors(rng), _paper(rng, small=True)],
     generate=lambda scene, ents, rng, seed=0: generate_shear(scene, ents, rng, task="shear_paper_b", seed=seed,
                                                              variant="b"),
-    description="cut a curve along the bottom edge of a sheet hanging from the left hand, scissors flat, palm up",
 ))  # fmt: skip

@@ -16,13 +16,13 @@ from __future__ import annotations
 import numpy as np
 
 from dexfuture.data.demos.script import DemoScript, Pose
+from dexfuture.data.demos.tasks.base import TaskGenerator, register_generator
+from dexfuture.data.demos.tasks.common import LEFT, RIGHT, hand_frame, preshape, rot, standard_timeline, uniform
+from dexfuture.data.demos.tasks.helpers import back_away, hold_then_open, min_entity_distance, with_joints
 from dexfuture.data.demos.trajectory import PoseTrack
 from dexfuture.geometry.rotations import quat_mul, quat_rotate
 from dexfuture.sim.entities import EntitySpec, Primitive
 from dexfuture.sim.hands.mano import FINGER_GEOMETRY
-from dexfuture.sim.tasks.base import TaskSpec, register_task
-from dexfuture.sim.tasks.common import LEFT, RIGHT, hand_frame, preshape, rot, standard_timeline, uniform
-from dexfuture.sim.tasks.helpers import back_away, hold_then_open, min_entity_distance, with_joints
 
 MUG_HEIGHT = (0.108, 0.118)  # m; lower mugs put the handle's upper arm too low for the index-finger hook
 GRIP_ALONG = (0.105, 0.115)  # m, handle bar this far along the fingers from the wrist (on the proximal phalanges)
@@ -167,9 +167,8 @@ def generate_pour(scene, entities: list[EntitySpec], rng: np.random.Generator, *
     return s.build(t_e)
 
 
-register_task(TaskSpec(
-    name="pour_mug", paper_id="1292e@0", verb="pour", tool="mug", object="mug", split="train",
+register_generator(TaskGenerator(
+    name="pour_mug",
     make_entities=lambda rng: [make_mug(rng, name="mug", type="tool"), make_mug(rng, name="mug_b", type="object")],
     generate=lambda scene, ents, rng, seed=0: generate_pour(scene, ents, rng, task="pour_mug", seed=seed),
-    description="pour from a mug held by its handle into a second mug the left hand holds up",
 ))  # fmt: skip

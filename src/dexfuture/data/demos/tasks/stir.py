@@ -16,11 +16,8 @@ from __future__ import annotations
 import numpy as np
 
 from dexfuture.data.demos.script import DemoScript, Pose
-from dexfuture.data.demos.trajectory import smooth_window
-from dexfuture.geometry.rotations import mat_to_quat, quat_from_two_vectors, quat_mul, quat_rotate, quat_to_mat
-from dexfuture.sim.entities import EntitySpec, Primitive
-from dexfuture.sim.tasks.base import TaskSpec, register_task
-from dexfuture.sim.tasks.common import (
+from dexfuture.data.demos.tasks.base import TaskGenerator, register_generator
+from dexfuture.data.demos.tasks.common import (
     LEFT,
     RIGHT,
     grasp_and_hold,
@@ -31,7 +28,10 @@ from dexfuture.sim.tasks.common import (
     standard_timeline,
     uniform,
 )
-from dexfuture.sim.tasks.helpers import back_away, hold_then_open, with_joints
+from dexfuture.data.demos.tasks.helpers import back_away, hold_then_open, with_joints
+from dexfuture.data.demos.trajectory import smooth_window
+from dexfuture.geometry.rotations import mat_to_quat, quat_from_two_vectors, quat_mul, quat_rotate, quat_to_mat
+from dexfuture.sim.entities import EntitySpec, Primitive
 
 METAL = (0.80, 0.81, 0.84, 1.0)
 GLAZE = ((0.92, 0.90, 0.85, 1.0), (0.70, 0.30, 0.25, 1.0), (0.30, 0.45, 0.65, 1.0), (0.85, 0.70, 0.30, 1.0))
@@ -236,9 +236,8 @@ def _yaw_of(q) -> float:
     return float(np.arctan2(x[1], x[0]))
 
 
-register_task(TaskSpec(
-    name="stir_bowl", paper_id="cde36@1", verb="stir", tool="spoon", object="bowl", split="train",
+register_generator(TaskGenerator(
+    name="stir_bowl",
     make_entities=lambda rng: [make_spoon(rng), make_bowl(rng)],
     generate=lambda scene, ents, rng, seed=0: generate_stir(scene, ents, rng, task="stir_bowl", seed=seed),
-    description="stir circles with a spoon in a bowl held steady by the left hand",
 ))  # fmt: skip

@@ -1,0 +1,324 @@
+"""One plain function per ``dexfuture`` command, each taking its typed config (``configs.py``).
+
+The functions call each other with configs (``run_main_job`` → ``generate``, ``floor``, ``eval_compare``),
+never with parsed argv. Library modules are imported inside the functions: ``--help`` imports no MuJoCo
+or torch, and a module that moves needs its import changed on one line here.
+"""
+
+from __future__ import annotations
+
+import os
+import time
+from collections.abc import Callable
+from pathlib import Path
+
+from dexfuture.cli.configs import (
+    CheckCommand,
+    Command,
+    EvalCompareCommand,
+    EvalPolicyCommand,
+    FloorCommand,
+    GenerateCommand,
+    RunCommand,
+    SheetCommand,
+    TasksCommand,
+    TrainPolicyCommand,
+    VideoCommand,
+)
+
+
+def _open_dataset(path: str | os.PathLike):
+    """The demo dataset at ``path``, validated on open (one-line ``DatasetError`` otherwise)."""
+    from dexfuture.data.io import DemoDataset
+
+    return DemoDataset(path)
+
+
+def _split(split: str) -> str | None:
+    return None if split == "all" else split
+
+
+def list_tasks(cfg: TasksCommand) -> list[str]:
+    """Print the registered tasks (paper id, split, tool / object) → their names."""
+    from dexfuture.data.tasks import get_task_info, registered_tasks
+
+    names = registered_tasks()
+    print(f"{'name':<18} {'paper id':<9} {'split':<8} tool / object")
+    for name in names:
+        t = get_task_info(name)
+        print(f"{name:<18} {t.paper_id:<9} {t.split:<8} {t.tool} / {t.object}")
+    return names
+
+
+def generate(cfg: GenerateCommand) -> Path:
+    """Generate ``cfg.per_task`` demos of each task into ``cfg.out`` → the dataset directory."""
+    from dexfuture.data.demos.generate import GenerateConfig, generate_dataset, resolve_tasks
+
+    gen = GenerateConfig(
+        tasks=tuple(resolve_tasks(cfg.tasks)), per_task=cfg.per_task, seed=cfg.seed, render=not cfg.no_rgb,
+        image_size=cfg.image_size, overwrite=cfg.overwrite, workers=cfg.workers,
+    )  # fmt: skip
+    t0 = time.time()
+    out = generate_dataset(cfg.out, gen)
+    n, seconds = len(gen.tasks) * gen.per_task, time.time() - t0
+    print(f"wrote {n} demos to {out} in {seconds:.1f} s ({60 * n / seconds:.1f} demos/min)")
+    return out
+
+
+def video(cfg: VideoCommand) -> Path:
+    """mp4 of episode ``cfg.episode`` from the egocentric camera → the file."""
+    from dexfuture.eval.video import episode_video
+
+    ds = _open_dataset(cfg.data)
+    if not cfg.episode < ds.num_episodes:
+        raise ValueError(f"--episode {cfg.episode} out of range: {cfg.data} has {ds.num_episodes} episodes")
+    out = episode_video(ds, cfg.episode, cfg.out)
+    print(out)
+    return out
+
+
+def sheet(cfg: SheetCommand) -> Path:
+    """One PNG with a tool-use frame of every task → the file."""
+    from dexfuture.eval.video import contact_sheet
+
+    out = contact_sheet(_open_dataset(cfg.data), cfg.out)
+    print(out)
+    return out
+
+
+def check(cfg: CheckCommand) -> list:
+    """Record seeds 0..N-1 of every task and print their plausibility → the reports."""
+    from dexfuture.data.demos.base import record_demo
+    from dexfuture.data.demos.generate import make_demo, resolve_tasks, scene_config
+
+    names = resolve_tasks(cfg.tasks)
+    reports = []
+    print(f"{'task':<18} {'seed':>4} {'frames':>6} {'pen mm':>7} {'contact':>7} {'drift m':>9}")
+    for name in names:
+        for seed in range(cfg.seeds):
+            scene, demo = make_demo(name, seed, scene_config(224))
+            _, _, rep = record_demo(scene, demo)
+            reports.append(rep)
+            print(f"{name:<18} {seed:>4} {rep.num_frames:>6} {1000 * rep.max_penetration_m:>7.1f} "
+                  f"{rep.use_contact_fraction:>7.2f} {rep.max_attach_drift_m:>9.1e}")  # fmt: skip
+    return reports
+
+
+def floor(cfg: FloorCommand) -> list[dict]:
+    """Replay the split's demos with the plain PD controller → one metrics row per episode."""
+    from tqdm import tqdm
+
+    from dexfuture.eval.floor import FloorConfig, replay_pd
+    from dexfuture.eval.tables import floor_markdown, write_rows_csv
+    from dexfuture.metrics import group_by_task
+
+    ds = _open_dataset(cfg.data)
+    indices = ds.episode_indices(split=_split(cfg.split))
+    if cfg.max_episodes_per_task:
+        per_task: dict[str, int] = {}
+        keep = []
+        for i in indices:
+            task = ds.episodes[i]["task"]
+            if per_task.get(task, 0) < cfg.max_episodes_per_task:
+                per_task[task] = per_task.get(task, 0) + 1
+                keep.append(i)
+        indices = keep
+    if not indices:
+        raise ValueError(f"{cfg.data}: no episodes in split {cfg.split!r}")
+    fields = [f for f in ds.frame_fields if f != "rgb"]
+    rows = [
+        replay_pd(ds.episode(i, fields=fields), ds.episodes[i], FloorConfig())
+        for i in tqdm(indices, desc="floor", unit="ep")
+    ]
+    table = floor_markdown(group_by_task(rows), rows)
+    print(table)
+    if cfg.csv:
+        write_rows_csv(rows, cfg.csv)
+    if cfg.markdown:
+        Path(cfg.markdown).parent.mkdir(parents=True, exist_ok=True)
+        Path(cfg.markdown).write_text(table + "\n")
+    return rows
+
+
+def train_policy(cfg: TrainPolicyCommand) -> list[dict]:
+    """PPO on the tracking env, resuming from ``cfg.out`` unless ``no_resume`` → the iterations' log rows."""
+    from dexfuture.data.demos.generate import resolve_tasks
+    from dexfuture.train.ppo.algorithm import PPOHyperParams
+    from dexfuture.train.ppo.runner import PPORunner, TrainConfig
+
+    train = TrainConfig(
+        data=str(cfg.data), out=str(cfg.out), target=cfg.target, arch=cfg.arch,
+        tasks=tuple(resolve_tasks(cfg.tasks)) if cfg.tasks != "all" else (), iterations=cfg.iterations,
+        horizon=cfg.horizon, num_envs=cfg.num_envs, seed=cfg.seed, checkpoint_every=cfg.checkpoint_every,
+        ppo=PPOHyperParams(minibatch=cfg.minibatch, epochs=cfg.epochs, lr=cfg.lr, kl_target=cfg.kl_target,
+                           max_log_std=cfg.max_log_std),
+        env={"wrist_action": cfg.wrist_action, "action_base": cfg.action_base, "thresholds": cfg.thresholds,
+             "first_frame_start": cfg.first_frame_start, "task_sampling": cfg.task_sampling},
+        torch_threads=cfg.torch_threads,
+        policy={} if cfg.init_log_std is None else {"init_log_std": cfg.init_log_std},
+    )  # fmt: skip
+    rows = PPORunner(train, resume=not cfg.no_resume).train()
+    if rows:
+        last = rows[-1]
+        print(f"iteration {last['iteration']}: reward {last['reward/total']:.2f}, "
+              f"SR {last.get('episode/SR', float('nan')):.1f} %, {last['steps_per_s']:.0f} env steps/s")  # fmt: skip
+    latest = (Path(cfg.out) / "latest").read_text().strip()
+    print(f"checkpoints in {cfg.out}/checkpoints (latest: {latest})")
+    return rows
+
+
+def resolve_policy_dir(path: str) -> Path:
+    """A policy folder (``config.json`` + ``model.safetensors``) from: ``bundled:NAME`` (shipped with the
+    package), a policy folder, a checkpoint folder, or a run folder (its latest checkpoint)."""
+    if path.startswith("bundled:"):
+        from dexfuture.assets import bundled_policy
+
+        return bundled_policy(path.split(":", 1)[1])
+    p = Path(path)
+    files = ("config.json", "model.safetensors")  # a run folder has a config.json too: its training config
+    if not all((p / name).is_file() for name in files):
+        if (p / "policy").is_dir():  # a checkpoint folder
+            p = p / "policy"
+        elif (p / "latest").is_file():  # a run folder
+            p = p / (p / "latest").read_text().strip() / "policy"
+        else:
+            raise FileNotFoundError(
+                f"{path}: not a policy, checkpoint or run folder (no config.json/model.safetensors)"
+            )
+    missing = [name for name in files if not (p / name).is_file()]
+    if missing:
+        raise FileNotFoundError(f"{path}: {p} is not a complete policy folder (no {' / '.join(missing)})")
+    return p
+
+
+def _load_policy_for_eval(path: str):
+    """(policy, env config, target it trained with, policy folder) of a ``--ckpt`` spec.
+
+    The policy folder carries the target and the fully resolved env config it trained with.
+    """
+    from dexfuture.models.checkpoint import load_checkpoint
+
+    pdir = resolve_policy_dir(path)
+    ckpt = load_checkpoint(pdir)
+    if ckpt.env_config is None:
+        raise ValueError(f"{pdir}: trained on another env than the tracking env (tracking.json has no env config)")
+    return ckpt.policy, ckpt.env_config, ckpt.target, pdir
+
+
+def eval_policy(cfg: EvalPolicyCommand) -> list[dict]:
+    """Roll the policy out on the split's demos → one metrics row per episode (SR, E_t, E_r, E_j, E_ft)."""
+    from dexfuture.eval.rollout import EvalConfig, evaluate_policy
+    from dexfuture.eval.tables import floor_markdown, write_rows_csv
+    from dexfuture.metrics import group_by_task
+    from dexfuture.sim.env import load_episodes
+
+    policy, env_config, trained_target, pdir = _load_policy_for_eval(cfg.ckpt)
+    target = cfg.target or trained_target
+    ds = _open_dataset(cfg.data)
+    tasks = None if cfg.tasks == "all" else cfg.tasks.split(",")
+    episodes = load_episodes(ds, split=_split(cfg.split), tasks=tasks)
+    video_dir = str(Path(cfg.out) / "videos") if cfg.out and not cfg.no_video else None
+    rollout_cfg = EvalConfig(episodes_per_task=cfg.episodes, target=target, video_dir=video_dir)
+    rows = evaluate_policy(policy, episodes, rollout_cfg, env_config=env_config)
+    print(f"policy {pdir} (target={target}), {len(rows)} episodes")
+    print(floor_markdown(group_by_task(rows), rows))
+    if cfg.out:
+        write_rows_csv(rows, Path(cfg.out) / "eval.csv")
+    return rows
+
+
+def _policy_label(spec: str, taken) -> str:
+    """Table row name of a policy spec: the bundled name, else the folder name — or, for a checkpoint's
+    ``.../<run>/checkpoints/iter_N/policy`` folder, ``<run>@iter_N``; made unique against ``taken``."""
+    if spec.startswith("bundled:"):
+        name = spec.split(":", 1)[1]
+    else:
+        path = Path(spec)
+        name = path.name
+        if name == "policy" and path.parent.parent.name == "checkpoints":
+            name = f"{path.parent.parent.parent.name}@{path.parent.name}"
+    label, k = name, 2
+    while label in taken:
+        label, k = f"{name} ({k})", k + 1
+    return label
+
+
+def eval_compare(cfg: EvalCompareCommand) -> dict[str, list[dict]]:
+    """The PD floor and each policy on the same episodes → {row name: metrics rows}; prints one table.
+
+    Every policy path and the dataset are checked first, so a typo in the last policy fails in a second,
+    not after the floor and the other policies have run.
+    """
+    from dexfuture.eval.tables import comparison_markdown
+    from dexfuture.metrics import summarize
+
+    ds = _open_dataset(cfg.data)
+    if not ds.episode_indices(split=_split(cfg.split)):
+        raise ValueError(f"{cfg.data}: no episodes in split {cfg.split!r}")
+    for spec in cfg.policies:
+        resolve_policy_dir(spec)
+    results = {"PD floor": floor(FloorCommand(data=cfg.data, split=cfg.split, max_episodes_per_task=cfg.episodes))}
+    for spec in cfg.policies:
+        name = _policy_label(spec, taken=results)
+        results[name] = eval_policy(EvalPolicyCommand(
+            ckpt=spec, data=cfg.data, split=cfg.split, episodes=cfg.episodes,
+            out=Path(cfg.out) / name if cfg.out else None, no_video=cfg.no_video,
+        ))  # fmt: skip
+    table = comparison_markdown({k: summarize(v) for k, v in results.items()}, results)
+    if cfg.markdown:
+        Path(cfg.markdown).parent.mkdir(parents=True, exist_ok=True)
+        Path(cfg.markdown).write_text(table + "\n")
+    print(table)
+    return results
+
+
+def run_main_job(cfg: RunCommand) -> Path:
+    """Demos of every task, contact sheet, episode video, tracking floor, and the bundled policies on
+    held-out demos (unless ``eval_per_task`` is 0) → the output directory."""
+    out = Path(cfg.out)
+    data = out / "demos"
+    workers = os.cpu_count() or 1
+    generate(GenerateCommand(per_task=cfg.per_task, out=data, image_size=cfg.image_size, overwrite=True,
+                             workers=workers))  # fmt: skip
+    sheet(SheetCommand(data=data, out=out / "contact_sheet.png"))
+    video(VideoCommand(data=data, episode=0, out=out / "episode0.mp4"))
+    floor(FloorCommand(data=data, split="all", csv=out / "floor.csv", markdown=out / "tracking_floor.md"))
+    made = "contact_sheet.png, episode0.mp4, tracking_floor.md, floor.csv"
+    if cfg.eval_per_task > 0 and _run_bundled_policies(out, cfg.eval_per_task, workers):
+        made += ", policies.md, policies/<name>/eval.csv + videos"
+    print(f"main job done: {out}/ ({made})")
+    return out
+
+
+def _run_bundled_policies(out: Path, per_task: int, workers: int) -> bool:
+    """Held-out demos (seed % 5 == 4) of every task, then the PD floor and every bundled policy on them;
+    False if this install ships no policies."""
+    from dexfuture.assets import bundled_policies
+
+    names = bundled_policies()
+    if not names:
+        print("no bundled policies in this install: skipping the policy evaluation")
+        return False
+    heldout = out / "heldout_demos"
+    generate(GenerateCommand(per_task=5 * per_task, out=heldout, no_rgb=True, image_size=64, overwrite=True,
+                             workers=workers))  # fmt: skip
+    eval_compare(EvalCompareCommand(
+        data=heldout, policies=tuple(f"bundled:{n}" for n in names), split="heldout", episodes=per_task,
+        out=out / "policies", markdown=out / "policies.md",
+    ))  # fmt: skip
+    return True
+
+
+# CLI path → (config, function); the parser is generated from this table
+COMMANDS: dict[tuple[str, ...], tuple[type[Command], Callable]] = {
+    ("tasks",): (TasksCommand, list_tasks),
+    ("demos", "generate"): (GenerateCommand, generate),
+    ("demos", "video"): (VideoCommand, video),
+    ("demos", "sheet"): (SheetCommand, sheet),
+    ("demos", "check"): (CheckCommand, check),
+    ("floor",): (FloorCommand, floor),
+    ("train", "policy"): (TrainPolicyCommand, train_policy),
+    ("eval", "policy"): (EvalPolicyCommand, eval_policy),
+    ("eval", "compare"): (EvalCompareCommand, eval_compare),
+    ("run",): (RunCommand, run_main_job),
+}

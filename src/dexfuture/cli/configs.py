@@ -1,0 +1,217 @@
+"""One frozen config per ``dexfuture`` command; the CLI is generated from these fields (``parser.py``).
+
+A field's name is its flag (``per_task`` → ``--per-task``), its type gives the argparse type (``Literal`` →
+choices, ``bool`` → a store-true switch), its ``help`` is the ``--help`` text, and its bounds are checked
+when the config is built, so a bad value fails with one line before any work — from the command line or
+from code (``generate(GenerateCommand(out=..., per_task=0))`` raises the same ``ValueError``).
+
+These configs only say what the user asked for; each command builds the library's own config from them
+(``GenerateConfig``, ``TrainConfig``, ``EvalConfig``), so this module imports nothing heavy and ``--help``
+stays fast.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import MISSING, dataclass, field
+from pathlib import Path
+from typing import Any, Literal
+
+Split = Literal["train", "heldout", "all"]
+Target = Literal["demo", "none"]
+
+
+def arg(
+    default: Any = MISSING,
+    *,
+    help: str,
+    at_least: float | None = None,
+    at_most: float | None = None,
+    above: float | None = None,
+    parse: Any = None,
+) -> Any:
+    """A config field: ``help`` is its ``--help`` text; no ``default`` makes the flag required.
+
+    ``at_least`` / ``at_most`` (inclusive) and ``above`` (strict) are checked on construction (None values
+    are not checked); ``parse`` turns the flag's string into the field's value (e.g. a comma list).
+    """
+    meta = {"help": help, "at_least": at_least, "at_most": at_most, "above": above, "parse": parse}
+    return field(default=default, metadata=meta)
+
+
+def flag_name(field_name: str) -> str:
+    return "--" + field_name.replace("_", "-")
+
+
+def comma_list(text: str) -> tuple[str, ...]:
+    """``"a,b,,c"`` → ``("a", "b", "c")``."""
+    return tuple(part for part in text.split(",") if part)
+
+
+@dataclass(frozen=True, kw_only=True)
+class Command:
+    """Base of every command config: checks each field's bounds on construction."""
+
+    def __post_init__(self) -> None:
+        for f in dataclasses.fields(self):
+            value = getattr(self, f.name)
+            if value is None or isinstance(value, bool) or not isinstance(value, int | float):
+                continue
+            low, high, above = f.metadata.get("at_least"), f.metadata.get("at_most"), f.metadata.get("above")
+            if low is not None and high is not None:
+                if not low <= value <= high:
+                    raise ValueError(f"{flag_name(f.name)} must be in [{low}, {high}], got {value}")
+            elif low is not None and value < low:
+                raise ValueError(f"{flag_name(f.name)} must be ≥ {low}, got {value}")
+            elif high is not None and value > high:
+                raise ValueError(f"{flag_name(f.name)} must be ≤ {high}, got {value}")
+            if above is not None and value <= above:
+                raise ValueError(f"{flag_name(f.name)} must be > {above}, got {value}")
+
+
+_TASKS_HELP = "comma-separated task names, or 'all' (see `dexfuture tasks`)"
+
+
+@dataclass(frozen=True, kw_only=True)
+class TasksCommand(Command):
+    """list the registered tasks and their splits"""
+
+
+@dataclass(frozen=True, kw_only=True)
+class GenerateCommand(Command):
+    """generate demos of tasks into a dataset directory"""
+
+    tasks: str = arg("all", help=_TASKS_HELP)
+    per_task: int = arg(4, help="demos per task (seeds seed..seed+N-1)", at_least=1)
+    seed: int = arg(0, help="seed of each task's first demo", at_least=0)
+    out: Path = arg(help="dataset directory to create")
+    no_rgb: bool = arg(False, help="skip rendering egocentric RGB")
+    image_size: int = arg(224, help="egocentric camera width = height, px", at_least=32, at_most=1024)
+    overwrite: bool = arg(False, help="replace --out if it exists")
+    workers: int = arg(1, help="processes generating demos in parallel", at_least=1)
+
+
+@dataclass(frozen=True, kw_only=True)
+class VideoCommand(Command):
+    """mp4 of one episode from the egocentric camera"""
+
+    data: Path = arg(help="dataset directory (generated with RGB)")
+    episode: int = arg(0, help="episode index in the dataset", at_least=0)
+    out: Path = arg(help="mp4 file to write")
+
+
+@dataclass(frozen=True, kw_only=True)
+class SheetCommand(Command):
+    """one PNG with a tool-use frame of every task"""
+
+    data: Path = arg(help="dataset directory (generated with RGB)")
+    out: Path = arg(help="PNG file to write")
+
+
+@dataclass(frozen=True, kw_only=True)
+class CheckCommand(Command):
+    """plausibility table (penetration, contact) over seeds"""
+
+    tasks: str = arg("all", help=_TASKS_HELP)
+    seeds: int = arg(5, help="seeds 0..N-1 of every task", at_least=1)
+
+
+@dataclass(frozen=True, kw_only=True)
+class FloorCommand(Command):
+    """tracking floor: replay demos with a plain PD controller"""
+
+    data: Path = arg(help="dataset directory (from `demos generate`)")
+    split: Split = arg("heldout", help="which demos to replay")
+    max_episodes_per_task: int = arg(0, help="0 = all", at_least=0)
+    csv: Path | None = arg(None, help="write per-episode rows here")
+    markdown: Path | None = arg(None, help="write the per-task table here")
+
+
+@dataclass(frozen=True, kw_only=True)
+class TrainPolicyCommand(Command):
+    """PPO on the tracking env (resumes from --out if a checkpoint exists)"""
+
+    data: Path = arg(help="dataset of demos (references)")
+    target: Target = arg("demo", help="target source the policy sees")
+    arch: Literal["linktf", "mlp"] = arg("linktf", help="actor-critic: per-link transformer or MLP")
+    tasks: str = arg("all", help=_TASKS_HELP)
+    out: Path = arg(help="run folder")
+    iterations: int = arg(100, help="train until this iteration (a resumed run continues up to it)", at_least=1)
+    num_envs: int = arg(32, help="parallel envs", at_least=1)
+    horizon: int = arg(32, help="env steps per env per iteration", at_least=1)
+    minibatch: int = arg(1024, help="PPO minibatch size, env steps", at_least=1)
+    seed: int = arg(0, help="seeds the envs, the policy init and PPO", at_least=0)
+    checkpoint_every: int = arg(10, help="iterations between checkpoints", at_least=1)
+    no_resume: bool = arg(False, help="start fresh even if --out has a checkpoint")
+    wrist_action: Literal["pose", "force"] = arg(
+        "pose", help="pose: goal of the impedance wrist drive; force: wrist wrench"
+    )
+    action_base: Literal["target", "current"] = arg(
+        "target", help="what a = 0 means: track the target's next state, or hold still"
+    )
+    thresholds: Literal["train", "test"] = arg(
+        "train", help="failure thresholds that end training episodes: train = test × 1.5, or test"
+    )
+    first_frame_start: float = arg(
+        0.0, help="probability that a training episode starts at frame 0 instead of a random frame",
+        at_least=0.0, at_most=1.0,
+    )  # fmt: skip
+    task_sampling: Literal["uniform", "failure"] = arg(
+        "uniform", help="new training episodes: uniform over demos, or tasks weighted by recent failure rate"
+    )
+    epochs: int = arg(5, help="PPO epochs per iteration", at_least=1)
+    lr: float = arg(3e-4, help="initial learning rate (KL-adaptive)", above=0.0)
+    kl_target: float = arg(0.008, help="approx-KL the learning rate adapts to", above=0.0)
+    max_log_std: float | None = arg(
+        None, help="ceiling on the policy's log std, kept after every update (fine-tuning with less noise)"
+    )
+    init_log_std: float | None = arg(
+        None, help="initial log std of the Gaussian policy, in action units (default: PolicyConfig's, -2)"
+    )
+    torch_threads: int = arg(0, help="0 = torch default", at_least=0)
+
+
+@dataclass(frozen=True, kw_only=True)
+class EvalPolicyCommand(Command):
+    """SR, E_t, E_r, E_j, E_ft per task on held-out demos"""
+
+    ckpt: str = arg(help="bundled:NAME, policy folder, checkpoint folder, or run folder (uses latest)")
+    data: Path = arg(help="dataset directory of the demos to track")
+    target: Target | None = arg(None, help="default: the one it was trained with")
+    tasks: str = arg("all", help=_TASKS_HELP)
+    split: Split = arg("heldout", help="which demos to evaluate on")
+    episodes: int = arg(5, help="episodes per task", at_least=1)
+    out: Path | None = arg(None, help="folder for eval.csv and one mp4 per task")
+    no_video: bool = arg(False, help="with --out: write eval.csv only (rendering is slow)")
+
+
+@dataclass(frozen=True, kw_only=True)
+class EvalCompareCommand(Command):
+    """PD floor and several policies on the same held-out demos, one table"""
+
+    data: Path = arg(help="dataset directory of the demos to track")
+    policies: tuple[str, ...] = arg(
+        help="comma-separated: bundled:NAME, policy/checkpoint/run folders", parse=comma_list
+    )
+    split: Split = arg("heldout", help="which demos to evaluate on")
+    episodes: int = arg(5, help="episodes per task", at_least=1)
+    out: Path | None = arg(None, help="folder for each policy's eval.csv and videos")
+    markdown: Path | None = arg(None, help="write the comparison table here")
+    no_video: bool = arg(False, help="with --out: write eval.csv files only")
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        if not self.policies:
+            raise ValueError("--policies: give at least one policy (bundled:NAME or a folder)")
+
+
+@dataclass(frozen=True, kw_only=True)
+class RunCommand(Command):
+    """main job: demos of every task, contact sheet, video, tracking floor"""
+
+    out: Path = arg(Path("runs/main"), help="output directory")
+    per_task: int = arg(2, help="demos per task", at_least=1)
+    image_size: int = arg(224, help="egocentric camera width = height, px", at_least=32, at_most=1024)
+    eval_per_task: int = arg(
+        2, help="held-out demos per task the bundled policies are evaluated on (0 = skip)", at_least=0
+    )

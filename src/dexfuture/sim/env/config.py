@@ -1,0 +1,62 @@
+"""Configuration of the tracking env: episodes, action parametrisation, failure rule, reward, scene."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field, replace
+
+from dexfuture.sim.physics import GRASP_SQUEEZE
+from dexfuture.sim.reward import RewardConfig
+from dexfuture.sim.scene import SceneConfig
+
+
+@dataclass(frozen=True)
+class EnvConfig:
+    num_envs: int = 8
+    random_start: bool = False  # training option: start at a random reference state
+    start_margin: int = 40  # a random start leaves at least this many frames of reference
+    first_frame_start: float = 0.0  # with random_start: probability that a reset starts at frame 0 anyway
+    #                                 (evaluation starts there; uniform starts hit it 1 / (T - margin) of the time)
+    task_sampling: str = "uniform"  # new episode: "uniform" over episodes, or "failure": task ∝ its recent
+    #                                 failure rate + failure_floor, then uniform within the task
+    failure_floor: float = 0.25
+    failure_ema: float = 0.02  # weight of each finished episode in its task's running success rate
+    lookahead: int = 1  # target = reference frame t + lookahead
+    ema: float = 0.6  # weight of the new action in the exponential moving average
+    # what an action of 0 means: "target" = go to the target's next wrist pose and joint angles (the action
+    # is a residual on the target; with no target it falls back to "current"); "current" = hold still
+    action_base: str = "target"
+    wrist_action: str = "pose"  # "pose": a ↦ goal pose of the impedance wrist drive; "force": a ↦ wrench
+    joint_action: str = "delta"  # base "current": "delta" = targets move by a·joint_delta_scale per step,
+    #                               "absolute" = a ↦ joint range (ManipTrans' parametrisation)
+    joint_delta_scale: float = 0.08  # rad per control step at |a| = 1 (delta mode)
+    joint_residual_scale: float = 0.3  # rad of offset from the target's joint angles at |a| = 1 (base "target")
+    grasp_squeeze: float = GRASP_SQUEEZE  # rad added to the target's flexion angles (a grasp at contact holds nothing)
+    wrist_force_scale: float = 15.0  # N at |a| = 1 (force mode)
+    wrist_torque_scale: float = 0.6  # N·m at |a| = 1 (force mode)
+    wrist_pos_scale: float = 0.03  # m of offset from the base wrist position at |a| = 1 (pose mode)
+    wrist_rot_scale: float = 0.2  # rad of offset from the base wrist orientation at |a| = 1 (pose mode)
+    thresholds: str = "train"  # failure thresholds: "train" (looser) or "test"
+    num_threads: int = 0  # 0 = all cores
+    seed: int = 0
+    reward: RewardConfig = field(default_factory=RewardConfig)
+    scene: SceneConfig = field(default_factory=SceneConfig)
+
+    def __post_init__(self) -> None:
+        choices = {"action_base": ("target", "current"), "wrist_action": ("pose", "force"),
+                   "task_sampling": ("uniform", "failure"),
+                   "joint_action": ("delta", "absolute")}  # fmt: skip
+        for name, allowed in choices.items():
+            if getattr(self, name) not in allowed:
+                raise ValueError(f"EnvConfig.{name} must be one of {allowed}, got {getattr(self, name)!r}")
+        if not 0.0 <= self.first_frame_start <= 1.0:
+            raise ValueError(f"EnvConfig.first_frame_start must be in [0, 1], got {self.first_frame_start}")
+        if self.failure_floor <= 0.0 or not 0.0 < self.failure_ema <= 1.0:
+            raise ValueError(f"EnvConfig.failure_floor must be > 0 and failure_ema in (0, 1], "
+                             f"got {self.failure_floor}, {self.failure_ema}")  # fmt: skip
+
+    @property
+    def scene_config(self) -> SceneConfig:
+        """The scene config of every env: the wrist drive follows the wrist action."""
+        return replace(self.scene, wrist_drive="impedance" if self.wrist_action == "pose" else "wrench")
+
+

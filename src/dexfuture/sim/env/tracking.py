@@ -1,0 +1,359 @@
+"""The batched target-tracking env: N MuJoCo scenes replaying reference episodes, one target source.
+
+It implements :class:`dexfuture.spec.vec_env.VecEnv` (read its contract there) and composes small parts:
+:class:`~.episodes.EpisodeSampler` (which episode, which start frame), :class:`~.episodes.ReferenceBank`
+(the demos' references for the whole batch), :class:`~dexfuture.sim.physics.BatchedSim` (threaded
+physics), :class:`~dexfuture.sim.state.StateBuffers` (batched state reads),
+:class:`~.actions.ActionDecoder` and :class:`~.observations.ObservationBuilder`. Per control step the
+target source gets a :class:`~dexfuture.target_source.TargetView`, never the env.
+
+- Observations: ``proprio (N, 2·83)``, ``target (N, 900)``, ``privileged (N, 2·20)`` (named fields in
+  :mod:`dexfuture.spec.layout`).
+- Reward: the named terms of :mod:`dexfuture.sim.reward` against the *demo's* reference frame reached,
+  whatever the target source; every term's mean is in ``info["reward_terms"]``.
+- ``terminated`` = failure (:mod:`dexfuture.metrics` rule) or instability; ``truncated`` = success
+  (the end of the reference minus ``SUCCESS_MARGIN_STEPS``) or time-out. No NaN leaves the env: an
+  unstable episode (NaN, exploding velocities) is ended with zero reward and reset.
+"""
+
+from __future__ import annotations
+
+from collections import OrderedDict
+from collections.abc import Mapping, Sequence
+
+import mujoco
+import numpy as np
+
+from dexfuture.metrics import SUCCESS_MARGIN_STEPS, EpisodeMetrics, FailureThresholds, tracking_errors
+from dexfuture.sim.env.actions import ActionDecoder
+from dexfuture.sim.env.config import EnvConfig
+from dexfuture.sim.env.episodes import EpisodeData, EpisodeSampler, ReferenceBank
+from dexfuture.sim.env.observations import ObservationBuilder
+from dexfuture.sim.physics import BatchedSim, settle_grasp, sync_kinematics
+from dexfuture.sim.reward import reward_terms
+from dexfuture.sim.scene import Scene
+from dexfuture.sim.state import StateBuffers
+from dexfuture.spec.layout import ACTION_DIM, OBS_DIMS
+from dexfuture.target_source import TargetSource, TargetView
+from dexfuture.targets import LiveState, Reference, TargetBuilder
+
+
+class TrackingEnv:
+    """``TrackingEnv(episodes, config, target_source)``; see the module docstring for the contract."""
+
+    obs_dims: Mapping[str, int] = OBS_DIMS
+    action_dim: int = ACTION_DIM
+
+    def __init__(self, episodes: Sequence[EpisodeData], config: EnvConfig, target_source: TargetSource):
+        if not episodes:
+            raise ValueError("TrackingEnv needs at least one episode")
+        if not isinstance(target_source, TargetSource):
+            raise TypeError(f"target_source must implement dexfuture.target_source.TargetSource, got {target_source!r}")
+        self.config = config
+        self.episodes = list(episodes)
+        self.target_source = target_source
+        self.needs = target_source.needs
+        self.num_envs = n = config.num_envs
+        self.rng = np.random.default_rng(config.seed)
+        self.sampler = EpisodeSampler(self.episodes, config, self.rng)
+        self.bank = ReferenceBank(self.episodes)
+        self._scene_cache: dict[int, Scene] = {}
+        self.episode_of_env = self.rng.integers(0, len(self.episodes), size=n)
+        first = [self._scene(int(e)) for e in self.episode_of_env]
+        self.sim = BatchedSim(first, num_threads=config.num_threads or None)
+        self.state = StateBuffers(first)
+        self.hands = first[0].hands
+        self.builder = TargetBuilder(*self.hands)
+        self.actions = ActionDecoder(n, config, self.hands)
+        self.observations = ObservationBuilder(self.builder, self.actions.lo, self.actions.hi)
+        self.thresholds = FailureThresholds.test() if config.thresholds == "test" else FailureThresholds.train()
+        self.metrics = EpisodeMetrics(n, self.thresholds)
+        self.frame = np.zeros(n, np.int64)  # reference frame the sim state corresponds to
+        self.start_frame = np.zeros(n, np.int64)
+        self.steps = np.zeros(n, np.int64)
+        self._bps = np.stack([s.hand_bps for s in first])  # (N, 2, 128) BPS of each hand's entity
+        self._episode_start = np.ones(n, bool)  # the env began an episode since the last view
+        self._target_ref: Reference | None = None  # the source's reference the last observation holds
+        self._history: LiveState | None = None  # (N, K + 1) live states, oldest first (when the source asks)
+        self._rgb: np.ndarray | None = None  # (N, K + 1, H, W, 3) egocentric frames (when the source asks)
+        self._renderers: OrderedDict[int, object] = OrderedDict()
+        self.tasks = self.sampler.tasks
+
+    # ---- episodes and scenes ------------------------------------------------------------------
+    def _scene(self, episode: int) -> Scene:
+        if episode not in self._scene_cache:
+            self._scene_cache[episode] = Scene(self.episodes[episode].entities, self.config.scene_config)
+        return self._scene_cache[episode]
+
+    def episode_lengths(self) -> np.ndarray:
+        """``(N,)`` frames of each env's reference episode."""
+        return self.bank.lengths[self.episode_of_env]
+
+    def demo_reference(self, frame: np.ndarray) -> Reference:
+        """The demos' reference of every env at per-env frame indices ``(N,)`` (clamped to each episode)."""
+        return self.bank.gather(self.episode_of_env, frame)
+
+    def task_sampling_probs(self) -> dict[str, float]:
+        """Probability that a new episode is of each task (for logs)."""
+        return dict(zip(self.tasks, self.sampler.task_probs().tolist()))
+
+    def _log(self) -> dict[str, float]:
+        """Figures for the learner's logs: the task probabilities when sampling is not uniform."""
+        if self.config.task_sampling == "uniform":
+            return {}
+        return {f"task_prob/{k}": v for k, v in self.task_sampling_probs().items()}
+
+    def live_state(self) -> LiveState:
+        """The live state of every env (batch ``(N,)``)."""
+        return self.state.live_state()
+
+    @property
+    def task_success(self) -> np.ndarray:
+        return self.sampler.task_success
+
+    # ---- reset --------------------------------------------------------------------------------
+    def reset(self, episodes: Sequence[int] | None = None) -> dict[str, np.ndarray]:
+        """Start every env; ``episodes (N,)`` picks each env's episode (default: those drawn at construction)."""
+        if episodes is not None:
+            episodes = np.asarray(episodes, dtype=np.int64)
+            if episodes.shape != (self.num_envs,) or episodes.min() < 0 or episodes.max() >= len(self.episodes):
+                raise ValueError(f"reset: episodes must be {self.num_envs} indices into {len(self.episodes)} episodes")
+            self.episode_of_env = episodes.copy()
+        self._reset_envs(np.arange(self.num_envs), new_episode=False)
+        return self._observe(self.state.live_state())
+
+    def _reset_envs(self, ids: np.ndarray, new_episode: bool = True) -> None:
+        for i in ids:
+            if new_episode:
+                self.episode_of_env[i] = self.sampler.episode()
+            e = int(self.episode_of_env[i])
+            ep, scene = self.episodes[e], self._scene(e)
+            data = self.sim.replace(int(i), scene)
+            self.state.set_scene(int(i), scene)
+            self._bps[i] = scene.hand_bps
+            start = self.sampler.start_frame(e)
+            self.actions.reset(int(i), ep.frames["joint_pos"][start])
+            self._set_reference_state(scene, data, ep.frames, start, self.actions.joint_targets[i])
+            self.state.capture(int(i), data)
+            self.frame[i] = start
+            self.start_frame[i] = start
+            self.steps[i] = 0
+        self.metrics.reset(np.isin(np.arange(self.num_envs), ids))
+        self._episode_start[ids] = True
+
+    @staticmethod
+    def _set_reference_state(
+        scene: Scene, data: mujoco.MjData, frames: Mapping, t: int, finger_targets: np.ndarray
+    ) -> None:
+        """Reference frame ``t`` as the sim state: pose, grasps settled onto ``finger_targets`` (2, 22)
+        rad (:func:`settle_grasp`), then the reference velocities."""
+        n = scene.num_entities
+        scene.set_configuration(
+            data, wrist_pos=frames["wrist_pos"][t], wrist_quat=frames["wrist_quat"][t],
+            joint_pos=frames["joint_pos"][t], entity_pos=frames["entity_pos"][t, :n],
+            entity_quat=frames["entity_quat"][t, :n], forward=False,
+        )  # fmt: skip
+        settle_grasp(scene, data, finger_targets, scene.config.grasp_settle_steps)
+        for h in range(2):  # start with the reference velocities (zero at frame 0 of a demo)
+            a = scene.wrist_dof_adr[h]
+            data.qvel[a : a + 3] = frames["wrist_lin_vel"][t, h]
+            rot = data.xmat[scene.wrist_body_ids[h]].reshape(3, 3)
+            data.qvel[a + 3 : a + 6] = rot.T @ frames["wrist_ang_vel"][t, h]
+            data.qvel[scene.joint_dof_adr[h]] = frames["joint_vel"][t, h]
+        for e in range(n):
+            a = scene.entity_dof_adr[e]
+            data.qvel[a : a + 3] = frames["entity_lin_vel"][t, e]
+            rot = data.xmat[scene.entity_body_ids[e]].reshape(3, 3)
+            data.qvel[a + 3 : a + 6] = rot.T @ frames["entity_ang_vel"][t, e]
+        data.ctrl[scene.actuator_ids.reshape(-1)] = np.asarray(finger_targets).reshape(-1)
+        mujoco.mj_forward(scene.model, data)
+
+    # ---- the target source's view -------------------------------------------------------------
+    def _view(self, live: LiveState) -> TargetView:
+        needs, fresh = self.needs, self._episode_start.copy()
+        target_frame = self.frame + self.config.lookahead
+        view = dict(
+            frame=self.frame.copy(), target_frame=target_frame, episode_length=self.episode_lengths(), live=live,
+            entity_bps=self._bps.copy(), task=tuple(self.episodes[int(e)].task for e in self.episode_of_env),
+            episode_start=fresh,
+        )  # fmt: skip
+        if needs.demo_reference:
+            episode_of_env = self.episode_of_env.copy()
+            view["demo_reference"] = lambda frames: self.bank.gather(episode_of_env, frames)
+        if needs.state_history:
+            view["state_history"] = self._history = _push_history(self._history, live, needs.state_history, fresh)
+        if needs.rgb:
+            frames = np.stack([self._render(i) for i in range(self.num_envs)])
+            self._rgb = _push_frames(self._rgb, frames, needs.rgb_history, fresh)
+            scenes = self.sim.scenes
+            view.update(rgb=self._rgb, intrinsics=np.stack([s.intrinsics for s in scenes]),
+                        extrinsics=np.stack([s.extrinsics for s in scenes]))  # fmt: skip
+        self._episode_start[:] = False
+        return TargetView(**view)
+
+    def _render(self, i: int) -> np.ndarray:
+        from dexfuture.sim.render import EgoRenderer  # OpenGL only when a source asks for pixels
+
+        model = self.sim.scenes[i].model
+        key = id(model)
+        if key not in self._renderers:
+            size = self.needs.rgb_size
+            self._renderers[key] = EgoRenderer(model, height=size, width=size)
+            while len(self._renderers) > 2 * self.num_envs:  # keep the GL contexts of recent scenes only
+                self._renderers.popitem(last=False)[1].close()
+        self._renderers.move_to_end(key)
+        return self._renderers[key].render(self.sim.datas[i])
+
+    def _observe(self, live: LiveState) -> dict[str, np.ndarray]:
+        view = self._view(live)
+        if view.episode_start.any():
+            self.target_source.reset(np.flatnonzero(view.episode_start), view)
+        ref = self.target_source.reference(view)
+        self._target_ref = ref
+        progress = self.frame / np.maximum(view.episode_length - 1, 1)
+        return self.observations.build(
+            live=live, joint_pos=self.state.joint_pos(), joint_vel=self.state.joint_vel(),
+            prev_action=self.actions.prev_action, entity_mass=self.state.entity_mass(),
+            tip_entity_dist=self.state.tip_entity_distances(), progress=progress, reference=ref, entity_bps=self._bps,
+        )  # fmt: skip
+
+    # ---- step ---------------------------------------------------------------------------------
+    def step(self, action: np.ndarray):
+        n = self.num_envs
+        action = np.asarray(action, dtype=np.float64).reshape(n, ACTION_DIM)
+        fingers, wrist = self.actions.decode(action, self._target_ref, self.state.wrist_qpos())
+        force_mode = self.config.wrist_action == "force"
+        if force_mode:
+            self.sim.step(fingers, wrist_wrench=wrist, after=self.state.capture)
+        else:
+            self.sim.step(fingers, wrist_goal=wrist, after=self.state.capture)
+        self.frame += 1
+        self.steps += 1
+        unstable = self.state.unstable()
+        for i in np.flatnonzero(unstable):  # keep the numbers finite for the metrics below
+            d = self.sim.datas[i]
+            d.qpos[:] = np.nan_to_num(d.qpos)
+            d.qvel[:] = 0.0
+            sync_kinematics(self.sim.scenes[i].model, d)
+            self.state.capture(int(i), d)
+        live = self.state.live_state()
+        ref = self.demo_reference(self.frame)  # reward and metrics always against the demo
+        errors = tracking_errors(ref, live, self.hands)
+        wrench = wrist if force_mode else self.state.drive_wrench()
+        wrist_power = np.abs(wrench[..., :3] * live.wrist_lin_vel).sum(-1) + np.abs(
+            wrench[..., 3:] * live.wrist_ang_vel
+        ).sum(-1)
+        terms = reward_terms(self.config.reward, ref, live, errors, self.state.finger_power(), wrist_power)
+        reward = sum(terms.values())
+        failed = self.metrics.update(errors) | unstable
+        lengths = self.episode_lengths()
+        # the success rule of the metrics: the end of the reference minus the margin reached without failing
+        succeeded = ~failed & (self.frame - self.start_frame >= lengths - self.start_frame - 1 - SUCCESS_MARGIN_STEPS)
+        timed_out = ~failed & ~succeeded & (self.frame >= lengths - 1)
+        reward = np.where(unstable, 0.0, reward)
+        terminated = failed
+        truncated = succeeded | timed_out
+        done = terminated | truncated
+        info = {
+            "reward_terms": {k: float(v.mean()) for k, v in terms.items()},
+            "failed": failed, "succeeded": succeeded, "timed_out": timed_out, "unstable": unstable,
+            "episodes": [],
+        }  # fmt: skip
+        obs = self._observe(live)
+        if np.any(done):
+            ids = np.flatnonzero(done)
+            info["final_obs"] = {k: v.copy() for k, v in obs.items()}
+            rows = self.metrics.rows(reached_step=self.frame - self.start_frame, ref_length=lengths - self.start_frame)
+            for i in ids:
+                e = int(self.episode_of_env[i])
+                ep = self.episodes[e]
+                row = dict(rows[i], task=ep.task, episode=ep.index, env=int(i), unstable=bool(unstable[i]))
+                row["success"] = bool(row["success"] and not unstable[i])
+                info["episodes"].append(row)
+                self.sampler.record(e, row["success"])
+            self._reset_envs(ids)
+            fresh = self._observe(self.state.live_state())
+            obs = {k: np.where(done[:, None], fresh[k], v) for k, v in obs.items()}
+        info["log"] = self._log()  # after the finished episodes moved the running success rates
+        return obs, reward.astype(np.float32), terminated, truncated, info
+
+    # ---- exact save / restore (for resumable training) -----------------------------------------
+    _STATE_SPEC = mujoco.mjtState.mjSTATE_INTEGRATION
+
+    def get_state(self) -> dict:
+        """Everything needed to continue bit-identically: RNG, episode bookkeeping, physics states."""
+        physics = []
+        for s, d in zip(self.sim.scenes, self.sim.datas):
+            buf = np.empty(mujoco.mj_stateSize(s.model, self._STATE_SPEC))
+            mujoco.mj_getState(s.model, d, buf, self._STATE_SPEC)
+            physics.append(buf)
+        m = self.metrics
+        state = {
+            "rng": self.rng.bit_generator.state,
+            "episode_of_env": self.episode_of_env.copy(), "frame": self.frame.copy(),
+            "start_frame": self.start_frame.copy(), "steps": self.steps.copy(),
+            **self.actions.get_state(), "task_success": self.sampler.task_success.copy(),
+            "metrics": {"steps": m.steps.copy(), "failed_at": m.failed_at.copy(),
+                        "sums": {k: v.copy() for k, v in m._sums.items()}},
+            "physics": physics,
+        }  # fmt: skip
+        if self._history is not None:
+            state["state_history"] = self._history.to_dict()
+        if self._rgb is not None:
+            state["rgb_history"] = self._rgb.copy()
+        return state
+
+    def set_state(self, state: dict) -> None:
+        if len(state["physics"]) != self.num_envs:
+            raise ValueError(f"env state holds {len(state['physics'])} envs, this env has {self.num_envs}")
+        self.rng.bit_generator.state = state["rng"]
+        for name in ("episode_of_env", "frame", "start_frame", "steps"):
+            setattr(self, name, np.array(state[name], copy=True))
+        self.actions.set_state(state)
+        if "task_success" in state:  # absent from checkpoints written before failure-weighted sampling
+            self.sampler.task_success[:] = state["task_success"]
+        self.metrics.steps = np.array(state["metrics"]["steps"], copy=True)
+        self.metrics.failed_at = np.array(state["metrics"]["failed_at"], copy=True)
+        self.metrics._sums = {k: np.array(v, copy=True) for k, v in state["metrics"]["sums"].items()}
+        for i, buf in enumerate(state["physics"]):
+            scene = self._scene(int(self.episode_of_env[i]))
+            data = self.sim.replace(i, scene)
+            mujoco.mj_setState(scene.model, data, np.asarray(buf), self._STATE_SPEC)
+            mujoco.mj_forward(scene.model, data)
+            self.state.set_scene(i, scene)
+            self._bps[i] = scene.hand_bps
+            self.state.capture(i, data)
+        self._history = LiveState.from_dict(state["state_history"]) if "state_history" in state else None
+        self._rgb = np.array(state["rgb_history"]) if "rgb_history" in state else None
+        self._episode_start[:] = False
+        # the reference the restored observation was built with (the source's own state is its business)
+        self._target_ref = self.target_source.reference(self._view(self.state.live_state()))
+
+    def close(self) -> None:
+        for r in self._renderers.values():
+            r.close()
+        self._renderers.clear()
+        self.sim.close()
+
+
+def _push_history(history: LiveState | None, live: LiveState, k: int, fresh: np.ndarray) -> LiveState:
+    """Append ``live (N,)`` to ``history (N, k + 1)``, oldest dropped; envs in ``fresh`` get ``live`` k + 1 times."""
+    new = {}
+    for name, cur in live.to_dict().items():
+        cur = np.asarray(cur)
+        if history is None:
+            new[name] = np.repeat(cur[:, None], k + 1, axis=1)
+            continue
+        arr = np.concatenate([getattr(history, name)[:, 1:], cur[:, None]], axis=1)
+        arr[fresh] = cur[fresh][:, None]
+        new[name] = arr
+    return LiveState(**new)
+
+
+def _push_frames(frames: np.ndarray | None, new: np.ndarray, k: int, fresh: np.ndarray) -> np.ndarray:
+    """Same as :func:`_push_history` for ``(N, k + 1, H, W, 3)`` images."""
+    if frames is None:
+        return np.repeat(new[:, None], k + 1, axis=1)
+    out = np.concatenate([frames[:, 1:], new[:, None]], axis=1)
+    out[fresh] = new[fresh][:, None]
+    return out

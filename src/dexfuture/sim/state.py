@@ -1,0 +1,284 @@
+"""Batched reads of N scenes' simulator state, with array ops instead of a Python loop per env.
+
+Reading the state of one MjData the obvious way (``Scene.read_pose`` + ``read_velocities`` +
+``tip_entity_distances``) costs ~40 small NumPy calls; for 16 envs at 60 Hz that Python overhead was
+larger than the physics. Here each env contributes only a handful of raw array copies
+(:meth:`StateBuffers.capture`, run by the physics worker threads right after that env's control step,
+so they overlap with the other threads' ``mj_step``), and everything derived — link velocities, the
+per-hand entity, fingertip→entity distances, joint power, the impedance drive's wrench — is computed
+once for the whole batch. The results are bit-identical to the per-env :class:`~dexfuture.sim.scene.Scene`
+readers (the same float operations, element by element; ``tests/sim/test_state.py`` checks it).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from functools import cached_property
+
+import mujoco
+import numpy as np
+
+from dexfuture.sim.scene import _SDF, HAND_ENTITY_SLOT, Scene
+from dexfuture.targets import LiveState
+
+TIP_DIST_CLIP = 0.2  # m: fingertip→entity distances are clipped here (observation scale)
+_WELD_ROWS = 6  # constraint rows of one weld (3 translation + 3 rotation)
+
+
+@dataclass(frozen=True, eq=False)
+class ReadTables:
+    """Where one scene keeps what the batched reader needs (index arrays into its MjData arrays)."""
+
+    nq: int
+    nv: int
+    nbody: int
+    nu: int
+    link_body: np.ndarray  # (2, 28) body ids
+    link_root: np.ndarray  # (2, 28) root body of each link (for cvel → point velocity)
+    joint_qpos: np.ndarray  # (2, 22)
+    joint_dof: np.ndarray  # (2, 22)
+    actuator: np.ndarray  # (2, 22)
+    wrist_qpos: np.ndarray  # (2,) free-joint qpos address
+    entity_body: np.ndarray  # (2,) body of each hand's entity (0 = world where the hand has none)
+    entity_root: np.ndarray  # (2,)
+    entity_valid: np.ndarray  # (2,) bool
+    entity_mass: np.ndarray  # (2,) kg, 0 where the hand has no entity
+    tip_body: np.ndarray  # (2, 5) fingertip bodies, TIP_ORDER
+    tip_geoms: np.ndarray  # (G,) geoms of the hands' entities
+    tip_geom_owner: np.ndarray  # (G,) hand whose entity the geom belongs to
+    tip_geom_type: np.ndarray  # (G,)
+    tip_geom_size: np.ndarray  # (G, 3)
+    weld_rows_first: bool  # the two wrist welds are the model's only equality constraints (rows 0..11)
+    weld_ids: np.ndarray | None  # (2,) equality ids of the wrist welds (impedance drive), else None
+
+    @staticmethod
+    def of(scene: Scene) -> ReadTables:
+        m = scene.model
+        n_ent = scene.num_entities
+        slots = np.array(HAND_ENTITY_SLOT)
+        valid = slots < n_ent
+        ent_body = np.where(valid, scene.entity_body_ids[np.minimum(slots, max(n_ent - 1, 0))] if n_ent else 0, 0)
+        ent_mass = np.array([float(scene.entity_mass[s]) if v else 0.0 for s, v in zip(slots, valid)])
+        geoms, owner = scene._tip_query
+        weld = scene.wrist_weld_ids
+        return ReadTables(
+            nq=m.nq, nv=m.nv, nbody=m.nbody, nu=m.nu,
+            link_body=scene.link_body_ids, link_root=m.body_rootid[scene.link_body_ids],
+            joint_qpos=scene.joint_qpos_adr, joint_dof=scene.joint_dof_adr, actuator=scene.actuator_ids,
+            wrist_qpos=scene.wrist_qpos_adr, entity_body=ent_body.astype(np.intp),
+            entity_root=m.body_rootid[ent_body], entity_valid=valid, entity_mass=ent_mass,
+            tip_body=scene._tip_body_ids.reshape(2, 5), tip_geoms=geoms, tip_geom_owner=owner,
+            tip_geom_type=m.geom_type[geoms], tip_geom_size=m.geom_size[geoms],
+            weld_rows_first=weld is not None and m.neq == 2 and sorted(weld.tolist()) == [0, 1],
+            weld_ids=None if weld is None else np.asarray(weld),
+        )  # fmt: skip
+
+
+def read_tables(scene: Scene) -> ReadTables:
+    """The scene's :class:`ReadTables`, built once and kept on the scene."""
+    tables = scene.__dict__.get("_read_tables")
+    if tables is None:
+        tables = scene.__dict__["_read_tables"] = ReadTables.of(scene)
+    return tables
+
+
+class StateBuffers:
+    """Raw state of N MjData objects, padded to the largest scene, and the batch's derived quantities.
+
+    Call :meth:`set_scene` when env ``i`` gets a (new) scene, :meth:`capture` after each physics update
+    of env ``i`` (any thread), then read the batched properties. Shapes use ``N`` envs, hand axis 2.
+    """
+
+    def __init__(self, scenes: list[Scene]):
+        self.num_envs = len(scenes)
+        self._tables: list[ReadTables | None] = [None] * self.num_envs
+        self._dims = (0, 0, 0, 0, 0)  # nq, nv, nbody, nu, n tip geoms
+        for i, s in enumerate(scenes):
+            self.set_scene(i, s)
+
+    # ---- layout -------------------------------------------------------------------------------
+    def _alloc(self, nq: int, nv: int, nbody: int, nu: int, ng: int) -> None:
+        n = self.num_envs
+        old = self.__dict__.copy()
+        self.qpos = np.zeros((n, nq))
+        self.qvel = np.zeros((n, nv))
+        self.xpos = np.zeros((n, nbody, 3))
+        self.xquat = np.zeros((n, nbody, 4))
+        self.cvel = np.zeros((n, nbody, 6))
+        self.subtree_com = np.zeros((n, nbody, 3))
+        self.actuator_force = np.zeros((n, nu))
+        self.weld_force = np.zeros((n, 2, 6))
+        self.geom_xpos = np.zeros((n, max(ng, 1), 3))
+        self.geom_xmat = np.zeros((n, max(ng, 1), 3, 3))
+        self.geom_xmat[:] = np.eye(3)
+        if "qpos" in old:  # keep what was captured so far
+            for name in ("qpos", "qvel", "xpos", "xquat", "cvel", "subtree_com", "actuator_force", "geom_xpos",
+                         "geom_xmat"):  # fmt: skip
+                src = old[name]
+                getattr(self, name)[(slice(None), *(slice(0, d) for d in src.shape[1:]))] = src
+            self.weld_force[:] = old["weld_force"]
+        self._dims = (nq, nv, nbody, nu, ng)
+
+    def set_scene(self, i: int, scene: Scene) -> None:
+        t = read_tables(scene)
+        dims = (t.nq, t.nv, t.nbody, t.nu, len(t.tip_geoms))
+        if any(d > have for d, have in zip(dims, self._dims)):
+            self._alloc(*(max(d, have) for d, have in zip(dims, self._dims)))
+        self._tables[i] = t
+        self.__dict__.pop("_index", None)  # the stacked index tables are rebuilt on next use
+        # a smaller scene leaves stale padding behind: zero this env's rows
+        for arr in (self.qpos, self.qvel, self.actuator_force, self.xpos, self.cvel, self.subtree_com, self.geom_xpos):
+            arr[i] = 0.0
+        self.xquat[i] = 0.0
+        self.geom_xmat[i] = np.eye(3)
+
+    @cached_property
+    def _index(self) -> dict[str, np.ndarray]:
+        """Per-env index tables stacked over the batch (invalidated by :meth:`set_scene`)."""
+        tabs = self._tables
+        ng = max(1, self._dims[4])
+
+        def pad(name: str, fill=0):
+            out = np.full((self.num_envs, ng, *getattr(tabs[0], name).shape[1:]), fill, getattr(tabs[0], name).dtype)
+            for i, t in enumerate(tabs):
+                v = getattr(t, name)
+                out[i, : len(v)] = v
+            return out
+
+        geom_valid = np.zeros((self.num_envs, ng), bool)
+        for i, t in enumerate(tabs):
+            geom_valid[i, : len(t.tip_geoms)] = True
+        stack = {name: np.stack([getattr(t, name) for t in tabs]) for name in (
+            "link_body", "link_root", "joint_qpos", "joint_dof", "actuator", "wrist_qpos", "entity_body",
+            "entity_root", "entity_valid", "entity_mass", "tip_body")}  # fmt: skip
+        stack.update(tip_geom_owner=pad("tip_geom_owner", -1), tip_geom_type=pad("tip_geom_type", -1),
+                     tip_geom_size=pad("tip_geom_size", 1.0), tip_geom_valid=geom_valid)  # fmt: skip
+        return stack
+
+    # ---- capture (one env, any thread) -----------------------------------------------------------
+    def capture(self, i: int, data: mujoco.MjData) -> None:
+        """Copy env ``i``'s raw state (after its kinematics are current)."""
+        t = self._tables[i]
+        self.qpos[i, : t.nq] = data.qpos
+        self.qvel[i, : t.nv] = data.qvel
+        self.xpos[i, : t.nbody] = data.xpos
+        self.xquat[i, : t.nbody] = data.xquat
+        self.cvel[i, : t.nbody] = data.cvel
+        self.subtree_com[i, : t.nbody] = data.subtree_com
+        self.actuator_force[i, : t.nu] = data.actuator_force
+        g = len(t.tip_geoms)
+        if g:
+            self.geom_xpos[i, :g] = data.geom_xpos[t.tip_geoms]
+            self.geom_xmat[i, :g] = data.geom_xmat[t.tip_geoms].reshape(g, 3, 3)
+        self.weld_force[i] = _weld_force(t, data)
+
+    # ---- batched reads ---------------------------------------------------------------------------
+    def _gather(self, arr: np.ndarray, idx: np.ndarray) -> np.ndarray:
+        """``arr (N, K, ...)`` at per-env indices ``idx (N, ...)`` → ``(N, ..., *arr.shape[2:])``."""
+        rows = np.arange(self.num_envs).reshape((-1,) + (1,) * (idx.ndim - 1))
+        return arr[rows, idx]
+
+    def unstable(self, max_speed: float = 50.0) -> np.ndarray:
+        """``(N,)`` bool, as :func:`dexfuture.sim.physics.is_unstable` (padding is zero, so it is neutral)."""
+        finite = np.isfinite(self.qpos).all(-1) & np.isfinite(self.qvel).all(-1)
+        with np.errstate(invalid="ignore"):
+            fast = np.abs(self.qvel).max(-1) > max_speed * 10
+        return ~finite | fast
+
+    def live_state(self) -> LiveState:
+        """:class:`LiveState` of every env (batch ``(N,)``), equal to ``Scene.read_pose`` + ``read_velocities``
+        gathered per hand."""
+        ix = self._index
+        link_pos = self._gather(self.xpos, ix["link_body"])  # (N, 2, 28, 3)
+        omega = self._gather(self.cvel, ix["link_body"])[..., :3]
+        lin = self._gather(self.cvel, ix["link_body"])[..., 3:]
+        v = lin + np.cross(omega, link_pos - self._gather(self.subtree_com, ix["link_root"]))
+        wrist_quat = self._gather(self.xquat, ix["link_body"][:, :, 0])
+        valid = ix["entity_valid"][..., None]
+        ent_pos = self._gather(self.xpos, ix["entity_body"])
+        ent_quat = self._gather(self.xquat, ix["entity_body"])
+        ent_cvel = self._gather(self.cvel, ix["entity_body"])
+        ent_lin = ent_cvel[..., 3:] + np.cross(
+            ent_cvel[..., :3], ent_pos - self._gather(self.subtree_com, ix["entity_root"])
+        )
+        identity = np.array([0.0, 0.0, 0.0, 1.0])
+        return LiveState(
+            wrist_pos=link_pos[:, :, 0].copy(),
+            wrist_quat=np.concatenate([wrist_quat[..., 1:4], wrist_quat[..., 0:1]], -1),
+            wrist_lin_vel=v[:, :, 0].copy(),
+            wrist_ang_vel=omega[:, :, 0].copy(),
+            link_pos=link_pos,
+            link_vel=v,
+            entity_pos=np.where(valid, ent_pos, 0.0),
+            entity_quat=np.where(valid, np.concatenate([ent_quat[..., 1:4], ent_quat[..., 0:1]], -1), identity),
+            entity_lin_vel=np.where(valid, ent_lin, 0.0),
+            entity_ang_vel=np.where(valid, ent_cvel[..., :3], 0.0),
+        )
+
+    def joint_pos(self) -> np.ndarray:
+        """``(N, 2, 22)`` rad."""
+        return self._gather(self.qpos, self._index["joint_qpos"])
+
+    def joint_vel(self) -> np.ndarray:
+        """``(N, 2, 22)`` rad/s."""
+        return self._gather(self.qvel, self._index["joint_dof"])
+
+    def wrist_qpos(self) -> np.ndarray:
+        """``(N, 2, 7)`` free-joint coordinates of the palms: position, quaternion wxyz."""
+        adr = self._index["wrist_qpos"][..., None] + np.arange(7)
+        return self._gather(self.qpos, adr)
+
+    def entity_mass(self) -> np.ndarray:
+        """``(N, 2)`` kg of each hand's entity (0 where it has none)."""
+        return self._index["entity_mass"]
+
+    def finger_power(self) -> np.ndarray:
+        """``(N, 2)`` W: ``Σ |τ · q̇|`` over each hand's finger joints."""
+        ix = self._index
+        tau = self._gather(self.actuator_force, ix["actuator"])
+        return np.abs(tau * self._gather(self.qvel, ix["joint_dof"])).sum(-1)
+
+    def drive_wrench(self) -> np.ndarray:
+        """``(N, 2, 6)`` the impedance wrist drive's constraint forces (as :func:`physics.drive_wrench`)."""
+        return self.weld_force
+
+    def tip_entity_distances(self, max_dist: float = TIP_DIST_CLIP) -> np.ndarray:
+        """``(N, 2, 5)`` m from each fingertip to its hand's entity surface, clipped to ``[0, max_dist]``
+        (as :meth:`Scene.tip_entity_distances`)."""
+        ix = self._index
+        n = self.num_envs
+        tips = self._gather(self.xpos, ix["tip_body"]).reshape(n, 10, 3)  # right tips, then left tips
+        r = self.geom_xmat  # (N, G, 3, 3)
+        local = np.einsum("ngkj,ngji->ngki", tips[:, None] - self.geom_xpos[:, :, None], r)  # (N, G, 10, 3)
+        types, sizes, valid = ix["tip_geom_type"], ix["tip_geom_size"], ix["tip_geom_valid"]
+        dist = np.full(local.shape[:3], np.inf)
+        for kind in np.unique(types[valid]):
+            sel = valid & (types == kind)
+            dist[sel] = _SDF[int(kind)](local[sel], sizes[sel][:, None, :])
+        out = np.full((n, 2, 5), max_dist)
+        owner = ix["tip_geom_owner"]
+        for h in range(2):
+            mine = owner == h  # (N, G)
+            d = np.where(mine[..., None], dist[:, :, 5 * h : 5 * h + 5], np.inf).min(1)  # (N, 5)
+            has = mine.any(1)
+            out[has, h] = np.clip(d[has], 0.0, max_dist)
+        return out
+
+
+def _weld_force(t: ReadTables, data: mujoco.MjData) -> np.ndarray:
+    """(2, 6) constraint forces of the wrist welds (zeros without an impedance drive)."""
+    if t.weld_ids is None or data.nefc == 0:
+        return np.zeros((2, 6))
+    if t.weld_rows_first and data.nefc >= 2 * _WELD_ROWS and data.efc_type[2 * _WELD_ROWS - 1] == _EQUALITY:
+        # MuJoCo puts equality rows first, in equality order: with only the two welds, they are rows 0..11
+        return data.efc_force[: 2 * _WELD_ROWS].reshape(2, 6)[np.argsort(np.argsort(t.weld_ids))]
+    out = np.zeros((2, 6))
+    rows = np.flatnonzero(data.efc_type[: data.nefc] == _EQUALITY)
+    for h, eq in enumerate(t.weld_ids):
+        r = rows[data.efc_id[rows] == eq]
+        if len(r) == _WELD_ROWS:
+            out[h] = data.efc_force[r]
+    return out
+
+
+_EQUALITY = mujoco.mjtConstraint.mjCNSTR_EQUALITY
