@@ -1,6 +1,6 @@
 """Fault injection: SIGKILL a training run at random moments, resume it, check nothing is lost or corrupt.
 
-    python benchmarks/faults.py [--kills 12] [--iterations 24] [--seed 0] [--data DATASET] [--workdir DIR]
+    python benchmarks/faults.py [--kills 12] [--iterations 40] [--seed 0] [--data DATASET] [--workdir DIR]
 
 A tiny PPO run (MLP, 2 envs × 8 steps, a checkpoint every iteration) is first trained uninterrupted: the
 reference. The same run is then started in another folder and killed with SIGKILL ``--kills`` times,
@@ -23,6 +23,7 @@ import argparse
 import json
 import os
 import random
+import shutil
 import signal
 import subprocess
 import sys
@@ -72,8 +73,8 @@ def comparable(row: dict) -> dict:
 
 def writes_in_progress(run: Path) -> list[str]:
     ckpts = run / "checkpoints"
-    found = [*ckpts.glob(".iter_*.tmp"), *ckpts.glob("iter_*.old"), *run.glob(".latest.*.tmp")] if ckpts.is_dir() else []
-    return sorted(p.name for p in found)
+    found = [*ckpts.glob(".iter_*.tmp"), *ckpts.glob("iter_*.old")] if ckpts.is_dir() else []
+    return sorted(p.name for p in [*found, *run.glob(".*.tmp")])
 
 
 def weights(folder: Path) -> dict[str, torch.Tensor]:
@@ -93,7 +94,7 @@ def check_files(run: Path) -> list[str]:
             torch.load(ckpt / "training_state.pt", weights_only=False)
         except Exception as e:  # noqa: BLE001 — any failure to load is what this bench reports
             problems.append(f"{ckpt.name}: {type(e).__name__}: {e}")
-    for path in [run / "config.json", *(run / "checkpoints").glob("iter_??????/policy/*.json")]:
+    for path in [*run.glob("config.json"), *(run / "checkpoints").glob("iter_??????/policy/*.json")]:
         try:
             json.loads(path.read_text())
         except (OSError, ValueError) as e:
@@ -110,18 +111,24 @@ def check_files(run: Path) -> list[str]:
     return problems
 
 
+def resume_log(run: Path) -> list[dict]:
+    path = run / "resumes.jsonl"
+    return [json.loads(line) for line in path.read_text().splitlines()] if path.is_file() else []
+
+
 def latest_iteration(run: Path) -> int:
     latest = run / "latest"
     return int(latest.read_text().strip().rsplit("_", 1)[1]) if latest.is_file() else 0
 
 
 def wait_for_write(run: Path, proc: subprocess.Popen, timeout: float) -> bool:
-    """Poll until a checkpoint write is under way (a temporary folder or ``latest`` temp appears)."""
+    """Poll until a checkpoint write is under way: a new temporary ``iter_N`` folder or ``latest`` file."""
     ckpts, t_end = run / "checkpoints", time.monotonic() + timeout
+    old = set(writes_in_progress(run))  # left by an earlier kill; the run removes them when it starts
     while time.monotonic() < t_end and proc.poll() is None:
-        if ckpts.is_dir() and any(p.name.startswith(".iter_") for p in os.scandir(ckpts)):
-            return True
-        if any(p.name.startswith(".latest.") for p in os.scandir(run)):
+        names = [p.name for p in os.scandir(ckpts)] if ckpts.is_dir() else []
+        names += [p.name for p in os.scandir(run)] if run.is_dir() else []
+        if any(n.startswith((".iter_", ".latest.")) and n not in old for n in names):
             return True
         time.sleep(0.0005)
     return False
@@ -147,10 +154,10 @@ def reference_run(data: Path, run: Path, iterations: int) -> tuple[dict[int, dic
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--kills", type=int, default=12)
-    ap.add_argument("--iterations", type=int, default=24)
+    ap.add_argument("--iterations", type=int, default=40)
     ap.add_argument("--seed", type=int, default=0, help="seeds the kill schedule")
     ap.add_argument("--data", help="demo dataset (default: make one: cut_bread,pour_mug × 2, no RGB)")
-    ap.add_argument("--workdir", help="where the runs go (default: a fresh temporary folder)")
+    ap.add_argument("--workdir", help="where the runs go (default: a temporary folder, removed if all checks pass)")
     args = ap.parse_args()
     rng = random.Random(args.seed)
     work = Path(args.workdir or tempfile.mkdtemp(prefix="dexfuture_faults_"))
@@ -158,8 +165,10 @@ def main() -> None:
     t_start = time.monotonic()
     data = Path(args.data) if args.data else work / "demos"
     if not args.data and not data.exists():
-        subprocess.run([sys.executable, "-m", "dexfuture.cli", "demos", "generate", "--tasks", "cut_bread,pour_mug",
-                        "--per-task", "2", "--no-rgb", "--out", str(data)], check=True, stdout=subprocess.DEVNULL)  # fmt: skip
+        generate = ["demos", "generate", "--tasks", "cut_bread,pour_mug", "--per-task", "2", "--no-rgb", "--out"]
+        subprocess.run(
+            [sys.executable, "-m", "dexfuture.cli", *generate, str(data)], check=True, stdout=subprocess.DEVNULL
+        )
 
     ref_run, run = work / "reference", work / "faulted"
     ref_rows, startup_s, iter_s = reference_run(data, ref_run, args.iterations)
@@ -168,12 +177,13 @@ def main() -> None:
 
     argv = train_argv(data, run, args.iterations)
     log_path = run.with_suffix(".log")
-    kills, failures = [], []
+    kills, failures, finished_early = [], [], 0
     resumed_from = 0  # the checkpoint the current launch resumes from
     modes = ["random", "write"] * ((args.kills + 1) // 2)
     rng.shuffle(modes)
     for n, mode in enumerate(modes[: args.kills], 1):
-        rows_before = len(metrics_rows(run)[0])
+        rows_before, resumes_before = metrics_rows(run)[0], len(resume_log(run))
+        left_before = set(writes_in_progress(run))  # an earlier kill's; the run removes them when it starts
         proc = launch(argv, log_path)
         t0 = time.monotonic()
         if mode == "write":
@@ -182,18 +192,21 @@ def main() -> None:
             if not seen:
                 mode = "write (none seen)"
         else:
-            time.sleep(rng.uniform(0.0, startup_s + 4 * iter_s))
+            time.sleep(rng.uniform(0.3 * startup_s, startup_s + 6 * iter_s))
         if proc.poll() is not None:
-            failures.append(f"kill {n}: the run ended (exit {proc.returncode}) before the kill")
+            if proc.returncode != 0:
+                failures.append(f"kill {n}: the run failed (exit {proc.returncode}) before the kill; see {log_path}")
+            finished_early = n
             break
-        in_progress = writes_in_progress(run)
         proc.send_signal(signal.SIGKILL)
         proc.wait()
         after_s = time.monotonic() - t0
-        on_disk = writes_in_progress(run) or in_progress
+        on_disk = [name for name in writes_in_progress(run) if name not in left_before]
 
         problems = check_files(run)
         latest = latest_iteration(run)
+        ahead = [p.name for p in (run / "checkpoints").glob("iter_??????") if int(p.name[5:]) > latest]
+        on_disk += [f"{name} (complete, not yet latest)" for name in sorted(ahead)]
         rows, bad = metrics_rows(run)
         new_rows = [r for r in rows if r["iteration"] > resumed_from]
         if bad:
@@ -208,55 +221,61 @@ def main() -> None:
             problems.append(f"weights of iter_{latest} differ from the reference")
         if latest < resumed_from:
             problems.append(f"latest went back from {resumed_from} to {latest}")
-        resumes = (run / "resumes.jsonl").read_text().splitlines() if (run / "resumes.jsonl").is_file() else []
-        phase = ("write" if on_disk else "start-up / resume" if len(rows) <= rows_before and not new_rows
-                 else "training")  # fmt: skip
+        resumed = [r["iteration"] for r in resume_log(run)[resumes_before:]]  # empty: killed before it resumed
+        if resumed not in ([], [resumed_from]) or (resumed and not resumed_from):
+            problems.append(f"this start resumed from {resumed}, the last complete checkpoint was {resumed_from}")
+        kept = [r for r in rows_before if r["iteration"] <= resumed_from]  # what the resume keeps of the log
+        iters_run = 0 if rows in (rows_before, kept) else len(rows) - len(kept)
+        phase = "write" if on_disk else "training" if iters_run else "start-up / resume"
         kills.append({"n": n, "mode": mode, "after_s": after_s, "phase": phase, "leftovers": ", ".join(on_disk),
-                      "resumed_from": resumed_from, "iters_run": len(new_rows), "latest": latest,
-                      "resumes": len(resumes), "ok": not problems})  # fmt: skip
+                      "resumed_from": resumed_from, "iters_run": iters_run, "latest": latest,
+                      "resumed": resumed[0] if resumed else "–" if resumed_from else "fresh",
+                      "ok": not problems})  # fmt: skip
         failures += [f"kill {n}: {p}" for p in problems]
         resumed_from = latest
 
+    resumes_before = len(resume_log(run))
     proc = launch(argv, log_path)  # let it finish
     proc.wait()
     if proc.returncode != 0:
         failures.append(f"final run failed (exit {proc.returncode}); see {log_path}")
-    resume_rows = [json.loads(line) for line in (run / "resumes.jsonl").read_text().splitlines()]
-    launches_resumed = [r["iteration"] for r in resume_rows]
-    expected_resumes = [k["latest"] for k in kills if k["latest"] > 0]
-    # every launch after a kill with a checkpoint on disk resumes from what `latest` named at that kill
-    # (a launch killed before it logged its resume is absent from resumes.jsonl)
-    it = iter(launches_resumed)
-    if not all(any(x == want for x in it) for want in expected_resumes[-1:]):
-        failures.append(f"resumes {launches_resumed} do not reach the last kill's checkpoint {expected_resumes[-1:]}")
-    for a, b in zip(launches_resumed, launches_resumed[1:]):
-        if b < a:
-            failures.append(f"a resume went back: {launches_resumed}")
+    final_resume = [r["iteration"] for r in resume_log(run)[resumes_before:]]
+    if final_resume != ([resumed_from] if resumed_from else []):
+        failures.append(f"the final start resumed from {final_resume}, the last checkpoint was {resumed_from}")
+    launches_resumed = [r["iteration"] for r in resume_log(run)]
     rows, bad = metrics_rows(run)
     if [r["iteration"] for r in rows] != sorted(ref_rows):
         failures.append(f"final metrics.jsonl iterations {[r['iteration'] for r in rows]} ≠ 1..{args.iterations}")
     diff = [r["iteration"] for r in rows if comparable(r) != comparable(ref_rows.get(r["iteration"], {}))]
     if diff:
         failures.append(f"final metrics of iterations {diff} differ from the reference")
-    ckpt_diff = [i for i in ref_rows if not same_weights(weights(run / "checkpoints" / f"iter_{i:06d}"), ref_weights[i])]
+    ckpt_diff = [
+        i for i in ref_rows if not same_weights(weights(run / "checkpoints" / f"iter_{i:06d}"), ref_weights[i])
+    ]
     if ckpt_diff:
         failures.append(f"final checkpoints {ckpt_diff} differ from the reference")
     failures += [f"final: {p}" for p in check_files(run)]
     if writes_in_progress(run):
         failures.append(f"final: leftovers {writes_in_progress(run)}")
 
-    print("\n| kill | mode | after s | phase at kill | leftovers on disk | resumed from | iterations run | latest | ok |")
-    print("|---:|---|---:|---|---|---:|---:|---:|---|")
+    print("\n| kill | mode | after s | phase at kill | leftovers on disk | last checkpoint | resumed from "
+          "| iterations run | latest after | ok |")  # fmt: skip
+    print("|---:|---|---:|---|---|---:|---:|---:|---:|---|")
     for k in kills:
         print(f"| {k['n']} | {k['mode']} | {k['after_s']:.2f} | {k['phase']} | {k['leftovers'] or '–'} | "
-              f"{k['resumed_from']} | {k['iters_run']} | {k['latest']} | {'yes' if k['ok'] else 'NO'} |")  # fmt: skip
+              f"{k['resumed_from']} | {k['resumed']} | {k['iters_run']} | {k['latest']} | "
+              f"{'yes' if k['ok'] else 'NO'} |")  # fmt: skip
     during_write = sum(k["phase"] == "write" for k in kills)
     print(f"\n{len(kills)} SIGKILLs ({during_write} during a checkpoint write), {len(launches_resumed)} resumes "
           f"(from iterations {launches_resumed}); final run: {len(rows)} metrics rows and "
           f"{len(ref_rows) - len(ckpt_diff)}/{len(ref_rows)} checkpoints identical to the uninterrupted reference; "
           f"{len(failures)} failed checks; {time.monotonic() - t_start:.0f} s in all ({work})")  # fmt: skip
+    if finished_early:
+        print(f"(the run reached iteration {args.iterations} before kill {finished_early}: raise --iterations)")
     for f in failures:
         print("FAIL", f)
+    if not failures and not args.workdir:
+        shutil.rmtree(work, ignore_errors=True)
     sys.exit(1 if failures else 0)
 
 

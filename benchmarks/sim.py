@@ -5,6 +5,8 @@
 - physics steps/s of the bimanual scene with the tool and object in contact (hands holding them);
 - env control steps/s for a batch of envs stepped on all cores (BatchedSim, 60 Hz, 4 substeps);
 - ratio env control step ÷ raw mj_step work for the same step (overhead of our stepping layer);
+- the tracking env (observations, targets, reward, metrics, resets) next to the bare batched physics of the
+  same scenes in the same run (ratio = bare ÷ env), over the whole suite and over one task;
 - render ms/frame at 224×224 (EGL, shadows/reflections off);
 - demos generated per minute (kinematics + plausibility + RGB), and without RGB.
 """
@@ -12,6 +14,7 @@
 from __future__ import annotations
 
 import argparse
+import functools
 import os
 import time
 
@@ -33,6 +36,16 @@ def _held_state(scene, demo, data, t):
         entity_pos=demo.entity_pos[t], entity_quat=demo.entity_quat[t],
     )  # fmt: skip
     data.ctrl[scene.actuator_ids.reshape(-1)] = demo.joint_pos[t].reshape(-1) + 0.1  # squeeze
+
+
+def _rate(step, envs: int, seconds: float) -> float:
+    """Control steps per second of ``step()`` (one step of ``envs`` envs) over ``seconds`` of wall time."""
+    step()
+    n, t0 = 0, time.perf_counter()
+    while time.perf_counter() - t0 < seconds:
+        step()
+        n += 1
+    return n * envs / (time.perf_counter() - t0)
 
 
 def main() -> None:
@@ -85,27 +98,34 @@ def main() -> None:
           f"batch speed-up vs 1 thread raw: {env_sps / raw_ctrl_sps:.2f}×")  # fmt: skip
     sim.close()
 
-    # The full tracking env (observations, 900-D targets, reward terms, metrics) over the whole suite
+    # The full tracking env (observations, 900-D targets, reward terms, metrics, resets) against the bare
+    # batched physics of the very same scenes, threads and control, measured back to back in this run
+    from dexfuture.control.target_sources import make_target_source
     from dexfuture.data.demos.generate import iter_demos
     from dexfuture.sim.entities import EntitySpec
-    from dexfuture.sim.env import ACTION_DIM, EnvConfig, EpisodeData, TrackingEnv
+    from dexfuture.sim.env import EnvConfig, EpisodeData, TrackingEnv
+    from dexfuture.spec.layout import ACTION_DIM
 
-    episodes = [
-        EpisodeData(k, meta["task"], frames, [EntitySpec.from_json(e) for e in meta["entities"]], meta)
-        for k, (frames, _, meta, _) in enumerate(iter_demos(registered_tasks(), 1, render=False))
-    ]
-    for mode in ("pose", "force"):
-        env = TrackingEnv(episodes, EnvConfig(num_envs=args.envs, wrist_action=mode, random_start=True))
-        env.reset()
-        zero = np.zeros((args.envs, ACTION_DIM))
-        n, t0 = 0, time.perf_counter()
-        while time.perf_counter() - t0 < args.seconds:
-            env.step(zero)
-            n += 1
-        tracking_sps = n * args.envs / (time.perf_counter() - t0)
-        print(f"tracking env ({mode} wrist): {tracking_sps:,.0f} control steps/s for {args.envs} envs "
-              f"(env step / raw mj_step work: {raw_ctrl_sps / tracking_sps:.2f}x)")  # fmt: skip
-        env.close()
+    def episodes_of(tasks):
+        demos = iter_demos(tasks, 1 if len(tasks) > 1 else 8, render=False)
+        return [EpisodeData(k, meta["task"], frames, [EntitySpec.from_json(e) for e in meta["entities"]], meta)
+                for k, (frames, _, meta, _) in enumerate(demos)]  # fmt: skip
+
+    for label, tasks in (("suite", registered_tasks()), (args.task, [args.task])):
+        episodes = episodes_of(tasks)
+        for mode in ("pose", "force"):
+            env = TrackingEnv(episodes, EnvConfig(num_envs=args.envs, wrist_action=mode, random_start=True),
+                              make_target_source("demo"))  # fmt: skip
+            env.reset()
+            zero = np.zeros((args.envs, ACTION_DIM))
+            fingers, wrist = env.actions.decode(zero, env._target_ref, env.state.wrist_qpos())
+            hold = {"wrist_wrench": wrist} if mode == "force" else {"wrist_goal": wrist}
+            bare_sps = _rate(functools.partial(env.sim.step, fingers, **hold), args.envs, args.seconds)
+            tracking_sps = _rate(functools.partial(env.step, zero), args.envs, args.seconds)
+            print(f"tracking env ({mode} wrist, {label}): {tracking_sps:,.0f} control steps/s for {args.envs} envs; "
+                  f"bare batched physics of the same scenes {bare_sps:,.0f}/s on {env.sim.num_threads} threads; "
+                  f"ratio {bare_sps / tracking_sps:.2f}")  # fmt: skip
+            env.close()
 
     with EgoRenderer(scene.model) as r:
         r.render(data)

@@ -73,6 +73,7 @@ def test_bad_input_is_one_clear_line(argv, needle, capsys):
     assert err.startswith("dexfuture: error:") and needle in err and "\n" not in err
 
 
+@pytest.mark.slow
 def test_train_then_eval_policy_cli(tiny_dataset, tmp_path, capsys):
     run = tmp_path / "run"
     argv = ["train", "policy", "--data", str(tiny_dataset), "--arch", "mlp", "--target", "demo", "--out", str(run)]

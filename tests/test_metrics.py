@@ -320,7 +320,7 @@ def _exactly_at(th: FailureThresholds):
 
 @pytest.mark.parametrize("th", [FailureThresholds.test(), FailureThresholds.train()], ids=["test", "train"])
 def test_error_exactly_at_a_threshold_does_not_fail(th):
-    """"An error strictly above its threshold fails": equality passes, the next float up fails."""
+    """An error strictly above its threshold fails: equality passes, the next float up fails."""
     for label, e, key, idx in _exactly_at(th):
         assert not failed(e, th), label
         assert not failed(e, th, step=th.grace_steps), label

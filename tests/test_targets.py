@@ -410,8 +410,9 @@ def test_every_block_matches_its_definition_per_link_and_hand(builder):
             "wrist_lin_vel": r["wrist_lin_vel"],
             "delta_wrist_lin_vel": r["wrist_lin_vel"] - c["wrist_lin_vel"],
             "wrist_quat": _canon(r["wrist_quat"]),
-            "delta_wrist_quat": (Rotation.from_quat(c["wrist_quat"]) * Rotation.from_quat(r["wrist_quat"]).inv())
-            .as_quat(canonical=True),
+            "delta_wrist_quat": (
+                Rotation.from_quat(c["wrist_quat"]) * Rotation.from_quat(r["wrist_quat"]).inv()
+            ).as_quat(canonical=True),
             "wrist_ang_vel": r["wrist_ang_vel"],
             "delta_wrist_ang_vel": r["wrist_ang_vel"] - c["wrist_ang_vel"],
             "delta_link_pos": np.concatenate([r["link_pos"][k] - c["link_pos"][k] for k in range(1, 28)]),
@@ -421,8 +422,9 @@ def test_every_block_matches_its_definition_per_link_and_hand(builder):
             "entity_lin_vel": r["entity_lin_vel"],
             "delta_entity_lin_vel": r["entity_lin_vel"] - c["entity_lin_vel"],
             "entity_quat": _canon(r["entity_quat"]),
-            "delta_entity_quat": (Rotation.from_quat(c["entity_quat"]) * Rotation.from_quat(r["entity_quat"]).inv())
-            .as_quat(canonical=True),
+            "delta_entity_quat": (
+                Rotation.from_quat(c["entity_quat"]) * Rotation.from_quat(r["entity_quat"]).inv()
+            ).as_quat(canonical=True),
             "entity_ang_vel": r["entity_ang_vel"],
             "delta_entity_ang_vel": r["entity_ang_vel"] - c["entity_ang_vel"],
             "entity_link_dist": np.array([np.linalg.norm(c["entity_pos"] - c["link_pos"][k]) for k in range(28)]),

@@ -124,8 +124,10 @@ def test_saturated_action_fails_terminated_not_truncated(episodes):
     """Full-scale action throws the hands off the reference: terminated only, after the grace steps."""
     env = make_env(episodes)
     env.reset()
-    for step in range(1, 60):
+    step = 0
+    while step < 60:
         obs, rew, term, trunc, info = env.step(np.ones((1, ACTION_DIM)))
+        step += 1
         rows = ended_rows(env, info)
         assert np.all(np.isfinite(rew)) and finite(obs)
         if term[0] or trunc[0]:
@@ -222,12 +224,11 @@ def test_exploding_entity_is_unstable_terminated_with_zero_reward_and_reset(epis
     env.close()
 
 
-@pytest.mark.xfail(strict=True, reason="src bug: MuJoCo's auto-reset (mjWARN_BADQACC) hides the instability "
-                   "from sim/env.py's is_unstable check; the episode goes on from qpos0 with its reward")
 @pytest.mark.parametrize("how", ["nan_qpos", "huge_qvel"])
 def test_nan_or_huge_velocity_is_unstable_not_silently_reset(episodes, how):
     """NaN in qpos or 1e6 on every velocity: MuJoCo resets the MjData to the model's default pose inside
-    mj_step; the env must still report that episode unstable (terminated, reward 0), not track on."""
+    mj_step (and only warns); the env must still report that episode unstable (terminated, reward 0),
+    not track on from qpos0 with its reward."""
     env = make_env(episodes, num_envs=2)
     fresh = make_env(episodes, num_envs=2).reset()
     env.reset()

@@ -100,6 +100,15 @@ def test_config_json_round_trip_refuses_what_it_cannot_rebuild(tmp_path):
     assert not list(tmp_path.iterdir())  # nothing written
 
 
+def test_policy_of_another_env_has_no_env_config(tmp_path):
+    """A runner given a VecEnv that is not the tracking env records no env config rather than a made-up one."""
+    policy = make_policy(PolicyConfig(arch="mlp", mlp_hidden=(8,), value_hidden=(8,)))
+    ckpt = load_checkpoint(save_policy(tmp_path / "p", policy, env_config=None, target="demo", meta={"iteration": 1}))
+    assert ckpt.env_config is None and ckpt.meta == {"iteration": 1} and ckpt.ppo is None
+    with pytest.raises(ValueError, match=r"meta may not use the keys \['env'\]"):
+        save_policy(tmp_path / "q", policy, env_config=None, target="demo", meta={"env": {}})
+
+
 @pytest.mark.parametrize("name", ["config.json", "model.safetensors", "tracking.json"])
 def test_missing_file(saved, name):
     _, path = saved

@@ -27,6 +27,7 @@ def suite_dataset(tmp_path_factory):
     return out
 
 
+@pytest.mark.slow
 def test_env_contract_every_task(suite_dataset):
     ds = DemoDataset(suite_dataset)
     for k, task in enumerate(ds.task_names):

@@ -22,31 +22,40 @@ from dexfuture.train.ppo.runner import PPORunner, TrainConfig
 
 GAMMA, LAM = 0.9, 0.8
 T_LEN, N_ENVS = 4, 3
-VALUES = np.array([  # V(s_t), t = 0..T (row T = the observation after the last step → last_value)
-    [1.0, 2.0, 0.5],
-    [1.5, 2.5, 1.0],
-    [-1.0, 3.0, 1.5],
-    [0.5, -3.0, 2.0],  # env 1: first observation of its next episode (reset value −3)
-    [2.0, 1.0, 4.0],
-])
-REWARDS = np.array([
-    [1.0, 0.5, 0.2],
-    [2.0, 0.5, 0.4],
-    [0.3, 1.0, 0.6],
-    [0.7, 0.2, 0.8],
-], dtype=np.float32)
-TERMINATED = np.array([
-    [False, False, False],
-    [True, False, False],  # env 0 fails at t = 1
-    [False, False, False],
-    [False, False, False],
-])
-TRUNCATED = np.array([
-    [False, False, False],
-    [False, False, False],
-    [False, True, False],  # env 1 reaches the end of its reference at t = 2
-    [True, False, False],  # env 0 times out at t = 3
-])
+VALUES = np.array(
+    [  # V(s_t), t = 0..T (row T = the observation after the last step → last_value)
+        [1.0, 2.0, 0.5],
+        [1.5, 2.5, 1.0],
+        [-1.0, 3.0, 1.5],
+        [0.5, -3.0, 2.0],  # env 1: first observation of its next episode (reset value −3)
+        [2.0, 1.0, 4.0],
+    ]
+)
+REWARDS = np.array(
+    [
+        [1.0, 0.5, 0.2],
+        [2.0, 0.5, 0.4],
+        [0.3, 1.0, 0.6],
+        [0.7, 0.2, 0.8],
+    ],
+    dtype=np.float32,
+)
+TERMINATED = np.array(
+    [
+        [False, False, False],
+        [True, False, False],  # env 0 fails at t = 1
+        [False, False, False],
+        [False, False, False],
+    ]
+)
+TRUNCATED = np.array(
+    [
+        [False, False, False],
+        [False, False, False],
+        [False, True, False],  # env 1 reaches the end of its reference at t = 2
+        [True, False, False],  # env 0 times out at t = 3
+    ]
+)
 FINAL_VALUES = np.zeros((T_LEN, N_ENVS))  # V(final_obs) where truncated
 FINAL_VALUES[2, 1] = 10.0
 FINAL_VALUES[3, 0] = -4.0
@@ -193,6 +202,9 @@ def test_runner_trains_on_an_injected_env(tmp_path):
     assert len(rows) == 1 and rows[0]["reward/total"] == pytest.approx(float(REWARDS.mean()))
     assert rows[0]["reward/scripted"] == pytest.approx(float(REWARDS.mean()))
     assert math.isfinite(rows[0]["policy_loss"])
+    # the episodes the env reported in info["episodes"] are summarised: 3 ended, 2 of them truncated
+    assert rows[0]["episode/episodes"] == 3
+    assert rows[0]["episode/SR"] == pytest.approx(100 * 2 / 3)
     assert (tmp_path / "run" / "latest").is_file()
 
 
@@ -212,7 +224,8 @@ def test_clipped_policy_loss_hand_computed():
     obs = {k: torch.randn(b, d, generator=g) for k, d in OBS_DIMS.items()}
     with torch.no_grad():
         dist, value = policy.distribution(obs)
-        actions = dist.sample(); logp_now = dist.log_prob(actions).sum(-1)  # fmt: skip
+        actions = dist.sample()
+        logp_now = dist.log_prob(actions).sum(-1)
     ratio = torch.tensor([1.5, 0.5, 1.1, 0.95, 0.5, 1.5, 0.9, 1.3], dtype=logp_now.dtype)
     adv_raw = torch.tensor([2.0, 1.5, 1.0, 0.5, -2.0, -1.0, -0.5, 0.3])
     batch = {"obs": obs, "actions": actions, "log_probs": logp_now - torch.log(ratio), "advantages": adv_raw,

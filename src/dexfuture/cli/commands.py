@@ -181,27 +181,22 @@ def resolve_policy_dir(path: str) -> Path:
             p = p / "policy"
         elif (p / "latest").is_file():  # a run folder
             p = p / (p / "latest").read_text().strip() / "policy"
-        else:
-            raise FileNotFoundError(
-                f"{path}: not a policy, checkpoint or run folder (no config.json/model.safetensors)"
-            )
     missing = [name for name in files if not (p / name).is_file()]
     if missing:
-        raise FileNotFoundError(f"{path}: {p} is not a complete policy folder (no {' / '.join(missing)})")
+        raise FileNotFoundError(
+            f"{path}: not a policy, checkpoint or run folder (no {' / '.join(missing)}"
+            + (f" in {p})" if p != Path(path) else ")")
+        )
     return p
 
 
 def _load_policy_for_eval(path: str):
-    """(policy, env config, target it trained with, policy folder) of a ``--ckpt`` spec.
-
-    The policy folder carries the target and the fully resolved env config it trained with.
-    """
+    """(policy, env config, target it trained with, policy folder) of a ``--ckpt`` spec: the policy folder
+    carries the target and the fully resolved env settings it trained with."""
     from dexfuture.models.checkpoint import load_checkpoint
 
     pdir = resolve_policy_dir(path)
     ckpt = load_checkpoint(pdir)
-    if ckpt.env_config is None:
-        raise ValueError(f"{pdir}: trained on another env than the tracking env (tracking.json has no env config)")
     return ckpt.policy, ckpt.env_config, ckpt.target, pdir
 
 
@@ -255,8 +250,8 @@ def eval_compare(cfg: EvalCompareCommand) -> dict[str, list[dict]]:
     ds = _open_dataset(cfg.data)
     if not ds.episode_indices(split=_split(cfg.split)):
         raise ValueError(f"{cfg.data}: no episodes in split {cfg.split!r}")
-    for spec in cfg.policies:
-        resolve_policy_dir(spec)
+    for spec in cfg.policies:  # every checkpoint loads (files, JSON, weights, layout version) before any work
+        _load_policy_for_eval(spec)
     results = {"PD floor": floor(FloorCommand(data=cfg.data, split=cfg.split, max_episodes_per_task=cfg.episodes))}
     for spec in cfg.policies:
         name = _policy_label(spec, taken=results)

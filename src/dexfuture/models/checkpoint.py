@@ -45,6 +45,8 @@ POLICY_FILES = (CONFIG_FILE, WEIGHTS_FILE, TRACKING_FILE)
 POLICY_SCHEMA_VERSION = 1  # config.json: the PolicyConfig fields
 #: tracking.json format: 1 = target + EnvConfig *overrides* only (before this module); 2 = fully resolved
 FORMAT_VERSION = 2
+#: tracking.json's own keys; every other key is training progress (``PolicyCheckpoint.meta``)
+TRACKING_KEYS = frozenset({"format_version", "layout_versions", "target", "env", "ppo", "weights_sha256"})
 
 
 @dataclass
@@ -209,9 +211,8 @@ def write_policy(
     folder = Path(folder)
     if env_config is not None and not isinstance(env_config, EnvConfig):
         raise TypeError(f"env_config must be an EnvConfig or None, got {type(env_config).__name__}")
-    reserved = {"format_version", "layout_versions", "target", "env", "ppo", "weights_sha256"}
-    if meta and reserved & set(meta):
-        raise ValueError(f"meta may not use the keys {sorted(reserved & set(meta))} (tracking.json's own)")
+    if meta and TRACKING_KEYS & set(meta):
+        raise ValueError(f"meta may not use the keys {sorted(TRACKING_KEYS & set(meta))} (tracking.json's own)")
     config = {**_checked_json(policy.config, where="policy config"), "schema_version": POLICY_SCHEMA_VERSION}
     env = None if env_config is None else _checked_json(env_config, where="env config")
     folder.mkdir(parents=True, exist_ok=True)
@@ -319,8 +320,7 @@ def load_checkpoint(directory: str | Path) -> PolicyCheckpoint:
         log.warning("%s: %s absent (saved by older code), today's defaults used", tracking_path, ", ".join(defaulted))
     policy = _make(directory / CONFIG_FILE)
     _load_weights(directory / WEIGHTS_FILE, policy, tracking["weights_sha256"])
-    own = {"format_version", "layout_versions", "target", "env", "ppo", "weights_sha256"}
-    meta = {k: v for k, v in tracking.items() if k not in own}
+    meta = {k: v for k, v in tracking.items() if k not in TRACKING_KEYS}
     return PolicyCheckpoint(policy=policy, env_config=env_config, target=tracking["target"], ppo=tracking.get("ppo"),
                             meta=meta, path=directory, defaulted=tuple(defaulted))  # fmt: skip
 

@@ -152,12 +152,28 @@ def sync_kinematics(model: mujoco.MjModel, data: mujoco.MjData) -> None:
     mujoco.mj_comVel(model, data)
 
 
-def is_unstable(data: mujoco.MjData, max_speed: float = 50.0) -> bool:
-    """True if the state has NaN/inf or absurd velocities (an exploded simulation)."""
+MAX_SPEED = 500.0  # m/s or rad/s on any DoF: beyond it the simulation has exploded
+_DIVERGED_WARNINGS = tuple(int(w) for w in (mujoco.mjtWarning.mjWARN_BADQPOS, mujoco.mjtWarning.mjWARN_BADQVEL,
+                                            mujoco.mjtWarning.mjWARN_BADQACC))  # fmt: skip
+
+
+def take_divergence(data: mujoco.MjData) -> bool:
+    """True if MuJoCo found the simulation diverged since the last call (NaN/huge qpos, qvel or qacc) and,
+    as it does, silently reset ``data`` to the model's default pose; the warning counters are cleared."""
+    hit = any(data.warning[w].number for w in _DIVERGED_WARNINGS)
+    for w in _DIVERGED_WARNINGS:
+        data.warning[w].number = 0
+    return hit
+
+
+def is_unstable(data: mujoco.MjData, max_speed: float = MAX_SPEED) -> bool:
+    """True if the state has NaN/inf or absurd velocities (> ``max_speed`` on any DoF), or MuJoCo reset a
+    diverged simulation since the last check (:func:`take_divergence`: the state looks finite again)."""
     return bool(
-        not np.all(np.isfinite(data.qpos))
+        take_divergence(data)
+        or not np.all(np.isfinite(data.qpos))
         or not np.all(np.isfinite(data.qvel))
-        or np.abs(data.qvel).max() > max_speed * 10
+        or np.abs(data.qvel).max() > max_speed
     )
 
 
@@ -190,17 +206,21 @@ class BatchedSim:
         self.datas[i] = mujoco.MjData(scene.model)
         return self.datas[i]
 
-    def _work(self, counter, finger_targets: np.ndarray, wrist_wrench, wrist_goal, after) -> None:
-        n = len(self.scenes)
-        while (i := next(counter)) < n:  # next() on itertools.count is atomic under the GIL
-            data = self.datas[i]
-            control_step(
-                self.scenes[i], data, finger_targets[i],
-                wrist_wrench=None if wrist_wrench is None else wrist_wrench[i],
-                wrist_goal=None if wrist_goal is None else (wrist_goal[0][i], wrist_goal[1][i]),
-            )  # fmt: skip
-            if after is not None:
-                after(i, data)
+    def map(self, fn: Callable[[int], None], ids: Sequence[int] | np.ndarray | None = None) -> None:
+        """Run ``fn(i)`` for every env index in ``ids`` (default: all) on the calling thread and the pool,
+        envs taken one at a time from a shared counter. ``fn`` must touch only env ``i``'s data."""
+        ids = list(range(len(self.scenes))) if ids is None else [int(i) for i in ids]
+        counter = itertools.count()
+
+        def work() -> None:
+            while (k := next(counter)) < len(ids):  # next() on itertools.count is atomic under the GIL
+                fn(ids[k])
+
+        workers = min(self.num_threads, len(ids)) - 1
+        futures = [self._pool.submit(work) for _ in range(workers)] if self._pool and workers > 0 else []
+        work()
+        for f in futures:
+            f.result()
 
     def step(
         self,
@@ -212,12 +232,18 @@ class BatchedSim:
         """Advance every env one control step (pass exactly one of ``wrist_wrench``, ``wrist_goal``)."""
         if (wrist_wrench is None) == (wrist_goal is None):
             raise ValueError("pass exactly one of wrist_wrench and wrist_goal")
-        counter = itertools.count()
-        args = (counter, finger_targets, wrist_wrench, wrist_goal, after)
-        futures = [self._pool.submit(self._work, *args) for _ in range(self.num_threads - 1)] if self._pool else []
-        self._work(*args)
-        for f in futures:
-            f.result()
+
+        def one(i: int) -> None:
+            data = self.datas[i]
+            control_step(
+                self.scenes[i], data, finger_targets[i],
+                wrist_wrench=None if wrist_wrench is None else wrist_wrench[i],
+                wrist_goal=None if wrist_goal is None else (wrist_goal[0][i], wrist_goal[1][i]),
+            )  # fmt: skip
+            if after is not None:
+                after(i, data)
+
+        self.map(one)
 
     def close(self) -> None:
         if self._pool is not None:

@@ -18,6 +18,7 @@ from functools import cached_property
 import mujoco
 import numpy as np
 
+from dexfuture.sim.physics import MAX_SPEED, take_divergence
 from dexfuture.sim.scene import _SDF, HAND_ENTITY_SLOT, Scene
 from dexfuture.targets import LiveState
 
@@ -108,6 +109,7 @@ class StateBuffers:
         self.subtree_com = np.zeros((n, nbody, 3))
         self.actuator_force = np.zeros((n, nu))
         self.weld_force = np.zeros((n, 2, 6))
+        self.auto_reset = np.zeros(n, bool)
         self.geom_xpos = np.zeros((n, max(ng, 1), 3))
         self.geom_xmat = np.zeros((n, max(ng, 1), 3, 3))
         self.geom_xmat[:] = np.eye(3)
@@ -117,6 +119,7 @@ class StateBuffers:
                 src = old[name]
                 getattr(self, name)[(slice(None), *(slice(0, d) for d in src.shape[1:]))] = src
             self.weld_force[:] = old["weld_force"]
+            self.auto_reset[:] = old["auto_reset"]
         self._dims = (nq, nv, nbody, nu, ng)
 
     def set_scene(self, i: int, scene: Scene) -> None:
@@ -171,6 +174,7 @@ class StateBuffers:
             self.geom_xpos[i, :g] = data.geom_xpos[t.tip_geoms]
             self.geom_xmat[i, :g] = data.geom_xmat[t.tip_geoms].reshape(g, 3, 3)
         self.weld_force[i] = _weld_force(t, data)
+        self.auto_reset[i] = take_divergence(data)  # MuJoCo reset a diverged simulation to qpos0 (and only warned)
 
     # ---- batched reads ---------------------------------------------------------------------------
     def _gather(self, arr: np.ndarray, idx: np.ndarray) -> np.ndarray:
@@ -178,12 +182,14 @@ class StateBuffers:
         rows = np.arange(self.num_envs).reshape((-1,) + (1,) * (idx.ndim - 1))
         return arr[rows, idx]
 
-    def unstable(self, max_speed: float = 50.0) -> np.ndarray:
-        """``(N,)`` bool, as :func:`dexfuture.sim.physics.is_unstable` (padding is zero, so it is neutral)."""
+    def unstable(self, max_speed: float = MAX_SPEED) -> np.ndarray:
+        """``(N,)`` bool: the state is not finite or absurdly fast (:func:`dexfuture.sim.physics.is_unstable`;
+        padding is zero, so it is neutral), or MuJoCo found it diverged and reset it to ``qpos0`` during the
+        last captured step (its bad-qpos/qvel/qacc warnings)."""
         finite = np.isfinite(self.qpos).all(-1) & np.isfinite(self.qvel).all(-1)
         with np.errstate(invalid="ignore"):
-            fast = np.abs(self.qvel).max(-1) > max_speed * 10
-        return ~finite | fast
+            fast = np.abs(self.qvel).max(-1) > max_speed
+        return ~finite | fast | self.auto_reset
 
     def live_state(self) -> LiveState:
         """:class:`LiveState` of every env (batch ``(N,)``), equal to ``Scene.read_pose`` + ``read_velocities``

@@ -2,6 +2,16 @@
 
 Written out instead of ``nn.TransformerEncoderLayer`` because the latter's inference fast path was
 ~100× slower than the plain ops on this CPU build for small sequences (61 tokens, d = 64).
+
+Two ways through the same weights:
+
+- ``forward``: the reference (fp32) computation with ``F.scaled_dot_product_attention``; what the
+  shipped policies were trained and are evaluated with, kept bit for bit.
+- ``forward_fast``: the same function laid out for low-precision (bf16) compute on CPU: attention as two
+  batched matmuls with a per-key additive bias (so the caller can pad the sequence to a multiple of 16 and
+  mask the pads), and optionally only the first ``num_queries`` tokens as queries (a last layer whose
+  output is read at one token need not compute the others). SDPA's CPU flash kernel was 3-6× slower in
+  bf16 fwd+bwd than this at heads of dimension 8 (benchmarks/ppo.py, docs in the PR).
 """
 
 from __future__ import annotations
@@ -27,6 +37,20 @@ class SelfAttention(nn.Module):
         out = F.scaled_dot_product_attention(q, k, v, attn_mask=bias)
         return self.proj(out.transpose(1, 2).reshape(b, n, d))
 
+    def forward_fast(self, x: torch.Tensor, key_bias: torch.Tensor, num_queries: int | None = None) -> torch.Tensor:
+        """x (B, N, D), key_bias (N,) added to every score of that key (``-inf`` masks it) → (B, Q, D)
+        for the first Q = ``num_queries`` (default N) tokens."""
+        b, n, d = x.shape
+        nh, hd = self.num_heads, d // self.num_heads
+        nq = n if num_queries is None else num_queries
+        q, k, v = self.qkv(x).view(b, n, 3, nh, hd).unbind(2)  # unbind: one stack in backward, not 3 scatters
+        q = q[:, :nq].transpose(1, 2).reshape(b * nh, nq, hd)
+        k_t = k.permute(0, 2, 3, 1).reshape(b * nh, hd, n)
+        v = v.transpose(1, 2).reshape(b * nh, n, hd)
+        scores = torch.baddbmm(key_bias.to(x.dtype).expand(1, 1, n), q, k_t, alpha=hd**-0.5)  # (B·H, Q, N)
+        out = torch.bmm(scores.softmax(-1), v)  # (B·H, Q, hd)
+        return self.proj(out.view(b, nh, nq, hd).transpose(1, 2).reshape(b, nq, d))
+
 
 class PreNormBlock(nn.Module):
     """x + Attn(LN(x)); x + FF(LN(x)) with GELU."""
@@ -40,4 +64,9 @@ class PreNormBlock(nn.Module):
 
     def forward(self, x: torch.Tensor, bias: torch.Tensor | None = None) -> torch.Tensor:
         x = x + self.attn(self.norm1(x), bias)
+        return x + self.ff(self.norm2(x))
+
+    def forward_fast(self, x: torch.Tensor, key_bias: torch.Tensor, num_queries: int | None = None) -> torch.Tensor:
+        """:meth:`SelfAttention.forward_fast`'s layout: x (B, N, D), key_bias (N,) → (B, Q, D)."""
+        x = x[:, :num_queries] + self.attn.forward_fast(self.norm1(x), key_bias, num_queries)
         return x + self.ff(self.norm2(x))

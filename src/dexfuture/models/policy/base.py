@@ -17,6 +17,8 @@ from torch import nn
 from dexfuture.models.normalizer import RunningNorm
 from dexfuture.spec.layout import ACTION_DIM, OBS_DIMS
 
+PRECISIONS = {"fp32": torch.float32, "bf16": torch.bfloat16}  # compute precision of a forward pass
+
 
 @dataclass
 class PolicyConfig:
@@ -56,22 +58,67 @@ class ActorCritic(nn.Module, abc.ABC):
         for k, norm in self.norms.items():
             norm.update(obs[k])
 
-    def forward(self, obs: dict[str, torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        """→ (mean (B, A), log_std (A,), value (B,))."""
-        mean, value = self.trunk(self.normalize(obs))
+    def forward(
+        self, obs: dict[str, torch.Tensor], precision: str = "fp32"
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """→ (mean (B, A), log_std (A,), value (B,)), all fp32.
+
+        ``precision="bf16"`` runs :meth:`trunk_fast` on bf16 casts of the parameters (except
+        ``log_std`` and those named in ``fp32_params``); the casts are differentiable, so gradients land
+        on the fp32 parameters (fp32 master weights, optimiser untouched). The normalisers and the
+        Gaussian head stay fp32. The default is the reference fp32 computation, unchanged."""
+        obs = self.normalize(obs)
+        if precision == "fp32":
+            mean, value = self.trunk(obs)
+        else:
+            mean, value = self._trunk_low_precision(obs, PRECISIONS[precision])
         return mean, self.log_std, value
 
-    def distribution(self, obs: dict[str, torch.Tensor]) -> tuple[torch.distributions.Normal, torch.Tensor]:
-        mean, log_std, value = self(obs)
+    # parameter-name prefixes a low-precision forward keeps in fp32 (cheap heads whose outputs PPO's
+    # ratio and value loss read directly)
+    fp32_params: tuple[str, ...] = ()
+
+    def trunk_fast(self, obs: dict[str, torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor]:
+        """:meth:`trunk` laid out for low-precision compute (same function, different op order); called
+        with the parameters already cast. Default: :meth:`trunk` on obs cast to the parameters' dtype."""
+        dtype = next(p.dtype for n, p in self.named_parameters() if n != "log_std")
+        return self.trunk({k: v.to(dtype) for k, v in obs.items()})
+
+    def _trunk_low_precision(
+        self, obs: dict[str, torch.Tensor], dtype: torch.dtype
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        keep = ("log_std", *self.fp32_params)
+        cast = {f"policy.{n}": p.to(dtype) for n, p in self.named_parameters() if not n.startswith(keep)}
+        mean, value = torch.func.functional_call(_FastTrunk(self), cast, (obs,))
+        return mean.float(), value.float()
+
+    def distribution(
+        self, obs: dict[str, torch.Tensor], precision: str = "fp32"
+    ) -> tuple[torch.distributions.Normal, torch.Tensor]:
+        mean, log_std, value = self(obs) if precision == "fp32" else self(obs, precision=precision)
         return torch.distributions.Normal(mean, log_std.exp().expand_as(mean)), value
 
     @torch.no_grad()
-    def act(self, obs: dict[str, torch.Tensor], deterministic: bool = False, generator=None) -> torch.Tensor:
-        mean, log_std, _ = self(obs)
+    def act(
+        self, obs: dict[str, torch.Tensor], deterministic: bool = False, generator=None, precision: str = "fp32"
+    ) -> torch.Tensor:
+        mean, log_std, _ = self(obs) if precision == "fp32" else self(obs, precision=precision)
         if deterministic:
             return mean
         noise = torch.randn(mean.shape, generator=generator, dtype=mean.dtype)
         return mean + noise * log_std.exp()
+
+
+class _FastTrunk(nn.Module):
+    """``policy.trunk_fast`` as a module call, for ``torch.func.functional_call`` (built per call, so the
+    policy's own modules and state_dict are untouched)."""
+
+    def __init__(self, policy: ActorCritic):
+        super().__init__()
+        self.policy = policy
+
+    def forward(self, obs: dict[str, torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor]:
+        return self.policy.trunk_fast(obs)
 
 
 _ARCHS: dict[str, type[ActorCritic]] = {}

@@ -10,6 +10,7 @@ output gives the Gaussian mean, and the value head reads it together with the pr
 from __future__ import annotations
 
 import torch
+import torch.nn.functional as F
 from torch import nn
 
 from dexfuture.models.layers.blocks import PreNormBlock
@@ -24,6 +25,7 @@ CURRENT_BLOCKS = (
 )  # fmt: skip
 LINK_BLOCKS = ("delta_link_pos", "link_vel", "delta_link_vel")
 NUM_LINK_TOKENS = 27
+PAD_MULTIPLE = 16  # trunk_fast pads the sequence (61 → 64 tokens): bf16 softmax/matmul kernels want aligned rows
 MASS = PRIVILEGED.index("entity_mass")  # the entity's mass inside each hand's privileged block
 
 
@@ -42,6 +44,8 @@ def _indices(hand: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
 
 @register_arch("linktf")
 class LinkTransformerPolicy(ActorCritic):
+    fp32_params = ("mean_head.", "value_head.")  # small heads: kept fp32 by low-precision forwards
+
     def __init__(self, config: PolicyConfig):
         super().__init__(config)
         d = config.d_model
@@ -96,3 +100,35 @@ class LinkTransformerPolicy(ActorCritic):
         mean = self.mean_head(h)
         value = self.value_head(torch.cat([h, obs["privileged"], obs["proprio"]], -1)).squeeze(-1)
         return mean, value
+
+    # -- low-precision layout (ActorCritic.forward(..., precision="bf16")) -----------------------------
+    def tokens_fast(self, obs: dict[str, torch.Tensor]) -> torch.Tensor:
+        """:meth:`tokens` with both hands' projections batched and the sequence zero-padded to a multiple
+        of ``PAD_MULTIPLE``: normalised obs → (B, 64, d) in the token projections' dtype."""
+        dtype = self.token_embed.dtype
+        target, proprio, priv = (obs[k].to(dtype) for k in ("target", "proprio", "privileged"))
+        b, d = target.shape[0], self.token_embed.shape[-1]
+        proprio, priv = proprio.reshape(b, 2, -1), priv.reshape(b, 2, -1)
+        hand = self.hand_proj(torch.cat([proprio, priv], -1))[:, :, None]  # (B, 2, 1, d)
+        cur = self.cur_proj(target[:, self.cur_idx])[:, :, None]  # (B, 2, 1, d)
+        links = self.link_proj(target[:, self.link_idx])  # (B, 2, 27, d)
+        entity = self.entity_proj(torch.cat([target[:, self.bps_idx], priv[:, :, MASS]], -1))  # (B, 2, d)
+        n = self.num_tokens
+        n_pad = -n % PAD_MULTIPLE
+        seq = [self.policy_token.expand(b, -1, -1), torch.cat([hand, cur, links], 2).reshape(b, -1, d), entity]
+        seq.append(target.new_zeros(b, n_pad, d))
+        return torch.cat(seq, 1) + F.pad(self.token_embed, (0, 0, 0, n_pad))
+
+    def trunk_fast(self, obs: dict[str, torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor]:
+        """:meth:`trunk` on the padded sequence (pad keys masked) with
+        :meth:`~dexfuture.models.layers.blocks.PreNormBlock.forward_fast`; the last block computes only
+        the policy token, the one read out."""
+        x = self.tokens_fast(obs)
+        key_bias = torch.zeros(x.shape[1])
+        key_bias[self.num_tokens :] = float("-inf")
+        for i, block in enumerate(self.blocks):
+            x = block.forward_fast(x, key_bias, num_queries=1 if i == len(self.blocks) - 1 else None)
+        h = self.out_norm(x[:, 0]).to(self.mean_head.weight.dtype)
+        mean = self.mean_head(h)
+        head_in = torch.cat([h, obs["privileged"].to(h.dtype), obs["proprio"].to(h.dtype)], -1)
+        return mean, self.value_head(head_in).squeeze(-1)

@@ -123,21 +123,27 @@ class TrackingEnv:
         return self._observe(self.state.live_state())
 
     def _reset_envs(self, ids: np.ndarray, new_episode: bool = True) -> None:
-        for i in ids:
+        starts = {}
+        for i in ids:  # the draws, in env order (one RNG), and the bookkeeping
             if new_episode:
                 self.episode_of_env[i] = self.sampler.episode()
             e = int(self.episode_of_env[i])
-            ep, scene = self.episodes[e], self._scene(e)
-            data = self.sim.replace(int(i), scene)
+            scene = self._scene(e)
+            self.sim.replace(int(i), scene)
             self.state.set_scene(int(i), scene)
             self._bps[i] = scene.hand_bps
-            start = self.sampler.start_frame(e)
-            self.actions.reset(int(i), ep.frames["joint_pos"][start])
-            self._set_reference_state(scene, data, ep.frames, start, self.actions.joint_targets[i])
-            self.state.capture(int(i), data)
+            starts[int(i)] = start = self.sampler.start_frame(e)
+            self.actions.reset(int(i), self.episodes[e].frames["joint_pos"][start])
             self.frame[i] = start
             self.start_frame[i] = start
             self.steps[i] = 0
+
+        def settle(i: int) -> None:  # the physics of a reset, one env each, on the physics threads
+            ep, data = self.episodes[int(self.episode_of_env[i])], self.sim.datas[i]
+            self._set_reference_state(self.sim.scenes[i], data, ep.frames, starts[i], self.actions.joint_targets[i])
+            self.state.capture(i, data)
+
+        self.sim.map(settle, ids)
         self.metrics.reset(np.isin(np.arange(self.num_envs), ids))
         self._episode_start[ids] = True
 

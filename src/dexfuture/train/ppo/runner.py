@@ -132,9 +132,11 @@ class PPORunner:
                 f.write(json.dumps(row, default=list) + "\n")
         else:
             self.run.mkdir(parents=True, exist_ok=True)
+            if resume:  # nothing to resume from: drop what an attempt killed before its first checkpoint left
+                self._drop_abandoned_writes()
             cfg = asdict(config)
             cfg["git_commit"] = _git_commit()
-            (self.run / "config.json").write_text(json.dumps(cfg, indent=1, default=list))
+            write_text_atomic(self.run / "config.json", json.dumps(cfg, indent=1, default=list))
             self.obs = self.env.reset()
 
     # ---- checkpoints --------------------------------------------------------------------------
@@ -181,14 +183,13 @@ class PPORunner:
         log.info("resumed from %s (iteration %d)", ckpt, self.iteration)
 
     def _drop_abandoned_writes(self) -> None:
-        """After a crash: remove half-written checkpoint folders (``.iter_N.*.tmp``, ``iter_N.old``) and
-        ``latest`` temporaries; keep one metrics row per iteration up to the checkpoint resumed from (the
-        later ones are about to be run again, and an attempt killed before its first checkpoint left rows
-        that a fresh start logged again)."""
+        """After a crash: remove half-written checkpoint folders (``.iter_N.*.tmp``, ``iter_N.old``) and the
+        run folder's temporary files; keep one metrics row per iteration up to the checkpoint resumed from (0 on a
+        start with no checkpoint yet): the later ones are about to be run again."""
         ckpts = self.run / "checkpoints"
         for leftover in [*ckpts.glob(".iter_*.tmp"), *ckpts.glob("iter_*.old")]:
             shutil.rmtree(leftover, ignore_errors=True)
-        for leftover in self.run.glob(".latest.*.tmp"):
+        for leftover in self.run.glob(".*.tmp"):  # dexfuture.atomic's temporaries of latest, metrics.jsonl, ...
             leftover.unlink(missing_ok=True)
         metrics = self.run / "metrics.jsonl"
         if not metrics.is_file():
