@@ -160,7 +160,8 @@ FLAGS = {
     ("train", "policy"): ["--data", "--target", "--arch", "--tasks", "--out", "--iterations", "--num-envs",
                           "--horizon", "--minibatch", "--seed", "--checkpoint-every", "--no-resume", "--wrist-action",
                           "--action-base", "--thresholds", "--first-frame-start", "--task-sampling", "--epochs",
-                          "--lr", "--kl-target", "--max-log-std", "--init-log-std", "--torch-threads"],
+                          "--lr", "--kl-target", "--max-log-std", "--init-log-std", "--torch-threads",
+                          "--precision", "--retain-memory"],  # the last two added with bf16 training
     ("eval", "policy"): ["--ckpt", "--data", "--target", "--tasks", "--split", "--episodes", "--out", "--no-video"],
     ("eval", "compare"): ["--data", "--policies", "--split", "--episodes", "--out", "--markdown", "--no-video"],
     ("run",): ["--out", "--per-task", "--image-size", "--eval-per-task"],
@@ -170,7 +171,8 @@ REQUIRED = {"--out": {("demos", "generate"), ("demos", "video"), ("demos", "shee
             "--policies": {("eval", "compare")}}  # fmt: skip
 CHOICES = {"--split": ["train", "heldout", "all"], "--target": ["demo", "none"], "--arch": ["linktf", "mlp"],
            "--wrist-action": ["pose", "force"], "--action-base": ["target", "current"],
-           "--thresholds": ["train", "test"], "--task-sampling": ["uniform", "failure"]}  # fmt: skip
+           "--thresholds": ["train", "test"], "--task-sampling": ["uniform", "failure"],
+           "--precision": ["fp32", "bf16"]}  # fmt: skip
 
 
 def _leaf_parsers(parser, path=()):

@@ -169,6 +169,9 @@ class TrainPolicyCommand(Command):
         None, help="initial log std of the Gaussian policy, in action units (default: PolicyConfig's, -2)"
     )
     torch_threads: int = arg(0, help="0 = torch default", at_least=0)
+    precision: Literal["fp32", "bf16"] = arg(
+        "fp32", help="compute precision of the policy's forward/backward in rollouts and updates (bf16: AMX CPUs)")
+    retain_memory: bool = arg(False, help="keep freed heap memory for reuse (faster torch steps, more resident memory)")
 
 
 @dataclass(frozen=True, kw_only=True)

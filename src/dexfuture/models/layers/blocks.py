@@ -10,8 +10,9 @@ Two ways through the same weights:
 - ``forward_fast``: the same function laid out for low-precision (bf16) compute on CPU: attention as two
   batched matmuls with a per-key additive bias (so the caller can pad the sequence to a multiple of 16 and
   mask the pads), and optionally only the first ``num_queries`` tokens as queries (a last layer whose
-  output is read at one token need not compute the others). SDPA's CPU flash kernel was 3-6× slower in
-  bf16 fwd+bwd than this at heads of dimension 8 (benchmarks/ppo.py, docs in the PR).
+  output is read at one token need not compute the others). One attention core at batch 512, 8 heads of
+  dimension 8, bf16 on the 2-core AMX CPU: SDPA's flash kernel 31 ms fwd / 425 ms fwd+bwd, this 18 / 43;
+  a bf16 softmax over 61-wide rows was 3× slower than over 64-wide ones.
 """
 
 from __future__ import annotations

@@ -67,6 +67,8 @@ class ActorCritic(nn.Module, abc.ABC):
         ``log_std`` and those named in ``fp32_params``); the casts are differentiable, so gradients land
         on the fp32 parameters (fp32 master weights, optimiser untouched). The normalisers and the
         Gaussian head stay fp32. The default is the reference fp32 computation, unchanged."""
+        if precision not in PRECISIONS:
+            raise ValueError(f"precision {precision!r}: expected one of {', '.join(PRECISIONS)}")
         obs = self.normalize(obs)
         if precision == "fp32":
             mean, value = self.trunk(obs)

@@ -35,3 +35,14 @@ class MLPPolicy(ActorCritic):
         mean = self.mean_head(self.actor(fused))
         value = self.critic(torch.cat([obs["proprio"], obs["target"], obs["privileged"]], -1)).squeeze(-1)
         return mean, value
+
+    fp32_params = ("mean_head.", "critic.4.")  # the last layers, read directly by PPO's ratio and value loss
+
+    def trunk_fast(self, obs: dict[str, torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor]:
+        """:meth:`trunk` with the hidden layers in the parameters' dtype (bf16) and the output layers fp32."""
+        dtype = self.actor[0].weight.dtype
+        proprio, target, priv = (obs[k].to(dtype) for k in ("proprio", "target", "privileged"))
+        fused = torch.cat([self.proprio_enc(proprio), self.target_enc(target)], -1)
+        mean = self.mean_head(self.actor(fused).float())
+        hidden = self.critic[:-1](torch.cat([proprio, target, priv], -1))
+        return mean, self.critic[-1](hidden.float()).squeeze(-1)

@@ -1,4 +1,10 @@
-"""PPO update (clipped objective, value/advantage normalisation, KL-adaptive learning rate)."""
+"""PPO update (clipped objective, value/advantage normalisation, KL-adaptive learning rate).
+
+``PPOHyperParams.precision = "bf16"`` runs each minibatch's forward and backward in bf16 (manual mixed
+precision: the policy's fp32 parameters are cast per step, gradients come back to them in fp32, and the
+normalisers, Gaussian head, losses, grad clipping and Adam stay fp32; see
+:meth:`dexfuture.models.policy.base.ActorCritic.forward`). fp32 is the default and unchanged.
+"""
 
 from __future__ import annotations
 
@@ -8,7 +14,7 @@ import torch
 from torch import nn
 
 from dexfuture.models.normalizer import RunningNorm
-from dexfuture.models.policy.base import ActorCritic
+from dexfuture.models.policy.base import PRECISIONS, ActorCritic
 
 
 @dataclass(frozen=True)
@@ -29,11 +35,18 @@ class PPOHyperParams:
     # resume) and after every update; a no-op while the std is below it, so resume stays exact. Lowers the
     # exploration noise when fine-tuning a policy whose std was set for training from scratch
     max_log_std: float | None = None
+    # compute precision of the update's forward/backward passes: "fp32" | "bf16" (fp32 master weights and
+    # Adam either way). bf16: ~2x faster per minibatch for the per-link transformer on an AMX-BF16 CPU,
+    # losses within ~1e-3 relative of fp32 (tests/train/test_precision.py). Roll out in the same precision
+    # (policy(obs, precision=...)), or the first ratios carry the bf16 error of log π (~2 % for linktf_demo)
+    precision: str = "fp32"
 
 
 class PPO:
     def __init__(self, policy: ActorCritic, hp: PPOHyperParams):
         self.policy = policy
+        if hp.precision not in PRECISIONS:
+            raise ValueError(f"PPO precision {hp.precision!r}: expected one of {', '.join(PRECISIONS)}")
         self.hp = hp
         self.lr = hp.lr
         self.optimizer = torch.optim.Adam(policy.parameters(), lr=hp.lr)
@@ -74,12 +87,13 @@ class PPO:
         stats = {"policy_loss": 0.0, "value_loss": 0.0, "entropy": 0.0, "clip_frac": 0.0}
         n_mb = 0
         kls: list[float] = []
-        for _ in range(hp.epochs):
+        last_values = torch.full((b,), float("nan"))  # the critic on each sample in the last epoch
+        for epoch in range(hp.epochs):
             perm = torch.randperm(b, generator=generator)
             for start in range(0, b, hp.minibatch):
                 idx = perm[start : start + hp.minibatch]
                 obs = {k: v[idx] for k, v in batch["obs"].items()}
-                dist, value = self.policy.distribution(obs)
+                dist, value = self.policy.distribution(obs, precision=hp.precision)
                 logp = dist.log_prob(batch["actions"][idx]).sum(-1)
                 ratio = torch.exp(logp - batch["log_probs"][idx])
                 if n_mb > 0:
@@ -108,19 +122,17 @@ class PPO:
                 stats["policy_loss"] += pg.item()
                 stats["value_loss"] += v_loss.item()
                 stats["entropy"] += ent.item()
+                if epoch == hp.epochs - 1:
+                    last_values[idx] = value.detach()
                 n_mb += 1
         self._cap_log_std()
         out = {k: v / max(n_mb, 1) for k, v in stats.items()}
         out["approx_kl"] = sum(kls) / len(kls) if kls else 0.0  # KL(rollout ‖ current) before each step
-        with torch.no_grad():
-            pred = self.denorm_value(self._values(batch["obs"]))
-            var = batch["returns"].var()
-            out["explained_variance"] = float(1 - (batch["returns"] - pred).var() / (var + 1e-8))
+        # of the critic's predictions in the last epoch, each made just before its minibatch's step: no
+        # extra pass over the batch (one was ~15% of an update's time)
+        pred = self.denorm_value(last_values)
+        var = batch["returns"].var()
+        out["explained_variance"] = float(1 - (batch["returns"] - pred).var() / (var + 1e-8))
         out["lr"] = self.lr
         out["action_std"] = float(self.policy.log_std.detach().exp().mean())
         return out
-
-    @torch.no_grad()
-    def _values(self, obs: dict[str, torch.Tensor], chunk: int = 4096) -> torch.Tensor:
-        b = next(iter(obs.values())).shape[0]
-        return torch.cat([self.policy({k: v[s : s + chunk] for k, v in obs.items()})[2] for s in range(0, b, chunk)])

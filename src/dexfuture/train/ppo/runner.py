@@ -14,6 +14,7 @@ Run folder layout::
 
 from __future__ import annotations
 
+import functools
 import json
 import logging
 import shutil
@@ -34,6 +35,7 @@ from dexfuture.models.checkpoint import load_checkpoint, write_policy
 from dexfuture.models.policy import PolicyConfig, make_policy
 from dexfuture.sim.env import EnvConfig, TrackingEnv, load_episodes
 from dexfuture.spec.vec_env import VecEnv
+from dexfuture.train.memory import retain_freed_memory
 from dexfuture.train.ppo.algorithm import PPO, PPOHyperParams
 from dexfuture.train.ppo.gae import compute_gae
 
@@ -58,6 +60,7 @@ class TrainConfig:
     policy: dict = field(default_factory=dict)  # PolicyConfig overrides (e.g. ff_dim)
     env: dict = field(default_factory=dict)  # EnvConfig overrides (e.g. wrist_action="pose")
     torch_threads: int = 0
+    retain_memory: bool = False  # keep freed heap memory for reuse (dexfuture.train.memory; faster, more RSS)
 
 
 def _git_commit() -> str:
@@ -112,6 +115,8 @@ class PPORunner:
         self.config = config
         if config.torch_threads:
             torch.set_num_threads(config.torch_threads)
+        if config.retain_memory and not retain_freed_memory():
+            log.warning("retain_memory: this C library has no glibc mallopt; allocator left as it is")
         self.run = Path(config.out)
         self.env = env if env is not None else make_env(config)
         self._episodes: list[dict] = []  # metric rows of the episodes that ended since the last log
@@ -212,11 +217,15 @@ class PPORunner:
         terminated, truncated = (torch.zeros((t_len, n), dtype=torch.bool) for _ in range(2))
         next_values = torch.zeros((t_len, n))
         term_sums: dict[str, float] = {}
+        # act in the precision the update computes in: its first ratios are then exactly 1, and bf16 is faster
+        policy = self.policy
+        if cfg.ppo.precision != "fp32":
+            policy = functools.partial(self.policy, precision=cfg.ppo.precision)
         for t in range(t_len):
             obs_t = _to_torch(self.obs)
             self.policy.update_normalizers(obs_t)
             with torch.no_grad():
-                mean, log_std, value = self.policy(obs_t)
+                mean, log_std, value = policy(obs_t)
                 noise = torch.randn(mean.shape, generator=self.generator)
                 action = mean + noise * log_std.exp()
                 logp = torch.distributions.Normal(mean, log_std.exp()).log_prob(action).sum(-1)
@@ -226,16 +235,17 @@ class PPORunner:
             actions[t], log_probs[t], values[t] = action, logp, self.ppo.denorm_value(value)
             rewards[t] = torch.from_numpy(rew)
             terminated[t], truncated[t] = torch.from_numpy(term), torch.from_numpy(trunc)
-            if trunc.any():
+            if trunc.any():  # bootstrap truncated episodes from the observation that ended them (those rows only)
+                rows = np.flatnonzero(trunc)
+                final = {k: torch.from_numpy(np.ascontiguousarray(v[rows])) for k, v in info["final_obs"].items()}
                 with torch.no_grad():
-                    v_final = self.ppo.denorm_value(self.policy(_to_torch(info["final_obs"]))[2])
-                next_values[t] = torch.where(torch.from_numpy(trunc), v_final, 0.0)
+                    next_values[t, torch.from_numpy(rows)] = self.ppo.denorm_value(policy(final)[2])
             for k, v in info["reward_terms"].items():
                 term_sums[k] = term_sums.get(k, 0.0) + v / t_len
             self._episodes += info.get("episodes", [])
             self._env_log = info.get("log", {})
         with torch.no_grad():
-            last_value = self.ppo.denorm_value(self.policy(_to_torch(self.obs))[2])
+            last_value = self.ppo.denorm_value(policy(_to_torch(self.obs))[2])
         adv, ret = compute_gae(
             rewards, values, terminated, truncated, next_values, last_value, gamma=cfg.ppo.gamma, lam=cfg.ppo.lam
         )
