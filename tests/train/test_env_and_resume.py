@@ -50,20 +50,22 @@ def test_env_contract_every_task(suite_dataset):
         env.close()
 
 
-def _train(data, out, iterations, resume=True, max_log_std=-2.05):
+def _train(data, out, iterations, resume=True, max_log_std=-2.05, arch="mlp", precision="fp32"):
     # failure-weighted task sampling and frame-0 starts: their state (per-task success) must resume too;
     # the log-std ceiling (below the initial -2) is applied at start, after each update and on resume
-    cfg = TrainConfig(data=str(data), out=str(out), arch="mlp", num_envs=4, horizon=8, iterations=iterations,
+    cfg = TrainConfig(data=str(data), out=str(out), arch=arch, num_envs=4, horizon=8, iterations=iterations,
                       checkpoint_every=2, split="all", seed=3,
-                      ppo=PPOHyperParams(minibatch=16, epochs=2, max_log_std=max_log_std),
+                      ppo=PPOHyperParams(minibatch=16, epochs=2, max_log_std=max_log_std, precision=precision),
                       env={"task_sampling": "failure", "first_frame_start": 0.3})  # fmt: skip
     return PPORunner(cfg, resume=resume).train(progress=False)
 
 
-def test_resume_continues_identically(suite_dataset, tmp_path):
-    straight = _train(suite_dataset, tmp_path / "a", 4)
-    _train(suite_dataset, tmp_path / "b", 2)
-    resumed = _train(suite_dataset, tmp_path / "b", 4)  # picks up at iteration 2
+@pytest.mark.parametrize("arch, precision", [("mlp", "fp32"), ("linktf", "bf16")])
+def test_resume_continues_identically(suite_dataset, tmp_path, arch, precision):
+    """Exact resume, also for a bf16 run (bf16 rollouts and updates are deterministic too)."""
+    straight = _train(suite_dataset, tmp_path / "a", 4, arch=arch, precision=precision)
+    _train(suite_dataset, tmp_path / "b", 2, arch=arch, precision=precision)
+    resumed = _train(suite_dataset, tmp_path / "b", 4, arch=arch, precision=precision)  # picks up at iteration 2
     assert [r["iteration"] for r in resumed] == [3, 4]
     for a, b in zip(straight[2:], resumed):
         for key in ("reward/total", "policy_loss", "value_loss", "approx_kl", "lr"):
