@@ -201,9 +201,13 @@ class BatchedSim:
         return len(self.scenes)
 
     def replace(self, i: int, scene: Scene) -> mujoco.MjData:
-        """Put a (possibly different) scene into slot ``i`` with fresh MjData; returns the data."""
-        self.scenes[i] = scene
-        self.datas[i] = mujoco.MjData(scene.model)
+        """Put a (possibly different) scene into slot ``i`` with fresh MjData (reset in place when slot ``i``
+        already holds this scene: ``mj_resetData`` is what a new MjData starts from); returns the data."""
+        if self.scenes[i] is scene:
+            mujoco.mj_resetData(scene.model, self.datas[i])
+        else:
+            self.scenes[i] = scene
+            self.datas[i] = mujoco.MjData(scene.model)
         return self.datas[i]
 
     def map(self, fn: Callable[[int], None], ids: Sequence[int] | np.ndarray | None = None) -> None:
