@@ -6,7 +6,9 @@
 - env control steps/s for a batch of envs stepped on all cores (BatchedSim, 60 Hz, 4 substeps);
 - ratio env control step ÷ raw mj_step work for the same step (overhead of our stepping layer);
 - the tracking env (observations, targets, reward, metrics, resets) next to the bare batched physics of the
-  same scenes in the same run (ratio = bare ÷ env), over the whole suite and over one task;
+  same work in the same run: the env's own per-step controls replayed from the same start states with
+  ``BatchedSim.step`` alone (ratio = bare ÷ env; an episode the env reset is stepped on by the replay), over
+  the whole suite and over one task;
 - render ms/frame at 224×224 (EGL, shadows/reflections off);
 - demos generated per minute (kinematics + plausibility + RGB), and without RGB.
 """
@@ -38,14 +40,10 @@ def _held_state(scene, demo, data, t):
     data.ctrl[scene.actuator_ids.reshape(-1)] = demo.joint_pos[t].reshape(-1) + 0.1  # squeeze
 
 
-def _rate(step, envs: int, seconds: float) -> float:
-    """Control steps per second of ``step()`` (one step of ``envs`` envs) over ``seconds`` of wall time."""
-    step()
-    n, t0 = 0, time.perf_counter()
-    while time.perf_counter() - t0 < seconds:
-        step()
-        n += 1
-    return n * envs / (time.perf_counter() - t0)
+def _recording_step(sim_step, controls: list, fingers, after=None, **wrist) -> None:
+    controls.append((fingers.copy(), {k: np.copy(v) if isinstance(v, np.ndarray) else tuple(np.copy(x) for x in v)
+                                      for k, v in wrist.items()}))  # fmt: skip
+    sim_step(fingers, after=after, **wrist)
 
 
 def main() -> None:
@@ -53,6 +51,7 @@ def main() -> None:
     ap.add_argument("--envs", type=int, default=16)
     ap.add_argument("--seconds", type=float, default=3.0)
     ap.add_argument("--task", default="cut_bread")
+    ap.add_argument("--steps", type=int, default=300, help="control steps of the tracking-env comparison")
     args = ap.parse_args()
     print(f"cores: {os.cpu_count()}  mujoco {mujoco.__version__}  task {args.task}")
 
@@ -117,11 +116,22 @@ def main() -> None:
             env = TrackingEnv(episodes, EnvConfig(num_envs=args.envs, wrist_action=mode, random_start=True),
                               make_target_source("demo"))  # fmt: skip
             env.reset()
+            start = env.get_state()
             zero = np.zeros((args.envs, ACTION_DIM))
-            fingers, wrist = env.actions.decode(zero, env._target_ref, env.state.wrist_qpos())
-            hold = {"wrist_wrench": wrist} if mode == "force" else {"wrist_goal": wrist}
-            bare_sps = _rate(functools.partial(env.sim.step, fingers, **hold), args.envs, args.seconds)
-            tracking_sps = _rate(functools.partial(env.step, zero), args.envs, args.seconds)
+            controls = []  # the env's own controls, step by step, to replay as bare physics
+            sim_step = env.sim.step
+            env.sim.step = functools.partial(_recording_step, sim_step, controls)
+            steps = args.steps
+            t0 = time.perf_counter()
+            for _ in range(steps):
+                env.step(zero)
+            tracking_sps = steps * args.envs / (time.perf_counter() - t0)
+            env.sim.step = sim_step
+            env.set_state(start)  # the same start states; replay the same controls without the env around them
+            t0 = time.perf_counter()
+            for fingers, wrist in controls:
+                sim_step(fingers, **wrist)
+            bare_sps = steps * args.envs / (time.perf_counter() - t0)
             print(f"tracking env ({mode} wrist, {label}): {tracking_sps:,.0f} control steps/s for {args.envs} envs; "
                   f"bare batched physics of the same scenes {bare_sps:,.0f}/s on {env.sim.num_threads} threads; "
                   f"ratio {bare_sps / tracking_sps:.2f}")  # fmt: skip
