@@ -6,7 +6,7 @@ import pytest
 
 from dexfuture.data.demos.generate import make_demo, scene_config
 from dexfuture.data.tasks import registered_tasks
-from dexfuture.sim.physics import BatchedSim, drive_wrench, is_unstable
+from dexfuture.sim.physics import BatchedSim, drive_wrench, is_unstable, weld_forces
 from dexfuture.sim.state import StateBuffers
 from dexfuture.targets import LiveState
 
@@ -66,6 +66,8 @@ def test_tip_distances_power_wrench_and_stability_equal_the_scene_readers(steppe
         tau = d.actuator_force[s.actuator_ids]
         np.testing.assert_array_equal(power[i], np.abs(tau * d.qvel[s.joint_dof_adr]).sum(-1))
         np.testing.assert_array_equal(wrench[i], drive_wrench(s, d))
+        if s.wrist_weld_ids is not None:  # the direct read of rows 0..11 equals the lookup by constraint id
+            np.testing.assert_array_equal(wrench[i], weld_forces(d, s.wrist_weld_ids, only_welds=False))
         mass = [s.entity_mass[h] if h < s.num_entities else 0.0 for h in range(2)]
         np.testing.assert_array_equal(buffers.entity_mass()[i], mass)
     if scenes[0].config.wrist_drive == "impedance":

@@ -126,13 +126,30 @@ def drive_wrench(scene: Scene, data: mujoco.MjData) -> np.ndarray:
     """Wrench (2, 6) [force N, torque N·m] the impedance drive applies to each palm now: the forces of the
     weld rows (translation rows in the world frame, rotation rows in the weld's own frame — magnitudes
     are what the power penalty uses). Zeros where the scene has no impedance drive."""
+    if scene.wrist_goal_mocap_ids is None:
+        return np.zeros((2, 6))
+    return weld_forces(data, scene.wrist_weld_ids, only_welds=scene.model.neq == 2)
+
+
+_WELD_ROWS = 6  # constraint rows of one weld (3 translation + 3 rotation)
+_EQUALITY = mujoco.mjtConstraint.mjCNSTR_EQUALITY
+
+
+def weld_forces(data: mujoco.MjData, weld_ids: np.ndarray, *, only_welds: bool = False) -> np.ndarray:
+    """(2, 6) constraint forces of the two wrist welds ``weld_ids``. With ``only_welds`` (the model's only
+    equality constraints are these two) the rows are read directly: MuJoCo puts equality rows first, in
+    equality order, so they are rows 0..11; otherwise they are looked up by constraint id."""
+    if data.nefc == 0:
+        return np.zeros((2, 6))
+    n = 2 * _WELD_ROWS
+    if only_welds and sorted(np.asarray(weld_ids).tolist()) == [0, 1] and data.nefc >= n \
+            and data.efc_type[n - 1] == _EQUALITY:  # fmt: skip
+        return data.efc_force[:n].reshape(2, 6)[np.argsort(np.argsort(weld_ids))]
     out = np.zeros((2, 6))
-    if scene.wrist_goal_mocap_ids is None or data.nefc == 0:
-        return out
-    rows = np.flatnonzero(data.efc_type[: data.nefc] == mujoco.mjtConstraint.mjCNSTR_EQUALITY)
-    for h, eq in enumerate(scene.wrist_weld_ids):
+    rows = np.flatnonzero(data.efc_type[: data.nefc] == _EQUALITY)
+    for h, eq in enumerate(weld_ids):
         r = rows[data.efc_id[rows] == eq]
-        if len(r) == 6:
+        if len(r) == _WELD_ROWS:
             out[h] = data.efc_force[r]
     return out
 

@@ -18,12 +18,11 @@ from functools import cached_property
 import mujoco
 import numpy as np
 
-from dexfuture.sim.physics import MAX_SPEED, take_divergence
+from dexfuture.sim.physics import MAX_SPEED, take_divergence, weld_forces
 from dexfuture.sim.scene import _SDF, HAND_ENTITY_SLOT, Scene
 from dexfuture.targets import LiveState
 
 TIP_DIST_CLIP = 0.2  # m: fingertip→entity distances are clipped here (observation scale)
-_WELD_ROWS = 6  # constraint rows of one weld (3 translation + 3 rotation)
 
 
 @dataclass(frozen=True, eq=False)
@@ -49,7 +48,7 @@ class ReadTables:
     tip_geom_owner: np.ndarray  # (G,) hand whose entity the geom belongs to
     tip_geom_type: np.ndarray  # (G,)
     tip_geom_size: np.ndarray  # (G, 3)
-    weld_rows_first: bool  # the two wrist welds are the model's only equality constraints (rows 0..11)
+    only_welds: bool  # the two wrist welds are the model's only equality constraints
     weld_ids: np.ndarray | None  # (2,) equality ids of the wrist welds (impedance drive), else None
 
     @staticmethod
@@ -70,7 +69,7 @@ class ReadTables:
             entity_root=m.body_rootid[ent_body], entity_valid=valid, entity_mass=ent_mass,
             tip_body=scene._tip_body_ids.reshape(2, 5), tip_geoms=geoms, tip_geom_owner=owner,
             tip_geom_type=m.geom_type[geoms], tip_geom_size=m.geom_size[geoms],
-            weld_rows_first=weld is not None and m.neq == 2 and sorted(weld.tolist()) == [0, 1],
+            only_welds=m.neq == 2,
             weld_ids=None if weld is None else np.asarray(weld),
         )  # fmt: skip
 
@@ -173,7 +172,8 @@ class StateBuffers:
         if g:
             self.geom_xpos[i, :g] = data.geom_xpos[t.tip_geoms]
             self.geom_xmat[i, :g] = data.geom_xmat[t.tip_geoms].reshape(g, 3, 3)
-        self.weld_force[i] = _weld_force(t, data)
+        if t.weld_ids is not None:
+            self.weld_force[i] = weld_forces(data, t.weld_ids, only_welds=t.only_welds)
         self.auto_reset[i] = take_divergence(data)  # MuJoCo reset a diverged simulation to qpos0 (and only warned)
 
     # ---- batched reads ---------------------------------------------------------------------------
@@ -271,20 +271,3 @@ class StateBuffers:
         return out
 
 
-def _weld_force(t: ReadTables, data: mujoco.MjData) -> np.ndarray:
-    """(2, 6) constraint forces of the wrist welds (zeros without an impedance drive)."""
-    if t.weld_ids is None or data.nefc == 0:
-        return np.zeros((2, 6))
-    if t.weld_rows_first and data.nefc >= 2 * _WELD_ROWS and data.efc_type[2 * _WELD_ROWS - 1] == _EQUALITY:
-        # MuJoCo puts equality rows first, in equality order: with only the two welds, they are rows 0..11
-        return data.efc_force[: 2 * _WELD_ROWS].reshape(2, 6)[np.argsort(np.argsort(t.weld_ids))]
-    out = np.zeros((2, 6))
-    rows = np.flatnonzero(data.efc_type[: data.nefc] == _EQUALITY)
-    for h, eq in enumerate(t.weld_ids):
-        r = rows[data.efc_id[rows] == eq]
-        if len(r) == _WELD_ROWS:
-            out[h] = data.efc_force[r]
-    return out
-
-
-_EQUALITY = mujoco.mjtConstraint.mjCNSTR_EQUALITY
