@@ -17,7 +17,6 @@ from dexfuture.data.demos.base import record_demo
 from dexfuture.data.demos.generate import make_demo, scene_config
 from dexfuture.data.io import DemoDataset
 from dexfuture.eval.tables import comparison_markdown
-from dexfuture.metrics import summarize
 from dexfuture.models.checkpoint import load_policy
 from dexfuture.spec.layout import ACTION_DIM, OBS_DIMS
 from dexfuture.targets import TARGET_DIM, Reference, TargetBuilder
@@ -84,10 +83,14 @@ def test_train_then_eval_policy_cli(tiny_dataset, tmp_path, capsys):
     policy_cfg = json.loads((run / (run / "latest").read_text().strip() / "policy" / "config.json").read_text())
     assert policy_cfg["init_log_std"] == -2.0
     out = tmp_path / "eval"
-    assert main(["eval", "policy", "--ckpt", str(run), "--data", str(tiny_dataset), "--split", "all",
-                 "--episodes", "1", "--out", str(out)]) == 0  # fmt: skip
+    evaluate = ["eval", "policy", "--ckpt", str(run), "--data", str(tiny_dataset), "--split", "all", "--episodes", "1"]
+    # the run trained on both demos (seeds 0 and 1 are training demos) and its checkpoint says so
+    assert main(evaluate) == 2
+    err = capsys.readouterr().err
+    assert f"policy {run} trained on 1 of the evaluated demos (cut_bread seed 0)" in err
+    assert main([*evaluate, "--out", str(out), "--allow-train-seeds"]) == 0
     text = capsys.readouterr().out
-    assert "target=demo" in text and "| cut_bread | 1 |" in text
+    assert "target=demo" in text and "| cut_bread | 1 |" in text and "WARNING: --allow-train-seeds" in text
     assert (out / "eval.csv").is_file() and (out / "videos" / "cut_bread.mp4").stat().st_size > 1000
     assert main(["eval", "policy", "--ckpt", str(tmp_path / "nothing"), "--data", str(tiny_dataset)]) == 2
     # the policy folder alone carries what eval needs (target + env settings it was trained with)
@@ -97,14 +100,16 @@ def test_train_then_eval_policy_cli(tiny_dataset, tmp_path, capsys):
     moved = tmp_path / "moved_policy"
     shutil.copytree(policy_dir, moved)
     assert main(["eval", "policy", "--ckpt", str(moved), "--data", str(tiny_dataset), "--split", "all",
-                 "--episodes", "1"]) == 0  # fmt: skip
+                 "--episodes", "1", "--allow-train-seeds"]) == 0  # fmt: skip
     assert "target=demo" in capsys.readouterr().out
     table = tmp_path / "compare.md"
     cmp = tmp_path / "compare"
     assert main(["eval", "compare", "--data", str(tiny_dataset), "--policies", str(moved), "--split", "all",
-                 "--episodes", "1", "--markdown", str(table), "--out", str(cmp), "--no-video"]) == 0  # fmt: skip
-    lines = table.read_text().splitlines()
-    assert lines[2].startswith("| PD floor | 1 |") and lines[3].startswith("| moved_policy | 1 |")
+                 "--episodes", "1", "--markdown", str(table), "--out", str(cmp), "--no-video",
+                 "--allow-train-seeds"]) == 0  # fmt: skip
+    lines = [line for line in table.read_text().splitlines() if line.startswith("| ")]
+    assert lines[1].startswith("| PD floor | 1 |") and lines[2].startswith("| moved_policy | 1 |")
+    assert (cmp / "summary.csv").is_file()
     assert (cmp / "moved_policy" / "eval.csv").is_file() and not (cmp / "moved_policy" / "videos").exists()
 
 
@@ -125,14 +130,14 @@ def test_bundled_policies_load_and_act():
 
 def test_comparison_table_has_a_row_per_method_and_a_column_per_task():
     rows = {
-        "a": [dict(task="t1", success=True, E_t=1.0, E_r=2.0, E_j=0.5, E_ft=1.0, steps=10),
-              dict(task="t2", success=False, E_t=3.0, E_r=4.0, E_j=0.5, E_ft=1.0, steps=5)],
-        "b": [dict(task="t1", success=False, E_t=1.0, E_r=2.0, E_j=0.5, E_ft=1.0, steps=10)],
+        "a": [dict(task="t1", episode=0, success=True, E_t=1.0, E_r=2.0, E_j=0.5, E_ft=1.0, steps=10),
+              dict(task="t2", episode=1, success=False, E_t=3.0, E_r=4.0, E_j=0.5, E_ft=1.0, steps=5)],
+        "b": [dict(task="t1", episode=0, success=False, E_t=1.0, E_r=2.0, E_j=0.5, E_ft=1.0, steps=10)],
     }  # fmt: skip
-    table = comparison_markdown({k: summarize(v) for k, v in rows.items()}, rows).splitlines()
+    table = [line for line in comparison_markdown(rows).splitlines() if line.startswith("|")]
     assert table[0].endswith("| t1 | t2 |") and len(table) == 4
-    assert table[2].startswith("| a | 2 | 50.0 | 2.00 |") and table[2].endswith("| 100 | 0 |")
-    assert table[3].endswith("| 0 | – |")
+    assert table[2].startswith("| a | 2 | 50.0 [9.5, 90.5] | 2.00 [") and table[2].endswith("| 100 | 0 |")
+    assert table[3].startswith("| b | 1 | 0.0 [0.0, 79.3] | 1.00 |") and table[3].endswith("| 0 | – |")
 
 
 def test_compare_labels_checkpoint_folders_by_run_and_keeps_them_unique():
@@ -156,14 +161,17 @@ FLAGS = {
     ("demos", "video"): ["--data", "--episode", "--out"],
     ("demos", "sheet"): ["--data", "--out"],
     ("demos", "check"): ["--tasks", "--seeds"],
-    ("floor",): ["--data", "--split", "--max-episodes-per-task", "--csv", "--markdown"],
+    ("floor",): ["--data", "--split", "--max-episodes-per-task", "--csv", "--markdown",
+                 "--min-episodes-per-task"],  # the last added with the evaluation protocol (issue 12)
     ("train", "policy"): ["--data", "--target", "--arch", "--tasks", "--out", "--iterations", "--num-envs",
                           "--horizon", "--minibatch", "--seed", "--checkpoint-every", "--no-resume", "--wrist-action",
                           "--action-base", "--thresholds", "--first-frame-start", "--task-sampling", "--epochs",
                           "--lr", "--kl-target", "--max-log-std", "--init-log-std", "--torch-threads",
                           "--precision", "--retain-memory"],  # the last two added with bf16 training
-    ("eval", "policy"): ["--ckpt", "--data", "--target", "--tasks", "--split", "--episodes", "--out", "--no-video"],
-    ("eval", "compare"): ["--data", "--policies", "--split", "--episodes", "--out", "--markdown", "--no-video"],
+    ("eval", "policy"): ["--ckpt", "--data", "--target", "--tasks", "--split", "--episodes", "--out", "--no-video",
+                         "--min-episodes-per-task", "--allow-train-seeds"],  # the last two: evaluation protocol
+    ("eval", "compare"): ["--data", "--policies", "--split", "--episodes", "--out", "--markdown", "--no-video",
+                          "--min-episodes-per-task", "--allow-train-seeds"],  # the last two: evaluation protocol
     ("run",): ["--out", "--per-task", "--image-size", "--eval-per-task"],
 }  # fmt: skip
 REQUIRED = {"--out": {("demos", "generate"), ("demos", "video"), ("demos", "sheet"), ("train", "policy")},
@@ -310,6 +318,11 @@ def test_compare_checks_every_policy_and_the_dataset_before_evaluating(tiny_data
     floor_cfg, *policy_cfgs = evaluated
     assert (floor_cfg.split, floor_cfg.max_episodes_per_task) == ("all", 1)
     assert [(c.ckpt, c.split, c.episodes) for c in policy_cfgs] == [("bundled:mlp_demo", "all", 1)] * 2
+    # the protocol settings reach every step
+    evaluated.clear()
+    assert main(["eval", "compare", "--data", str(tiny_dataset), "--policies", "bundled:mlp_demo", "--split", "all",
+                 "--episodes", "1", "--min-episodes-per-task", "1", "--allow-train-seeds"]) == 0  # fmt: skip
+    assert [c.min_episodes_per_task for c in evaluated] == [1, 1] and evaluated[1].allow_train_seeds
 
 
 def test_run_calls_each_step_with_its_config(tmp_path, monkeypatch):

@@ -7,6 +7,9 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from dexfuture.metrics import (
+    CONTACT_LOST_FRAMES,
+    CONTACT_LOST_M,
+    CONTACT_REF_M,
     ERROR_SHAPES,
     GRACE_STEPS,
     SUCCESS_MARGIN_STEPS,
@@ -16,6 +19,7 @@ from dexfuture.metrics import (
     failed,
     failure_terms,
     group_by_task,
+    lost_contacts,
     summarize,
     tracking_errors,
 )
@@ -350,3 +354,69 @@ def test_step_constants_match_the_design():
     res = m.finish(reached_step=np.array([40 - 1 - SUCCESS_MARGIN_STEPS, 40 - 2 - SUCCESS_MARGIN_STEPS]),
                    ref_length=40)  # fmt: skip
     np.testing.assert_array_equal(res["success"], [True, False])
+
+
+# ---- survival, completion and the missing-contact rule (issue 12) ------------------------------
+def _tips(ref_mm, sim_mm, n=1):
+    ref = np.full((n, 2, 5), 0.05)
+    sim = np.full((n, 2, 5), 0.05)
+    ref[:, 0, 1], sim[:, 0, 1] = ref_mm / 1000, sim_mm / 1000  # the right index fingertip
+    return ref, sim
+
+
+def test_missing_contact_fails_after_three_frames():
+    m = EpisodeMetrics(1)
+    for _ in range(GRACE_STEPS):
+        assert not m.update(zero_errors((1,)), tip_dist=_tips(5, 30))[0]  # grace: counted, cannot fail
+    m.reset()
+    for _ in range(GRACE_STEPS):
+        m.update(zero_errors((1,)))
+    assert not m.update(zero_errors((1,)), tip_dist=_tips(5, 30))[0]
+    assert not m.update(zero_errors((1,)), tip_dist=_tips(5, 30))[0]
+    assert m.update(zero_errors((1,)), tip_dist=_tips(5, 30))[0]  # the 3rd consecutive frame without contact
+    row = m.rows(ref_length=100)[0]
+    assert row["failed_by"] == "contact" and not row["survived"] and not row["success"]
+
+
+def test_contact_regained_resets_the_count_and_far_reference_tips_do_not_count():
+    m = EpisodeMetrics(1)
+    for _ in range(GRACE_STEPS):
+        m.update(zero_errors((1,)))
+    for sims in ((30, 30, 12), (30, 30, 14.9), (30, 30, 5)):  # 12 mm ≤ 5 + 10: touching again; 14.9 too
+        for s in sims:
+            assert not m.update(zero_errors((1,)), tip_dist=_tips(5, s))[0]
+    for _ in range(10):  # the reference tip is 11 mm away: not a contact, whatever the simulation does
+        assert not m.update(zero_errors((1,)), tip_dist=_tips(11, 80))[0]
+    assert lost_contacts(*_tips(CONTACT_REF_M * 1000, CONTACT_REF_M * 1000 + CONTACT_LOST_M * 1000 + 0.1))[0, 0, 1]
+    assert not lost_contacts(*_tips(CONTACT_REF_M * 1000 + 0.1, 100))[0, 0, 1]
+
+
+def test_success_is_survival_and_completion():
+    m = EpisodeMetrics(3)
+    for _ in range(20):
+        m.update(zero_errors((3,)))
+    rows = m.rows(ref_length=21, completed=np.array([True, False, True]), task="t")
+    assert [r["survived"] for r in rows] == [True, True, True]
+    assert [r["completed"] for r in rows] == [True, False, True]
+    assert [r["success"] for r in rows] == [True, False, True]
+    s = summarize(rows)
+    assert s["SR"] == pytest.approx(200 / 3) and s["survival"] == 100.0 and s["completion"] == pytest.approx(200 / 3)
+    # rows read back from a CSV carry strings
+    csv_rows = [{**r, "success": str(r["success"]), "survived": str(r["survived"]), "completed": str(r["completed"])}
+                for r in rows]  # fmt: skip
+    assert summarize(csv_rows)["SR"] == s["SR"] and summarize(csv_rows)["completion"] == s["completion"]
+
+
+def test_metrics_state_roundtrip_keeps_contact_counts():
+    m = EpisodeMetrics(2)
+    for _ in range(GRACE_STEPS):
+        m.update(zero_errors((2,)))
+    for _ in range(CONTACT_LOST_FRAMES - 1):
+        assert not m.update(zero_errors((2,)), tip_dist=_tips(5, 30, n=2)).any()
+    other = EpisodeMetrics(2)
+    other.set_state(m.get_state())
+    assert np.array_equal(other.lost_frames, m.lost_frames) and other.lost_frames.max() == CONTACT_LOST_FRAMES - 1
+    a, b = m.update(zero_errors((2,)), tip_dist=_tips(5, 30, n=2)), other.update(
+        zero_errors((2,)), tip_dist=_tips(5, 30, n=2)
+    )
+    assert np.array_equal(a, b) and a.all()

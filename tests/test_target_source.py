@@ -12,6 +12,7 @@ from dexfuture.data.demos.generate import iter_demos
 from dexfuture.sim.entities import EntitySpec
 from dexfuture.sim.env import EnvConfig, EpisodeData, TrackingEnv
 from dexfuture.spec.layout import ACTION_DIM
+from dexfuture.spec.target_layout import CURRENT_STATE_BLOCKS, REFERENCE_BLOCKS, split_target
 from dexfuture.target_source import SourceNeeds, TargetSource, TargetView
 
 
@@ -111,8 +112,62 @@ def test_a_source_without_privileged_needs_gets_no_demo_reference(episodes):
     env = TrackingEnv(episodes, EnvConfig(num_envs=2, seed=0), Blind())
     obs = env.reset()
     assert seen[-1].demo_reference is None and seen[-1].state_history is None and seen[-1].rgb is None
-    assert not obs["target"].any()
+    np.testing.assert_array_equal(obs["target"], env.builder.build_current(seen[-1].live, seen[-1].entity_bps))
     env.close()
+
+
+def _target_blocks(obs: dict) -> dict[str, np.ndarray]:
+    return split_target(obs["target"])
+
+
+def _with_another_future(episodes):
+    """The same episodes with every frame after the first moved: another future, the same start."""
+    out = []
+    for ep in episodes:
+        frames = {k: np.array(v, copy=True) for k, v in ep.frames.items()}
+        for name in ("wrist_pos", "link_pos", "entity_pos"):
+            frames[name][1:] += 0.03
+        for name in ("wrist_lin_vel", "link_vel", "entity_lin_vel", "wrist_ang_vel", "entity_ang_vel"):
+            frames[name][1:] = -frames[name][1:] + 0.1
+        frames["tip_entity_dist"][1:] += 0.02
+        out.append(EpisodeData(ep.index, ep.task, frames, ep.entities, ep.meta))
+    return out
+
+
+def test_the_no_target_observation_is_the_current_state_without_the_future(episodes):
+    """``none``: the target's current-state entries equal the demo oracle's for the same state, every
+    reference entry is 0, and another future reference changes no observation at all."""
+    cfg = EnvConfig(num_envs=2, seed=0, num_threads=1)
+    demo, none = (
+        TrackingEnv(episodes, cfg, make_target_source("demo")),
+        TrackingEnv(episodes, cfg, make_target_source("none")),
+    )
+    demo_obs, none_obs = demo.reset(), none.reset()
+    np.testing.assert_array_equal(demo.live_state().link_pos, none.live_state().link_pos)  # the same state
+    d, b = _target_blocks(demo_obs), _target_blocks(none_obs)
+    for name in CURRENT_STATE_BLOCKS:
+        np.testing.assert_array_equal(b[name], d[name], err_msg=name)
+        assert b[name].any(), name
+    for name in REFERENCE_BLOCKS:
+        assert not b[name].any(), name
+    for group in ("proprio", "privileged"):
+        np.testing.assert_array_equal(none_obs[group], demo_obs[group])
+    demo.close()
+
+    other = TrackingEnv(_with_another_future(episodes), cfg, make_target_source("none"))
+    other_obs = other.reset()
+    rng = np.random.default_rng(0)
+    for step in range(4):  # within the failure grace period: no env resets
+        for k in none_obs:
+            np.testing.assert_array_equal(other_obs[k], none_obs[k], err_msg=f"{k}, step {step}")
+        action = rng.uniform(-0.2, 0.2, size=(2, ACTION_DIM))
+        none_obs, other_obs = none.step(action)[0], other.step(action)[0]
+    none.close()
+    other.close()
+    # the demo oracle does see the other future
+    oracle = TrackingEnv(_with_another_future(episodes), cfg, make_target_source("demo"))
+    assert not np.array_equal(oracle.reset()["target"], demo_obs["target"])
+    oracle.close()
 
 
 def test_registered_sources_implement_the_protocol():

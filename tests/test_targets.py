@@ -455,3 +455,49 @@ def test_reference_terms_ignore_the_live_state_and_deltas_follow_it(builder):
     other_ref = random_state(np.random.default_rng(34))
     c = split_target(builder.build(other_ref, live, bps))
     np.testing.assert_array_equal(a["entity_link_dist"], c["entity_link_dist"])
+
+
+# -- the target without a reference (the "no target" row) ------------------------------------------
+
+
+def test_current_state_and_reference_blocks_partition_the_target():
+    current, reference = set(T.CURRENT_STATE_BLOCKS), set(T.REFERENCE_BLOCKS)
+    assert not current & reference
+    assert current | reference == {n for n, _ in TARGET_FIELDS}
+    assert len(T.CURRENT_STATE_BLOCKS) + len(T.REFERENCE_BLOCKS) == len(TARGET_FIELDS)  # no block twice
+    assert current == {"entity_link_dist", "entity_bps"}  # DESIGN §5: current state and constant
+
+
+def test_current_state_blocks_do_not_read_the_reference_and_reference_blocks_do(builder):
+    """The split is the builder's: changing the reference moves every reference block (both hands) and
+    no current-state block."""
+    live = random_state(np.random.default_rng(40), cls=LiveState)
+    bps = np.random.default_rng(41).normal(size=(2, 128))
+    a = split_target(builder.build(random_state(np.random.default_rng(42)), live, bps))
+    b = split_target(builder.build(random_state(np.random.default_rng(43)), live, bps))
+    for name in T.CURRENT_STATE_BLOCKS:
+        np.testing.assert_array_equal(a[name], b[name], err_msg=name)
+    for name in T.REFERENCE_BLOCKS:
+        assert np.all(np.abs(a[name] - b[name]).reshape(2, -1).max(-1) > 1e-4), name
+
+
+@pytest.mark.parametrize("batch", [(), (5,)])
+def test_build_current_is_the_current_state_of_build_with_every_reference_entry_zero(builder, batch):
+    rng = np.random.default_rng(50)
+    live = random_state(rng, batch, LiveState)
+    bps = rng.normal(size=batch + (2, 128))
+    without = builder.build_current(live, bps)
+    assert without.shape == batch + (900,) and without.dtype == np.float32
+    blocks = split_target(without)
+    for seed in (51, 52):  # any reference: the same current-state entries
+        full = split_target(builder.build(random_state(np.random.default_rng(seed), batch), live, bps))
+        for name in T.CURRENT_STATE_BLOCKS:
+            np.testing.assert_array_equal(blocks[name], full[name], err_msg=name)
+    for name in T.REFERENCE_BLOCKS:  # zero, not the live values and not the identity quaternion
+        assert not blocks[name].any(), name
+    assert blocks["entity_link_dist"].min() > 0 and blocks["entity_bps"].any()
+    # constant BPS (2, 128) broadcasts over the live state's batch, as in build()
+    np.testing.assert_array_equal(
+        builder.build_current(live, bps[(0,) * len(batch)]),
+        builder.build_current(live, np.broadcast_to(bps[(0,) * len(batch)], bps.shape)),
+    )

@@ -11,6 +11,15 @@ per-episode rows into tables.
 Step counting: an env's *step index* is the number of updates it received since its episode started
 (0 for the first step after reset). Failures count only from step index ``grace_steps`` (default 8)
 on, i.e. the first 8 steps of an episode can never fail.
+
+Success (issue 12) is *survival and completion*: an episode survives when it reaches the end of its
+reference (minus ``SUCCESS_MARGIN_STEPS``) without failing; it is completed when the task's criterion
+(:mod:`dexfuture.completion`, judged by the caller) says the task was done. Besides the error
+thresholds, the *missing-contact* rule fails an episode: a fingertip whose reference touches its
+hand's entity (reference tip→entity distance ≤ ``CONTACT_REF_M``) while the simulated tip stays more
+than ``CONTACT_LOST_M`` further away than the reference's for ``CONTACT_LOST_FRAMES`` consecutive
+steps (ManipTrans's rule, with distances from the tip body because the hand model's contacts are
+not exposed per frame).
 """
 
 from __future__ import annotations
@@ -29,8 +38,12 @@ if TYPE_CHECKING:
     from dexfuture.spec.hands import Hand
 
 GRACE_STEPS = 8
-SUCCESS_MARGIN_STEPS = 4  # success = reaching the end of the reference minus 4 steps
+SUCCESS_MARGIN_STEPS = 4  # survival = reaching the end of the reference minus 4 steps
 TRAIN_THRESHOLD_FACTOR = 1.5
+CONTACT_REF_M = 0.010  # reference tip body within this of its entity's surface: the reference touches it
+CONTACT_LOST_M = 0.010  # the simulated tip this much further from the surface than the reference's: not touching
+CONTACT_LOST_FRAMES = 3  # consecutive steps of a lost contact that fail the episode
+FAILURE_REASONS = ("entity_pos", "entity_rot", "tip", "level1", "level2", "contact")
 
 #: Keys of the :func:`tracking_errors` dict and their per-sample shapes (after the batch dims).
 ERROR_SHAPES: dict[str, tuple[int, ...]] = {
@@ -176,12 +189,20 @@ def failed(
     return out
 
 
+def lost_contacts(ref_tip_dist: np.ndarray, sim_tip_dist: np.ndarray) -> np.ndarray:
+    """``(..., 2, 5)`` bool: the reference fingertip touches its entity and the simulated one does not
+    (see the module docstring); distances in m, same shapes."""
+    ref = np.asarray(ref_tip_dist, dtype=np.float64)
+    return (ref <= CONTACT_REF_M) & (np.asarray(sim_tip_dist, dtype=np.float64) > ref + CONTACT_LOST_M)
+
+
 class EpisodeMetrics:
     """Accumulates per-episode metrics for ``num_envs`` vectorised envs.
 
     Call :meth:`update` once per control step with that step's :func:`tracking_errors` (leading axis
-    ``(N,)``) and the mask of envs that are running. An env's episode ends at its first failure (after
-    the grace steps): that step's errors are included, later updates for the env are ignored until
+    ``(N,)``), the mask of envs that are running and, for the missing-contact rule, the reference's and
+    the simulation's fingertip→entity distances. An env's episode ends at its first failure (after the
+    grace steps): that step's errors are included, later updates for the env are ignored until
     :meth:`reset`. :meth:`finish` returns the metrics as ``(N,)`` arrays; :meth:`rows` as one dict per
     env for :func:`summarize`.
     """
@@ -199,26 +220,51 @@ class EpisodeMetrics:
         if env_mask is None:
             self.steps = np.zeros(n, dtype=np.int64)
             self.failed_at = np.full(n, -1, dtype=np.int64)
+            self.failed_by = np.full(n, -1, dtype=np.int64)  # index into FAILURE_REASONS
+            self.lost_frames = np.zeros((n, 2, 5), dtype=np.int64)  # consecutive steps each tip's contact is lost
             self._sums = {k: np.zeros(n) for k in ("E_t", "E_r", "E_j", "E_ft")}
             return
         m = np.asarray(env_mask, dtype=bool)
         self.steps[m] = 0
         self.failed_at[m] = -1
+        self.failed_by[m] = -1
+        self.lost_frames[m] = 0
         for v in self._sums.values():
             v[m] = 0.0
+
+    def get_state(self) -> dict:
+        return {
+            "steps": self.steps.copy(), "failed_at": self.failed_at.copy(), "failed_by": self.failed_by.copy(),
+            "lost_frames": self.lost_frames.copy(), "sums": {k: v.copy() for k, v in self._sums.items()},
+        }  # fmt: skip
+
+    def set_state(self, state: Mapping) -> None:
+        self.steps = np.array(state["steps"], copy=True)
+        self.failed_at = np.array(state["failed_at"], copy=True)
+        n = self.num_envs  # the last two are absent from states written before the missing-contact rule
+        self.failed_by = np.array(state.get("failed_by", np.where(self.failed_at >= 0, 0, -1)), copy=True)
+        self.lost_frames = np.array(state.get("lost_frames", np.zeros((n, 2, 5), np.int64)), copy=True)
+        self._sums = {k: np.array(v, copy=True) for k, v in state["sums"].items()}
 
     @property
     def done(self) -> np.ndarray:
         """``(N,)`` bool: the env's episode ended by failure."""
         return self.failed_at >= 0
 
-    def update(self, errors: Mapping[str, np.ndarray], active_mask: np.ndarray | None = None) -> np.ndarray:
+    def update(
+        self,
+        errors: Mapping[str, np.ndarray],
+        active_mask: np.ndarray | None = None,
+        tip_dist: tuple[np.ndarray, np.ndarray] | None = None,
+    ) -> np.ndarray:
         """Add one control step.
 
         Args:
             errors: :func:`tracking_errors` output with batch ``(N,)`` (or no batch dim when N = 1).
             active_mask: ``(N,)`` bool, envs that stepped (default: all). Envs already failed are
                 skipped regardless.
+            tip_dist: ``(reference, simulated)`` fingertip→entity distances ``(N, 2, 5)`` m for the
+                missing-contact rule (None: the rule is not applied).
 
         Returns:
             ``(N,)`` bool, envs that failed at this step (use it to terminate them).
@@ -238,13 +284,27 @@ class EpisodeMetrics:
         self._sums["E_j"] += np.where(active, err["non_tip_err"].mean(-1), 0.0)
         self._sums["E_ft"] += np.where(active, err["tip_err"].mean((-2, -1)), 0.0)
 
-        fail_now = active & failed(err, self.thresholds, step=self.steps)
+        grace_over = self.steps >= self.thresholds.grace_steps
+        terms = failure_terms(err, self.thresholds)
+        reasons = [np.any(terms[k], axis=-1) for k in FAILURE_REASONS[:-1]]
+        if tip_dist is not None:
+            lost = lost_contacts(*(np.asarray(d).reshape(n, 2, 5) for d in tip_dist))
+            self.lost_frames = np.where(active[:, None, None] & lost, self.lost_frames + 1, 0)
+            reasons.append(np.any(self.lost_frames >= CONTACT_LOST_FRAMES, axis=(1, 2)))
+        else:
+            reasons.append(np.zeros(n, dtype=bool))
+        reason = np.stack(reasons, axis=-1)  # (N, R)
+        fail_now = active & grace_over & reason.any(-1)
         self.failed_at = np.where(fail_now, self.steps, self.failed_at)
+        self.failed_by = np.where(fail_now, np.argmax(reason, axis=-1), self.failed_by)
         self.steps = self.steps + active
         return fail_now
 
     def finish(
-        self, reached_step: np.ndarray | int | None = None, ref_length: np.ndarray | int | None = None
+        self,
+        reached_step: np.ndarray | int | None = None,
+        ref_length: np.ndarray | int | None = None,
+        completed: np.ndarray | None = None,
     ) -> dict[str, np.ndarray]:
         """Per-env episode metrics, each ``(N,)``.
 
@@ -252,28 +312,34 @@ class EpisodeMetrics:
             reached_step: progress index each env reached (number of reference frames advanced since
                 frame 0). Default: the number of tracked steps.
             ref_length: number of frames of each env's reference (required).
+            completed: ``(N,)`` bool, the task-completion verdicts (None: not judged, success = survival).
 
         Returns:
-            ``success`` (bool: not failed and ``reached_step ≥ ref_length − 1 − 4``, both hands — the
-            failure test already covers both), ``E_t`` cm, ``E_r`` deg, ``E_j`` cm, ``E_ft`` cm (means over
-            the tracked steps; NaN for an env with none), ``steps`` (int), ``failed_at`` (int step index,
-            −1 when the env did not fail).
+            ``survived`` (bool: not failed and ``reached_step ≥ ref_length − 1 − 4``, both hands — the
+            failure test already covers both), ``completed``, ``success`` (= survived and completed),
+            ``E_t`` cm, ``E_r`` deg, ``E_j`` cm, ``E_ft`` cm (means over the tracked steps; NaN for an env
+            with none), ``steps`` (int), ``failed_at`` (int step index, −1 when the env did not fail),
+            ``failed_by`` (index into ``FAILURE_REASONS``, −1).
         """
         if ref_length is None:
             raise ValueError("finish needs ref_length (frames in each env's reference)")
         reached = self.steps if reached_step is None else np.asarray(reached_step)
         target_step = np.asarray(ref_length) - 1 - SUCCESS_MARGIN_STEPS
-        success = ~self.done & (reached >= target_step)
+        survived = np.broadcast_to(~self.done & (reached >= target_step), (self.num_envs,)).copy()
+        done_task = np.ones(self.num_envs, bool) if completed is None else np.asarray(completed, dtype=bool)
         with np.errstate(invalid="ignore", divide="ignore"):
             denom = np.where(self.steps > 0, self.steps, np.nan)
             out = {
-                "success": np.broadcast_to(success, (self.num_envs,)).copy(),
+                "survived": survived,
+                "completed": done_task.copy(),
+                "success": survived & done_task,
                 "E_t": 100.0 * self._sums["E_t"] / denom,
                 "E_r": np.rad2deg(self._sums["E_r"] / denom),
                 "E_j": 100.0 * self._sums["E_j"] / denom,
                 "E_ft": 100.0 * self._sums["E_ft"] / denom,
                 "steps": self.steps.copy(),
                 "failed_at": self.failed_at.copy(),
+                "failed_by": self.failed_by.copy(),
             }
         return out
 
@@ -282,9 +348,10 @@ class EpisodeMetrics:
         reached_step: np.ndarray | int | None = None,
         ref_length: np.ndarray | int | None = None,
         task: Sequence[str] | str | None = None,
+        completed: np.ndarray | None = None,
     ) -> list[dict[str, Any]]:
-        """:meth:`finish` as one plain dict per env (``failed_at`` None when it did not fail)."""
-        return episode_rows(self.finish(reached_step, ref_length), task)
+        """:meth:`finish` as one plain dict per env (``failed_at`` / ``failed_by`` None when it did not fail)."""
+        return episode_rows(self.finish(reached_step, ref_length, completed), task)
 
 
 def episode_rows(result: Mapping[str, np.ndarray], task: Sequence[str] | str | None = None) -> list[dict]:
@@ -296,11 +363,14 @@ def episode_rows(result: Mapping[str, np.ndarray], task: Sequence[str] | str | N
     rows = []
     for i in range(n):
         fa = int(result["failed_at"][i])
+        fb = int(result["failed_by"][i]) if "failed_by" in result else -1
         row = {
             "success": bool(result["success"][i]),
+            **{k: bool(result[k][i]) for k in ("survived", "completed") if k in result},
             **{k: float(result[k][i]) for k in ("E_t", "E_r", "E_j", "E_ft")},
             "steps": int(result["steps"][i]),
             "failed_at": None if fa < 0 else fa,
+            "failed_by": None if fa < 0 or fb < 0 else FAILURE_REASONS[fb],
         }
         if tasks[i] is not None:
             row["task"] = tasks[i]
@@ -312,7 +382,8 @@ METRIC_KEYS = ("E_t", "E_r", "E_j", "E_ft")
 
 
 def summarize(rows: Iterable[Mapping[str, Any]], success_only_errors: bool = False) -> dict[str, float]:
-    """Average episodes: ``{"episodes", "SR" (%), "E_t", "E_r", "E_j", "E_ft", "steps"}``.
+    """Average episodes: ``{"episodes", "SR" (%), "E_t", "E_r", "E_j", "E_ft", "steps"}``, plus
+    ``"survival"`` and ``"completion"`` (%) when every row has them.
 
     Errors are the mean of the per-episode means over all episodes (NaN-aware), or only over the
     successful ones with ``success_only_errors``.
@@ -322,15 +393,23 @@ def summarize(rows: Iterable[Mapping[str, Any]], success_only_errors: bool = Fal
     if n == 0:
         nan = float("nan")
         return {"episodes": 0, "SR": nan, **{k: nan for k in METRIC_KEYS}, "steps": nan}
-    success = np.array([bool(r["success"]) for r in rows])
+    success = np.array([_as_bool(r["success"]) for r in rows])
     pick = success if success_only_errors else np.ones(n, dtype=bool)
     out: dict[str, float] = {"episodes": n, "SR": 100.0 * float(success.mean())}
+    for key, name in (("survived", "survival"), ("completed", "completion")):
+        if all(r.get(key) is not None and r.get(key) != "" for r in rows):
+            out[name] = 100.0 * float(np.mean([_as_bool(r[key]) for r in rows]))
     for k in METRIC_KEYS:
         vals = np.array([r[k] for r in rows], dtype=np.float64)[pick]
         vals = vals[~np.isnan(vals)]
         out[k] = float(vals.mean()) if vals.size else float("nan")
     out["steps"] = float(np.mean([r["steps"] for r in rows]))
     return out
+
+
+def _as_bool(v: Any) -> bool:
+    """A row's flag, also as read back from a CSV ("True" / "False")."""
+    return v.strip().lower() == "true" if isinstance(v, str) else bool(v)
 
 
 def group_by_task(

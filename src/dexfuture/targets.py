@@ -5,7 +5,10 @@ the hand, its links and its entity should be), deltas between the reference and 
 state, current-state terms (entity→link distances) and constants (the entity's BPS descriptor).
 Whoever supplies the reference — a demonstration (``demo``), the DexFuture predictor (``predicted``)
 or a planner (``planned``) — supplies only the :class:`Reference` quantities; one
-:class:`TargetBuilder` composes the vector, so every target source goes through the same code.
+:class:`TargetBuilder` composes the vector, so every target source goes through the same code. Without a
+reference (``none``) :meth:`TargetBuilder.build_current` keeps the current-state blocks and zeroes every
+block derived from the reference (:data:`~dexfuture.spec.target_layout.CURRENT_STATE_BLOCKS` /
+:data:`~dexfuture.spec.target_layout.REFERENCE_BLOCKS`).
 
 Conventions
 -----------
@@ -34,9 +37,11 @@ from dexfuture.geometry.rotations import quat_conj, quat_mul, quat_normalize, qu
 from dexfuture.spec.hands import NUM_JOINTS, NUM_LINKS, NUM_TIPS
 from dexfuture.spec.target_layout import (  # noqa: F401  (the target's layout, re-exported with its builder)
     BPS_DIM,
+    CURRENT_STATE_BLOCKS,
     HAND_TARGET_DIM,
     HANDS,
     NUM_HANDS,
+    REFERENCE_BLOCKS,
     TARGET_DIM,
     TARGET_FIELD_SHAPES,
     TARGET_FIELDS,
@@ -213,7 +218,6 @@ class Reference(LiveState):
     joint_pos: np.ndarray
 
 
-
 # ---------------------------------------------------------------------------------------------------
 # Builder
 # ---------------------------------------------------------------------------------------------------
@@ -254,10 +258,7 @@ class TargetBuilder:
         f8 = np.float64
         r = {k: np.asarray(v, dtype=f8) for k, v in reference.to_dict().items()}
         c = {k: np.asarray(v, dtype=f8) for k, v in live.to_dict().items() if k in LiveState.fields()}
-        bps = np.asarray(entity_bps, dtype=f8)
-        if bps.shape[-2:] != (NUM_HANDS, BPS_DIM):
-            raise ValueError(f"entity_bps must have shape (..., {NUM_HANDS}, {BPS_DIM}), got {bps.shape}")
-        entity_link_dist = np.linalg.norm(c["entity_pos"][..., None, :] - c["link_pos"], axis=-1)
+        current = self._current_state_blocks(live, entity_bps)
         blocks = {
             "delta_wrist_pos": r["wrist_pos"] - c["wrist_pos"],
             "wrist_lin_vel": r["wrist_lin_vel"],
@@ -276,11 +277,38 @@ class TargetBuilder:
             "delta_entity_quat": _delta_quat(c["entity_quat"], r["entity_quat"]),
             "entity_ang_vel": r["entity_ang_vel"],
             "delta_entity_ang_vel": r["entity_ang_vel"] - c["entity_ang_vel"],
-            "entity_link_dist": entity_link_dist,
             "tip_entity_dist": r["tip_entity_dist"],
-            "entity_bps": bps,
+            **current,
         }
-        return blocks
+        return {name: blocks[name] for name, _ in TARGET_FIELDS}
+
+    @staticmethod
+    def _current_state_blocks(live: LiveState, entity_bps: np.ndarray) -> dict[str, np.ndarray]:
+        """The :data:`CURRENT_STATE_BLOCKS`, float64: the same numbers with or without a reference."""
+        bps = np.asarray(entity_bps, dtype=np.float64)
+        if bps.shape[-2:] != (NUM_HANDS, BPS_DIM):
+            raise ValueError(f"entity_bps must have shape (..., {NUM_HANDS}, {BPS_DIM}), got {bps.shape}")
+        entity_pos = np.asarray(live.entity_pos, dtype=np.float64)
+        link_pos = np.asarray(live.link_pos, dtype=np.float64)
+        entity_link_dist = np.linalg.norm(entity_pos[..., None, :] - link_pos, axis=-1)
+        return {"entity_link_dist": entity_link_dist, "entity_bps": bps}
+
+    def build_current_blocks(self, live: LiveState, entity_bps: np.ndarray) -> dict[str, np.ndarray]:
+        """The blocks of the target without a reference, float64: the :data:`CURRENT_STATE_BLOCKS` as
+        :meth:`build_blocks` computes them, every :data:`REFERENCE_BLOCKS` entry 0 — not the live values
+        (a "reference" equal to the live state would label the present as the future) and not the
+        identity quaternion (Δq = identity says "on the reference"). ``{name: (..., 2, *shape)}`` with
+        ``...`` the broadcast of the live state's and ``entity_bps``'s batch shapes."""
+        current = self._current_state_blocks(live, entity_bps)
+        batch = np.broadcast_shapes(current["entity_link_dist"].shape[:-2], current["entity_bps"].shape[:-2])
+        zeros = {name: np.zeros(batch + (NUM_HANDS, *TARGET_FIELD_SHAPES[name])) for name in REFERENCE_BLOCKS}
+        blocks = {**zeros, **{name: np.broadcast_to(v, batch + v.shape[-2:]) for name, v in current.items()}}
+        return {name: blocks[name] for name, _ in TARGET_FIELDS}
+
+    def build_current(self, live: LiveState, entity_bps: np.ndarray) -> np.ndarray:
+        """Target ``(..., 900)`` float32 without a reference (the "no target" row): the current state only;
+        see :meth:`build_current_blocks`."""
+        return join_target(self.build_current_blocks(live, entity_bps), dtype=np.float32)
 
     def build(self, reference: Reference, live: LiveState, entity_bps: np.ndarray) -> np.ndarray:
         """Target ``(..., 900)`` float32 = ``[right 450, left 450]``, blocks in :data:`TARGET_FIELDS` order.

@@ -299,3 +299,57 @@ def test_get_state_set_state_replays_identically(episodes):
         for k in o1:
             np.testing.assert_array_equal(o1[k], o2[k])
     env.close()
+
+
+class _RecordingJudge:
+    """A completion judge that keeps what the env hands it and answers ``verdict``."""
+
+    def __init__(self, verdict: bool):
+        self.verdict = verdict
+        self.calls: list[tuple] = []
+
+    def judge(self, episode, frames, entity_pos, entity_quat):
+        from dexfuture.completion import Completion
+
+        self.calls.append((episode, np.array(frames), np.array(entity_pos), np.array(entity_quat)))
+        return Completion(self.verdict, 1.0 if self.verdict else 0.25, 50, "test")
+
+
+@pytest.mark.parametrize("verdict", [True, False])
+def test_success_is_survival_and_the_injected_completion(episodes, verdict):
+    """The env records the simulated tool/object poses of every step and hands them, with the reference
+    frames they stand for, to the judge; the row's success = survived and completed."""
+    judge = _RecordingJudge(verdict)
+    cfg = EnvConfig(num_envs=1, num_threads=1, thresholds="test")
+    env = TrackingEnv(episodes, cfg, make_target_source("demo"), completion=judge)
+    env.reset()
+    poses = []
+    expect_steps = episodes[0].length - 1 - SUCCESS_MARGIN_STEPS
+    for _ in range(expect_steps):
+        live = None
+        _, _, _, trunc, info = env.step(TINY)
+        if not trunc[0]:
+            live = env.live_state()
+            poses.append(live.entity_pos[0].copy())
+    rows = ended_rows(env, info)
+    assert len(rows) == 1 and rows[0]["survived"] is True
+    assert rows[0]["completed"] is verdict and rows[0]["success"] is verdict
+    assert rows[0]["completion_share"] == (1.0 if verdict else 0.25)
+    (episode, frames, pos, quat), = judge.calls
+    assert episode is episodes[0]
+    np.testing.assert_array_equal(frames, np.arange(1, expect_steps + 1))
+    assert pos.shape == (expect_steps, 2, 3) and quat.shape == (expect_steps, 2, 4)
+    np.testing.assert_array_equal(pos[: len(poses)], np.array(poses))  # the live poses of each step, in order
+    env.close()
+
+
+def test_without_a_judge_completion_is_not_claimed(episodes):
+    env = make_env(episodes)
+    env.reset()
+    for _ in range(episodes[0].length):
+        _, _, term, trunc, info = env.step(TINY)
+        if term[0] or trunc[0]:
+            break
+    (row,) = ended_rows(env, info)
+    assert row["completed"] is None and row["success"] == row["survived"]
+    env.close()

@@ -256,10 +256,10 @@ def test_bundled_policy_ignores_a_changed_env_default(cut_dataset, monkeypatch):
     again = _one_step(after, cut_dataset)
     for k in ref:
         np.testing.assert_array_equal(again[k], ref[k], err_msg=k)
-    # what the format-1 folder (overrides only) would have done now: the same action, another step
+    # what the format-1 folder (overrides only) would have done now: another step (today's defaults, e.g.
+    # the grasp squeeze or the finger gains of the suite, may change even the first action)
     overrides = {"wrist_action": "pose", "action_base": "target", "thresholds": "test"}
     old_way = _one_step(dataclasses.replace(before, env_config=EnvConfig(**overrides)), cut_dataset)
-    np.testing.assert_array_equal(old_way["action"], ref["action"])
     assert not np.array_equal(old_way["proprio"], ref["proprio"])
 
 
@@ -284,3 +284,37 @@ def test_runner_resume_drops_half_written_checkpoints(cut_dataset, tmp_path):
     assert sorted(p.name for p in (run / "checkpoints").iterdir()) == ["iter_000001", "iter_000002"]
     assert not list(run.glob(".latest.*"))
     assert [json.loads(line)["iteration"] for line in (run / "metrics.jsonl").read_text().splitlines()] == [1, 2]
+
+
+def test_checkpoints_record_the_demo_seeds_they_trained_on(cut_dataset, tmp_path, caplog):
+    """Every checkpoint lists the (task, seed) demos its run trained on, over resumes on other data too, so
+    evaluation can refuse to score it on them; a checkpoint without the list still loads (None = unknown)."""
+    other = tmp_path / "seed1"  # cut_dataset holds cut_bread seed 0
+    with DatasetWriter(other, entity_slots=4, num_anchors=NUM_ANCHORS, task_names=["cut_bread"]) as w:
+        for frames, episode, meta, _ in iter_demos(["cut_bread"], 1, seed=1, render=False):
+            w.add_episode(frames, episode, meta)
+    run = tmp_path / "run"
+    cfg = TrainConfig(data=str(cut_dataset), out=str(run), arch="mlp", num_envs=2, horizon=4, iterations=1,
+                      split="all", ppo=PPOHyperParams(minibatch=8, epochs=1),
+                      policy={"mlp_hidden": (16,), "value_hidden": (8,)})  # fmt: skip
+    PPORunner(cfg).train(progress=False)
+    first = load_checkpoint(run / "checkpoints" / "iter_000001" / "policy")
+    assert first.train_seeds == {"cut_bread": frozenset({0})} and first.meta["split"] == "all"
+    PPORunner(dataclasses.replace(cfg, data=str(other), iterations=2)).train(progress=False)  # resumed on seed 1
+    second = run / "checkpoints" / "iter_000002" / "policy"
+    assert load_checkpoint(second).train_seeds == {"cut_bread": frozenset({0, 1})}
+    assert json.loads((second / "tracking.json").read_text())["train_seeds"] == {"cut_bread": [0, 1]}
+    # a resume from a checkpoint that recorded none cannot know what came before: it records none either
+    _edit_json(second / "tracking.json", lambda t: t.pop("train_seeds"))
+    assert load_checkpoint(second).train_seeds is None
+    PPORunner(dataclasses.replace(cfg, iterations=3)).train(progress=False)
+    assert load_checkpoint(run / "checkpoints" / "iter_000003" / "policy").train_seeds is None
+    assert "records no training seeds" in caplog.text
+    assert load_checkpoint(bundled_policy("mlp_demo")).train_seeds is None  # shipped before the record existed
+
+
+def test_malformed_train_seeds_is_one_clear_line(saved):
+    _, path = saved
+    _edit_json(path / "tracking.json", lambda t: t.update(train_seeds={"cut_bread": ["0"]}))
+    with pytest.raises(ValueError, match=r"tracking.json: 'train_seeds' must map task names to lists of integer"):
+        load_checkpoint(path)

@@ -38,6 +38,25 @@ def _split(split: str) -> str | None:
     return None if split == "all" else split
 
 
+def _chosen_episodes(data, ds, split: str, per_task: int, tasks: list[str] | None = None) -> list[int]:
+    """Indices of the episodes the floor and every policy are scored on: the first ``per_task`` (0 = all) of
+    each task of the split, in dataset order (``dexfuture.eval.protocol.select_episodes``)."""
+    from dexfuture.eval.protocol import select_episodes
+
+    indices = select_episodes(ds.episodes, ds.episode_indices(split=_split(split), tasks=tasks), per_task)
+    if not indices:
+        raise ValueError(f"{data}: no episodes in split {split!r}" + (f" of tasks {','.join(tasks)}" if tasks else ""))
+    return indices
+
+
+def _protocol_notes(cfg, ds, indices: list[int]) -> list[str]:
+    """Table header lines: which demos, how many per task against ``cfg.min_episodes_per_task``."""
+    from dexfuture.eval.protocol import count_per_task, episode_count_notes
+
+    counts = count_per_task(ds.episodes, indices)
+    return [f"{cfg.split} demos of {cfg.data}", *episode_count_notes(counts, minimum=cfg.min_episodes_per_task)]
+
+
 def list_tasks(cfg: TasksCommand) -> list[str]:
     """Print the registered tasks (paper id, split, tool / object) → their names."""
     from dexfuture.data.tasks import get_task_info, registered_tasks
@@ -109,28 +128,16 @@ def floor(cfg: FloorCommand) -> list[dict]:
     from tqdm import tqdm
 
     from dexfuture.eval.floor import FloorConfig, replay_pd
-    from dexfuture.eval.tables import floor_markdown, write_rows_csv
-    from dexfuture.metrics import group_by_task
+    from dexfuture.eval.tables import per_task_markdown, write_rows_csv
 
     ds = _open_dataset(cfg.data)
-    indices = ds.episode_indices(split=_split(cfg.split))
-    if cfg.max_episodes_per_task:
-        per_task: dict[str, int] = {}
-        keep = []
-        for i in indices:
-            task = ds.episodes[i]["task"]
-            if per_task.get(task, 0) < cfg.max_episodes_per_task:
-                per_task[task] = per_task.get(task, 0) + 1
-                keep.append(i)
-        indices = keep
-    if not indices:
-        raise ValueError(f"{cfg.data}: no episodes in split {cfg.split!r}")
+    indices = _chosen_episodes(cfg.data, ds, cfg.split, cfg.max_episodes_per_task)
     fields = [f for f in ds.frame_fields if f != "rgb"]
-    rows = [
-        replay_pd(ds.episode(i, fields=fields), ds.episodes[i], FloorConfig())
+    rows = [  # ``episode``: the dataset index, by which the floor pairs with policies on the same episodes
+        dict(replay_pd(ds.episode(i, fields=fields), ds.episodes[i], FloorConfig()), episode=i)
         for i in tqdm(indices, desc="floor", unit="ep")
     ]
-    table = floor_markdown(group_by_task(rows), rows)
+    table = per_task_markdown(rows, notes=["PD floor", *_protocol_notes(cfg, ds, indices)])
     print(table)
     if cfg.csv:
         write_rows_csv(rows, cfg.csv)
@@ -191,34 +198,47 @@ def resolve_policy_dir(path: str) -> Path:
 
 
 def _load_policy_for_eval(path: str):
-    """(policy, env config, target it trained with, policy folder) of a ``--ckpt`` spec: the policy folder
-    carries the target and the fully resolved env settings it trained with."""
+    """(checkpoint, policy folder) of a ``--ckpt`` spec: the policy folder carries the target and the fully
+    resolved env settings it trained with, and (newer ones) the demo seeds it trained on."""
     from dexfuture.models.checkpoint import load_checkpoint
 
     pdir = resolve_policy_dir(path)
-    ckpt = load_checkpoint(pdir)
-    return ckpt.policy, ckpt.env_config, ckpt.target, pdir
+    return load_checkpoint(pdir), pdir
+
+
+def _train_seed_notes(checkpoints: dict, ds, indices: list[int], allow: bool) -> list[str]:
+    """Header lines on the policies' recorded training seeds (``{spec: checkpoint}``); a ValueError naming
+    every policy that trained on an evaluated demo, unless ``allow``."""
+    from dexfuture.eval.protocol import check_train_seeds, demo_seeds
+
+    trained = {f"policy {spec}": ckpt.train_seeds for spec, ckpt in checkpoints.items()}
+    return check_train_seeds(trained, demo_seeds(ds.episodes, indices), allow=allow)
 
 
 def eval_policy(cfg: EvalPolicyCommand) -> list[dict]:
-    """Roll the policy out on the split's demos → one metrics row per episode (SR, E_t, E_r, E_j, E_ft)."""
-    from dexfuture.eval.rollout import EvalConfig, evaluate_policy
-    from dexfuture.eval.tables import floor_markdown, write_rows_csv
-    from dexfuture.metrics import group_by_task
-    from dexfuture.sim.env import load_episodes
+    """Roll the policy out on the split's demos → one metrics row per episode (SR, E_t, E_r, E_j, E_ft).
 
-    policy, env_config, trained_target, pdir = _load_policy_for_eval(cfg.ckpt)
-    target = cfg.target or trained_target
+    Before any rollout the evaluated demos are checked against the seeds the checkpoint says it trained on.
+    """
+    from dexfuture.eval.rollout import EvalConfig, evaluate_policy
+    from dexfuture.eval.tables import per_task_markdown, summary_records, write_rows_csv
+    from dexfuture.sim.env import EpisodeData
+
+    ckpt, pdir = _load_policy_for_eval(cfg.ckpt)
+    target = cfg.target or ckpt.target
     ds = _open_dataset(cfg.data)
     tasks = None if cfg.tasks == "all" else cfg.tasks.split(",")
-    episodes = load_episodes(ds, split=_split(cfg.split), tasks=tasks)
+    indices = _chosen_episodes(cfg.data, ds, cfg.split, cfg.episodes, tasks)
+    notes = _train_seed_notes({cfg.ckpt: ckpt}, ds, indices, cfg.allow_train_seeds)
+    notes = [f"policy {pdir} (target={target})", *_protocol_notes(cfg, ds, indices), *notes]
+    episodes = [EpisodeData.from_dataset(ds, i) for i in indices]
     video_dir = str(Path(cfg.out) / "videos") if cfg.out and not cfg.no_video else None
     rollout_cfg = EvalConfig(episodes_per_task=cfg.episodes, target=target, video_dir=video_dir)
-    rows = evaluate_policy(policy, episodes, rollout_cfg, env_config=env_config)
-    print(f"policy {pdir} (target={target}), {len(rows)} episodes")
-    print(floor_markdown(group_by_task(rows), rows))
+    rows = evaluate_policy(ckpt.policy, episodes, rollout_cfg, env_config=ckpt.env_config)
+    print(per_task_markdown(rows, notes=notes))
     if cfg.out:
         write_rows_csv(rows, Path(cfg.out) / "eval.csv")
+        write_rows_csv(summary_records({str(cfg.ckpt): rows}, baseline=None), Path(cfg.out) / "summary.csv")
     return rows
 
 
@@ -239,27 +259,32 @@ def _policy_label(spec: str, taken) -> str:
 
 
 def eval_compare(cfg: EvalCompareCommand) -> dict[str, list[dict]]:
-    """The PD floor and each policy on the same episodes → {row name: metrics rows}; prints one table.
+    """The PD floor and each policy on the same episodes → {row name: metrics rows}; prints one table (SR
+    with 95 % intervals, every policy's paired McNemar test against the floor) and, with ``--out``, writes
+    its numbers to ``summary.csv``.
 
-    Every policy path and the dataset are checked first, so a typo in the last policy fails in a second,
-    not after the floor and the other policies have run.
+    The dataset, every policy path, and every policy's recorded training seeds against the evaluated demos
+    are checked first, so a typo in the last policy fails in a second, not after the floor and the other
+    policies have run.
     """
-    from dexfuture.eval.tables import comparison_markdown
-    from dexfuture.metrics import summarize
+    from dexfuture.eval.tables import BASELINE, comparison_markdown, summary_records, write_rows_csv
 
     ds = _open_dataset(cfg.data)
-    if not ds.episode_indices(split=_split(cfg.split)):
-        raise ValueError(f"{cfg.data}: no episodes in split {cfg.split!r}")
-    for spec in cfg.policies:  # every checkpoint loads (files, JSON, weights, layout version) before any work
-        _load_policy_for_eval(spec)
-    results = {"PD floor": floor(FloorCommand(data=cfg.data, split=cfg.split, max_episodes_per_task=cfg.episodes))}
+    indices = _chosen_episodes(cfg.data, ds, cfg.split, cfg.episodes)
+    # every checkpoint loads (files, JSON, weights, layout version) before any work
+    checkpoints = {spec: _load_policy_for_eval(spec)[0] for spec in cfg.policies}
+    notes = [*_protocol_notes(cfg, ds, indices), *_train_seed_notes(checkpoints, ds, indices, cfg.allow_train_seeds)]
+    shared = dict(data=cfg.data, split=cfg.split, min_episodes_per_task=cfg.min_episodes_per_task)
+    results = {BASELINE: floor(FloorCommand(**shared, max_episodes_per_task=cfg.episodes))}
     for spec in cfg.policies:
         name = _policy_label(spec, taken=results)
         results[name] = eval_policy(EvalPolicyCommand(
-            ckpt=spec, data=cfg.data, split=cfg.split, episodes=cfg.episodes,
-            out=Path(cfg.out) / name if cfg.out else None, no_video=cfg.no_video,
+            ckpt=spec, **shared, episodes=cfg.episodes, out=Path(cfg.out) / name if cfg.out else None,
+            no_video=cfg.no_video, allow_train_seeds=cfg.allow_train_seeds,
         ))  # fmt: skip
-    table = comparison_markdown({k: summarize(v) for k, v in results.items()}, results)
+    table = comparison_markdown(results, baseline=BASELINE, notes=notes)
+    if cfg.out:
+        write_rows_csv(summary_records(results, baseline=BASELINE), Path(cfg.out) / "summary.csv")
     if cfg.markdown:
         Path(cfg.markdown).parent.mkdir(parents=True, exist_ok=True)
         Path(cfg.markdown).write_text(table + "\n")

@@ -19,6 +19,7 @@ from typing import Any, Literal
 
 Split = Literal["train", "heldout", "all"]
 Target = Literal["demo", "none"]
+PROTOCOL_EPISODES_PER_TASK = 24  # = dexfuture.eval.protocol's (a test keeps them equal; this module imports nothing)
 
 
 def arg(
@@ -70,6 +71,18 @@ class Command:
 
 
 _TASKS_HELP = "comma-separated task names, or 'all' (see `dexfuture tasks`)"
+
+
+def _min_episodes() -> Any:
+    return arg(PROTOCOL_EPISODES_PER_TASK, at_least=1,
+               help="episodes per task the protocol scores: a task with fewer gets a WARNING line in the table "
+                    "(a smoke test, not the protocol result); a smaller value is allowed and shown in the "
+                    "header")  # fmt: skip
+
+
+def _allow_train_seeds() -> Any:
+    return arg(False, help="evaluate even on demo seeds a policy's checkpoint says it trained on (the table "
+                           "header says so) instead of failing")  # fmt: skip
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -125,6 +138,7 @@ class FloorCommand(Command):
     max_episodes_per_task: int = arg(0, help="0 = all", at_least=0)
     csv: Path | None = arg(None, help="write per-episode rows here")
     markdown: Path | None = arg(None, help="write the per-task table here")
+    min_episodes_per_task: int = _min_episodes()
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -184,8 +198,10 @@ class EvalPolicyCommand(Command):
     tasks: str = arg("all", help=_TASKS_HELP)
     split: Split = arg("heldout", help="which demos to evaluate on")
     episodes: int = arg(5, help="episodes per task", at_least=1)
-    out: Path | None = arg(None, help="folder for eval.csv and one mp4 per task")
-    no_video: bool = arg(False, help="with --out: write eval.csv only (rendering is slow)")
+    out: Path | None = arg(None, help="folder for eval.csv (episodes), summary.csv (table) and one mp4 per task")
+    no_video: bool = arg(False, help="with --out: write the CSVs only (rendering is slow)")
+    min_episodes_per_task: int = _min_episodes()
+    allow_train_seeds: bool = _allow_train_seeds()
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -198,9 +214,13 @@ class EvalCompareCommand(Command):
     )
     split: Split = arg("heldout", help="which demos to evaluate on")
     episodes: int = arg(5, help="episodes per task", at_least=1)
-    out: Path | None = arg(None, help="folder for each policy's eval.csv and videos")
+    out: Path | None = arg(
+        None, help="folder for summary.csv (the table's numbers) and each policy's eval.csv and videos"
+    )
     markdown: Path | None = arg(None, help="write the comparison table here")
-    no_video: bool = arg(False, help="with --out: write eval.csv files only")
+    no_video: bool = arg(False, help="with --out: write the CSVs only")
+    min_episodes_per_task: int = _min_episodes()
+    allow_train_seeds: bool = _allow_train_seeds()
 
     def __post_init__(self) -> None:
         super().__post_init__()

@@ -4,7 +4,9 @@ Every source implements :class:`dexfuture.target_source.TargetSource`: from the 
 :class:`~dexfuture.target_source.TargetView` it returns the :class:`~dexfuture.targets.Reference` each env
 should track next (or ``None`` for "no target"); the env composes the 900-D vector with the shared
 :class:`~dexfuture.targets.TargetBuilder`, so ``demo`` (privileged), ``none``, and later ``predicted``
-(DexFuture) and ``planned`` (CEM) all give the policy the same interface.
+(DexFuture) and ``planned`` (CEM) all give the policy the same interface. Without a reference the target
+keeps its current-state blocks and every reference-derived entry is 0
+(:data:`~dexfuture.spec.target_layout.CURRENT_STATE_BLOCKS`).
 """
 
 from __future__ import annotations
@@ -31,7 +33,10 @@ class DemoTargets:
 
 
 class NoTargets:
-    """No target: the policy sees a zero target vector (the paper's 'no-target' row)."""
+    """No target (the paper's 'no-target' row): no future reference. The policy still sees the present —
+    proprioception, the entities' pose and velocity, and the target's current-state blocks (entity→link
+    distances, BPS) — with every reference-derived entry of the target 0; the action falls back to the
+    current state (``EnvConfig.action_base``)."""
 
     name = "none"
     needs = SourceNeeds()

@@ -10,12 +10,15 @@ floor a learned policy must beat.
 
 from __future__ import annotations
 
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass
+from types import SimpleNamespace
 
 import mujoco
 import numpy as np
 
+from dexfuture.completion import CompletionJudge
+from dexfuture.data.completion import TaskCompletion
 from dexfuture.metrics import EpisodeMetrics, FailureThresholds, tracking_errors
 from dexfuture.sim.entities import EntitySpec
 from dexfuture.sim.physics import (
@@ -51,8 +54,19 @@ def live_state(scene: Scene, data: mujoco.MjData) -> LiveState:
     return LiveState.from_frames({**scene.read_pose(data), **scene.read_velocities(data)})
 
 
-def replay_pd(frames: Mapping[str, np.ndarray], meta: Mapping, config: FloorConfig = FloorConfig()) -> dict:
-    """Replay one episode with the PD floor → metrics row (success, E_t cm, E_r deg, E_j cm, E_ft cm)."""
+def replay_pd(
+    frames: Mapping[str, np.ndarray],
+    meta: Mapping,
+    config: FloorConfig = FloorConfig(),
+    *,
+    observe: Callable[[int, Scene, mujoco.MjData], None] | None = None,
+    completion: CompletionJudge | None = None,
+) -> dict:
+    """Replay one episode with the PD floor → metrics row (success, E_t cm, E_r deg, E_j cm, E_ft cm).
+
+    ``observe(t, scene, data)``, if given, runs after every control step ``t`` (≥ 1) that the episode
+    reaches, with the state, contacts and constraint forces of that step (benchmarks read grasps there).
+    ``completion`` judges whether the task was done (default: the registered tasks' criteria)."""
     scene = scene_for_episode(meta, config.scene)
     m = scene.model
     data = mujoco.MjData(m)
@@ -73,6 +87,7 @@ def replay_pd(frames: Mapping[str, np.ndarray], meta: Mapping, config: FloorConf
     metrics = EpisodeMetrics(1, config.thresholds)
     unstable = False
     reached = 0
+    track_pos, track_quat = [], []  # simulated tool and object poses of every tracked step
     impedance = scene.wrist_goal_mocap_ids is not None
     for t in range(1, t_len):
         r = ref.index(t)
@@ -90,13 +105,22 @@ def replay_pd(frames: Mapping[str, np.ndarray], meta: Mapping, config: FloorConf
         if is_unstable(data):
             unstable = True
             break
-        errors = tracking_errors(r, live_state(scene, data), scene.hands)
-        failed_now = metrics.update(errors)
+        if observe is not None:
+            observe(t, scene, data)
+        live = live_state(scene, data)
+        track_pos.append(live.entity_pos)
+        track_quat.append(live.entity_quat)
+        errors = tracking_errors(r, live, scene.hands)
+        failed_now = metrics.update(errors, tip_dist=(r.tip_entity_dist[None], scene.tip_entity_distances(data)[None]))
         reached = t
         if failed_now[0]:
             break
-    row = metrics.rows(reached_step=reached, ref_length=t_len, task=meta["task"])[0]
-    row.update(unstable=unstable, seed=int(meta.get("seed", -1)), frames=t_len)
+    judge = completion if completion is not None else TaskCompletion()
+    episode = SimpleNamespace(task=meta["task"], entities=scene.entities, frames=frames)
+    verdict = judge.judge(episode, np.arange(1, 1 + len(track_pos)), np.array(track_pos).reshape(-1, 2, 3),
+                          np.array(track_quat).reshape(-1, 2, 4))  # fmt: skip
+    row = metrics.rows(reached_step=reached, ref_length=t_len, task=meta["task"], completed=[verdict.completed])[0]
+    row.update(unstable=unstable, seed=int(meta.get("seed", -1)), frames=t_len, completion_share=verdict.share)
     if unstable:
-        row["success"] = False
+        row["survived"] = row["success"] = False
     return row

@@ -14,6 +14,7 @@ import numpy as np
 import torch
 
 from dexfuture.control.target_sources import make_target_source
+from dexfuture.data.completion import TaskCompletion
 from dexfuture.eval.video import write_mp4
 from dexfuture.models.policy.base import ActorCritic
 from dexfuture.sim.env import EnvConfig, EpisodeData, TrackingEnv
@@ -46,10 +47,11 @@ def evaluate_policy(
     base = env_config or EnvConfig()
     source = target_source or make_target_source(config.target)
     videos_done: set[str] = set()
+    completion = TaskCompletion()
     for start in range(0, len(chosen), config.num_envs):
         group = chosen[start : start + config.num_envs]
         cfg = replace(base, num_envs=len(group), random_start=False, thresholds="test")
-        env = TrackingEnv(group, cfg, source)
+        env = TrackingEnv(group, cfg, source, completion=completion)
         obs = env.reset(episodes=np.arange(len(group)))  # one env per chosen episode
         done: list[dict] = []
         render = [config.video_dir is not None and ep.task not in videos_done for ep in group]

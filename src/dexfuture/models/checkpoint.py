@@ -5,8 +5,8 @@
       model.safetensors   weights and observation-normaliser statistics
       tracking.json       how the policy acts and how it got there: format and layout versions, the
                           target source, the fully resolved EnvConfig (reward and scene included), the PPO
-                          hyper-parameters, training progress (iteration, env steps, seed, data, tasks,
-                          git commit) and the sha256 of model.safetensors
+                          hyper-parameters, training progress (iteration, env steps, seed, data, split,
+                          tasks, git commit, the demo seeds trained on) and the sha256 of model.safetensors
 
 Why every EnvConfig field and not just the overrides: a policy acts *through* the env's action decoding
 (EMA weight, residual scales, wrist drive, thresholds). A folder that stored only the overrides changed
@@ -24,6 +24,7 @@ import json
 import logging
 import types
 import typing
+from collections.abc import Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -35,6 +36,7 @@ from dexfuture.atomic import atomic_dir, write_text_atomic
 from dexfuture.models.policy.base import ActorCritic, PolicyConfig, make_policy
 from dexfuture.sim.env import EnvConfig
 from dexfuture.spec.layout import LAYOUT_VERSIONS
+from dexfuture.spec.target_layout import NO_REFERENCE_TARGET, NO_REFERENCE_TARGETS
 
 log = logging.getLogger(__name__)
 
@@ -46,7 +48,10 @@ POLICY_SCHEMA_VERSION = 1  # config.json: the PolicyConfig fields
 #: tracking.json format: 1 = target + EnvConfig *overrides* only (before this module); 2 = fully resolved
 FORMAT_VERSION = 2
 #: tracking.json's own keys; every other key is training progress (``PolicyCheckpoint.meta``)
-TRACKING_KEYS = frozenset({"format_version", "layout_versions", "target", "env", "ppo", "weights_sha256"})
+TRACKING_KEYS = frozenset({"format_version", "layout_versions", "target", "env", "ppo", "weights_sha256",
+                           "no_reference_target"})  # fmt: skip
+#: meta key: ``{task: sorted demo seeds}`` the policy trained on (over every resume); absent = not recorded
+TRAIN_SEEDS_KEY = "train_seeds"
 
 
 @dataclass
@@ -63,6 +68,28 @@ class PolicyCheckpoint:
     meta: dict
     path: Path
     defaulted: tuple[str, ...] = field(default=())  # EnvConfig fields absent from the file (today's defaults)
+    #: ``{task: demo seeds}`` it trained on (``meta["train_seeds"]``); None where not recorded (bundled
+    #: policies, checkpoints from before it was, a run on another VecEnv): evaluations cannot check them
+    train_seeds: dict[str, frozenset[int]] | None = None
+
+
+def train_seeds_record(pairs: Iterable[tuple[str, int]]) -> dict[str, list[int]]:
+    """``(task, seed)`` pairs → the ``train_seeds`` meta entry: ``{task: sorted unique seeds}``, tasks sorted."""
+    seeds: dict[str, set[int]] = {}
+    for task, seed in pairs:
+        seeds.setdefault(str(task), set()).add(int(seed))
+    return {task: sorted(values) for task, values in sorted(seeds.items())}
+
+
+def _parse_train_seeds(path: Path, value: Any) -> dict[str, frozenset[int]] | None:
+    if value is None:
+        return None
+    ok = isinstance(value, dict) and all(
+        isinstance(v, list) and all(isinstance(s, int) and not isinstance(s, bool) for s in v) for v in value.values()
+    )
+    if not ok:
+        raise ValueError(f"{path}: {TRAIN_SEEDS_KEY!r} must map task names to lists of integer seeds")
+    return {task: frozenset(v) for task, v in value.items()}
 
 
 # ---- dataclass ⇄ JSON ---------------------------------------------------------------------------
@@ -220,8 +247,8 @@ def write_policy(
     weights = folder / WEIGHTS_FILE
     save_file({k: v.detach().contiguous() for k, v in policy.state_dict().items()}, str(weights))
     tracking = {"format_version": FORMAT_VERSION, "layout_versions": dict(LAYOUT_VERSIONS), "target": target,
-                "env": env, "ppo": config_to_json(ppo, where="ppo"), **config_to_json(meta or {}, where="meta"),
-                "weights_sha256": _sha256(weights)}  # fmt: skip
+                "no_reference_target": NO_REFERENCE_TARGET, "env": env, "ppo": config_to_json(ppo, where="ppo"),
+                **config_to_json(meta or {}, where="meta"), "weights_sha256": _sha256(weights)}  # fmt: skip
     (folder / TRACKING_FILE).write_text(_dumps(tracking))
     return folder
 
@@ -320,9 +347,34 @@ def load_checkpoint(directory: str | Path) -> PolicyCheckpoint:
         log.warning("%s: %s absent (saved by older code), today's defaults used", tracking_path, ", ".join(defaulted))
     policy = _make(directory / CONFIG_FILE)
     _load_weights(directory / WEIGHTS_FILE, policy, tracking["weights_sha256"])
+    _match_no_reference_target(tracking_path, tracking, policy)
     meta = {k: v for k, v in tracking.items() if k not in TRACKING_KEYS}
+    train_seeds = _parse_train_seeds(tracking_path, meta.get(TRAIN_SEEDS_KEY))
     return PolicyCheckpoint(policy=policy, env_config=env_config, target=tracking["target"], ppo=tracking.get("ppo"),
-                            meta=meta, path=directory, defaulted=tuple(defaulted))  # fmt: skip
+                            meta=meta, path=directory, defaulted=tuple(defaulted), train_seeds=train_seeds)  # fmt: skip
+
+
+def _match_no_reference_target(path: Path, tracking: dict, policy: ActorCritic) -> None:
+    """Make a policy trained on an older no-target observation act as it was trained.
+
+    ``no_reference_target`` records what the target held when the source gave no reference
+    (:data:`~dexfuture.spec.target_layout.NO_REFERENCE_TARGET`); a file without it is from before it was
+    recorded, when that was the all-zero target. A ``none`` policy of that time only ever saw zeros there
+    (its target normaliser's running mean is exactly 0), so its normalised target was exactly 0. Today's
+    env shows it the current state instead: an infinite variance of its target normaliser maps every
+    target back to exactly 0, so it acts bit for bit as before (and stays blind to the target if trained on).
+    """
+    value = tracking.get("no_reference_target", "zeros")
+    if value not in NO_REFERENCE_TARGETS:
+        raise ValueError(f"{path}: no_reference_target {value!r} is not one of {NO_REFERENCE_TARGETS}")
+    if value != "zeros" or tracking["target"] != "none":
+        return
+    norm = policy.norms["target"]
+    if bool(norm.mean.any()):
+        raise ValueError(f"{path}: a 'none' policy from before no_reference_target was recorded, but its "
+                         "target normaliser's mean is not 0 (it did not see an all-zero target)")  # fmt: skip
+    norm.var.fill_(float("inf"))
+    log.info("%s: trained on the all-zero no-target observation; its target input is ignored", path)
 
 
 def load_policy(directory: str | Path) -> ActorCritic:

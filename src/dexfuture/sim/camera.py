@@ -71,3 +71,21 @@ def camera_depth(points_world: np.ndarray, extrinsics: np.ndarray) -> np.ndarray
     """Depth (m) along the optical axis of world points (..., 3) → (...)."""
     p = np.asarray(points_world, dtype=np.float64)
     return p @ extrinsics[2, :3] + extrinsics[2, 3]
+
+
+def in_image(
+    points_world: np.ndarray,
+    intrinsics: np.ndarray,
+    extrinsics: np.ndarray,
+    *,
+    width: int,
+    height: int,
+    margin_px: float = 0.0,
+    min_depth: float = 0.05,
+) -> np.ndarray:
+    """Whether world points (..., 3) project inside the ``width × height`` image, at least
+    ``margin_px`` from every border and ``min_depth`` m in front of the camera → bool (...)."""
+    uv = project_points(points_world, intrinsics, extrinsics)
+    u, v = uv[..., 0], uv[..., 1]
+    inside = (u >= margin_px) & (u <= width - margin_px) & (v >= margin_px) & (v <= height - margin_px)
+    return inside & (camera_depth(points_world, extrinsics) >= min_depth)

@@ -28,9 +28,11 @@ import numpy as np
 from dexfuture.geometry.rotations import quat_conj, quat_mul, quat_rotate, quat_to_axis_angle, wxyz_to_xyzw
 from dexfuture.sim.scene import Scene
 
-# rad added to a recorded grasp's flexion angles when it is driven in physics: a grasp recorded at
-# contact presses with zero force (the env and the PD floor both use it)
-GRASP_SQUEEZE = 0.15
+# rad added to every flexion angle of a reference when it is driven in physics (the env and the PD floor
+# both use it). 0: the demos' holding grasps already press past contact by what their grip needs
+# (data/demos/grasp.py: press_fingers), and a uniform squeeze drives fingers that touch nothing into the
+# tool or the table (at 0.15 rad: fingers 7-8 mm inside tools, tens of N on a 60 g pair of scissors).
+GRASP_SQUEEZE = 0.0
 
 
 def apply_controls(scene: Scene, data: mujoco.MjData, finger_targets: np.ndarray, wrist_wrench: np.ndarray) -> None:
@@ -64,25 +66,102 @@ _NO_WRENCH = np.zeros((2, 6))
 def settle_grasp(scene: Scene, data: mujoco.MjData, finger_targets: np.ndarray, physics_steps: int) -> None:
     """Pre-load the grasps of a pose just written kinematically (``Scene.set_configuration``).
 
-    A recorded grasp touches its tool with zero force, so from rest the tool starts falling while the
-    finger PD builds up the squeeze. Here the fingers close on ``finger_targets`` (2, 22) rad for
-    ``physics_steps`` physics steps while both palms and every entity are held at the written pose
-    (their free joints reset after each step): the fingers stop where contact balances the PD, and
-    the tool starts held. Afterwards all velocities are zero and the poses (``xpos``/``xmat``) are
-    current; the caller sets the start velocities and runs ``mj_forward``."""
+    A kinematic pose has no contact forces, and a reference whose holding grasp presses past contact
+    has its fingers inside the tool. Here, first, every finger sunk into an entity is opened until it
+    touches (:func:`open_penetrating_fingers`); then the fingers close on ``finger_targets`` (2, 22)
+    rad for ``physics_steps`` physics steps while both palms are held at the written pose (their free
+    joints reset after each step). The entities are free, under gravity: the fingers meet tools that
+    push back with their real inertia and stop on their surfaces, and a held tool settles into its
+    grip (a millimetre or a few) or, if the grip cannot hold it, starts to fall. The entities stay
+    where they settled. (Holding them at the written pose by resetting it after every step let the
+    fingers sink into light tools, each step the tool gave way and was put back: fingers 7–8 mm deep in
+    a scissor blade; carrying their weight instead pushed tools held against gravity out of the grip.)
+    Afterwards all velocities are zero and the poses (``xpos``/``xmat``) are current; the caller sets
+    the start velocities and runs ``mj_forward``."""
     if physics_steps <= 0:
         return
-    held = [slice(a, a + 7) for a in (*scene.wrist_qpos_adr, *scene.entity_qpos_adr)]
-    held_dofs = np.concatenate([np.arange(a, a + 6) for a in (*scene.wrist_dof_adr, *scene.entity_dof_adr)])
+    m = scene.model
+    open_penetrating_fingers(scene, data)
+    held = [slice(a, a + 7) for a in scene.wrist_qpos_adr]
+    held_dofs = np.concatenate([np.arange(a, a + 6) for a in scene.wrist_dof_adr])
     pose = data.qpos.copy()
     data.ctrl[scene.actuator_ids.reshape(-1)] = np.asarray(finger_targets).reshape(-1)
     for _ in range(physics_steps):
-        mujoco.mj_step(scene.model, data)
+        mujoco.mj_step(m, data)
         for s in held:
             data.qpos[s] = pose[s]
         data.qvel[held_dofs] = 0.0
     data.qvel[:] = 0.0
-    mujoco.mj_kinematics(scene.model, data)
+    mujoco.mj_kinematics(m, data)
+
+
+_CLEAR_DEPTH = 0.001  # m: a finger deeper than this inside an entity is moved out before the settling
+_CLEAR_STEP = 0.01  # rad per iteration on each flexion joint proximal to a penetrating phalanx
+
+
+def open_penetrating_fingers(scene: Scene, data: mujoco.MjData, max_iterations: int = 40) -> None:
+    """Move every finger whose phalanges are inside an entity out of it, a little at a time, until none
+    is deeper than ``_CLEAR_DEPTH``: a reference whose holding grasp presses past contact would otherwise
+    start the simulation with fingers sunk into the tool. The flexion joints proximal to a penetrating
+    phalanx open by ``_CLEAR_STEP`` per iteration, or close if opening took that finger deeper (a
+    contact on the back of the finger, like the index under a mug handle's arm). ``data``'s kinematics
+    are current afterwards."""
+    m = scene.model
+    body_hand = np.full(m.nbody, -1)
+    for h, ids in enumerate(scene.hand_body_ids):
+        body_hand[ids] = h
+    body_hand[scene.wrist_body_ids] = -1  # the palms are placed by the wrist, not by finger joints
+    ent_geom = np.zeros(m.ngeom, bool)
+    for s in range(scene.num_entities):
+        ent_geom[scene.entity_geoms(s)] = True
+    flex_qpos = {
+        int(a) for h, hand in enumerate(scene.hands) for a in scene.joint_qpos_adr[h][hand.flexion_mask.astype(bool)]
+    }
+    lower = {int(a): lo for h, hand in enumerate(scene.hands) for a, lo in zip(scene.joint_qpos_adr[h], hand.dof_lower)}
+    upper = {int(a): hi for h, hand in enumerate(scene.hands) for a, hi in zip(scene.joint_qpos_adr[h], hand.dof_upper)}
+    direction: dict[int, float] = {}  # finger (its first flexion joint's qpos address) → −1 open, +1 close
+    last_depth: dict[int, float] = {}
+    for _ in range(max_iterations):
+        depth = _finger_depths(m, data, body_hand, ent_geom, flex_qpos)
+        if not depth:
+            break
+        for chain, (d, joints) in depth.items():
+            if chain in last_depth and d > last_depth[chain] + 1e-5:
+                direction[chain] = -direction.get(chain, -1.0)  # that made it deeper: go the other way
+            last_depth[chain] = d
+            sign = direction.setdefault(chain, -1.0)
+            for a in joints:
+                data.qpos[a] = np.clip(data.qpos[a] + sign * _CLEAR_STEP, lower[a], upper[a])
+    mujoco.mj_kinematics(m, data)
+
+
+def _finger_depths(m, data, body_hand, ent_geom, flex_qpos) -> dict[int, tuple[float, list[int]]]:
+    """{finger: (deepest penetration m of its phalanges into an entity, qpos addresses of its flexion
+    joints proximal to them)} for fingers deeper than ``_CLEAR_DEPTH``; a finger is keyed by the qpos
+    address of its most proximal flexion joint."""
+    mujoco.mj_kinematics(m, data)
+    mujoco.mj_collision(m, data)
+    n = data.ncon
+    g1, g2, dist = data.contact.geom1[:n], data.contact.geom2[:n], data.contact.dist[:n]
+    out: dict[int, tuple[float, list[int]]] = {}
+    for a, b, d in zip(g1, g2, dist):
+        if d >= -_CLEAR_DEPTH:
+            continue
+        for hand_geom, other in ((a, b), (b, a)):
+            body = int(m.geom_bodyid[hand_geom])
+            if body_hand[body] < 0 or not ent_geom[other]:
+                continue
+            joints = []
+            while body > 0 and body_hand[body] >= 0:
+                for j in range(m.body_jntadr[body], m.body_jntadr[body] + m.body_jntnum[body]):
+                    if int(m.jnt_qposadr[j]) in flex_qpos:
+                        joints.append(int(m.jnt_qposadr[j]))
+                body = int(m.body_parentid[body])
+            if joints:
+                key = min(joints)
+                prev = out.get(key, (0.0, []))
+                out[key] = (max(prev[0], -float(d)), sorted(set(prev[1]) | set(joints)))
+    return out
 
 
 @dataclass(frozen=True)

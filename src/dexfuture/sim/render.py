@@ -13,6 +13,7 @@ class EgoRenderer:
     """
 
     def __init__(self, model: mujoco.MjModel, *, height: int = 224, width: int = 224, camera: str = "ego"):
+        self._model = model
         self._renderer = mujoco.Renderer(model, height=height, width=width)
         flags = self._renderer.scene.flags
         flags[mujoco.mjtRndFlag.mjRND_SHADOW] = False
@@ -23,6 +24,9 @@ class EgoRenderer:
         self.width = width
 
     def render(self, data: mujoco.MjData) -> np.ndarray:
+        # camera and light poses are derived in mj_camlight, which mj_kinematics alone skips: without
+        # this a pose written with ``forward=False`` would render from a camera at the world origin
+        mujoco.mj_camlight(self._model, data)
         self._renderer.update_scene(data, camera=self.camera)
         return self._renderer.render().copy()
 

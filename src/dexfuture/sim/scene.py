@@ -15,6 +15,7 @@ import mujoco
 import numpy as np
 
 from dexfuture.geometry.rotations import quat_rotate, wxyz_to_xyzw, xyzw_to_wxyz
+from dexfuture.geometry.sdf import SDF_BY_KIND
 from dexfuture.sim.camera import Camera, project_points
 from dexfuture.sim.entities import BPS_DIM, NUM_ANCHORS, EntitySpec
 from dexfuture.sim.hands import Hand, get_hand
@@ -26,7 +27,12 @@ ENTITY_CONTYPE = 1
 ENTITY_CONAFFINITY = 3  # entities touch entities, the table and hands
 HAND_ENTITY_SLOT = (0, 1)  # right hand ↔ tool (slot 0), left hand ↔ object (slot 1)
 
-DEFAULT_CAMERA = Camera(pos=(-0.30, 0.0, 1.08), look_at=(0.10, -0.02, 0.70), fovy_deg=58.0)
+# Head-mounted egocentric view: eyes 0.45 m behind and 0.55 m above the home wrists, looking down
+# ~40° a little to the right (the right hand reaches further out, e.g. shear_paper_b). Chosen so every
+# hand link and entity anchor of every task's demos stays ≥ 15 px inside a 224 px frame
+# (tests/sim/test_framing.py); the old chest-height camera at (−0.30, 0, 1.08) lost raised hands.
+DEFAULT_CAMERA = Camera(pos=(-0.45, 0.0, 1.25), look_at=(0.08, -0.075, 0.77), fovy_deg=55.0)
+BACKDROP_BODY = "backdrop"  # static body holding the visual-only room walls (no contacts, no mass)
 HOME_WRIST_POS = ((0.0, -0.18, TABLE_TOP_Z + 0.15), (0.0, 0.18, TABLE_TOP_Z + 0.15))
 
 
@@ -156,7 +162,33 @@ def build_spec(entities: Sequence[EntitySpec], config: SceneConfig) -> mujoco.Mj
                 conaffinity=ENTITY_CONAFFINITY,
                 condim=4,
             )
+    _add_backdrop(spec)
     return spec
+
+
+def _add_backdrop(spec: mujoco.MjSpec) -> None:
+    """Room walls behind and beside the table, so no camera ray ends in black void.
+
+    Visual only: contype = conaffinity = 0 and zero mass, on a static body appended after every other
+    body, so the ids of all existing bodies and geoms are unchanged and physics is bit-identical. The
+    walls are emissive (flat, bright without the spot lights reaching them) and non-reflective."""
+    spec.add_material(name="backdrop_wall", rgba=[0.80, 0.78, 0.74, 1], emission=0.45, specular=0.0, shininess=0.0)
+    spec.add_material(name="backdrop_floor", rgba=[0.55, 0.52, 0.48, 1], emission=0.5, specular=0.0, shininess=0.0)
+    body = spec.worldbody.add_body(name=BACKDROP_BODY)
+    x_back, y_side, half_h = 1.6, 1.8, 1.5  # m: wall positions (table spans x −0.30..0.50, y ±0.55)
+    walls = {
+        "back": ([x_back, 0.0, half_h], [0.02, y_side, half_h]),
+        "right": ([(x_back - 1.0) / 2, -y_side, half_h], [(x_back + 1.0) / 2, 0.02, half_h]),
+        "left": ([(x_back - 1.0) / 2, y_side, half_h], [(x_back + 1.0) / 2, 0.02, half_h]),
+    }
+    # a lighter floor just above the physics floor plane (which, unlit beside the table, reads as black)
+    walls["floor"] = ([(x_back - 1.0) / 2, 0.0, 0.002], [(x_back + 1.0) / 2, y_side, 0.001])
+    for name, (pos, size) in walls.items():
+        body.add_geom(
+            name=f"backdrop_{name}", type=mujoco.mjtGeom.mjGEOM_BOX, pos=pos, size=size,
+            material="backdrop_floor" if name == "floor" else "backdrop_wall",
+            contype=0, conaffinity=0, mass=0.0, density=0.0,
+        )  # fmt: skip
 
 
 class Scene:
@@ -368,41 +400,13 @@ def points_geoms_distance(
     return out
 
 
-def _sdf_sphere(p: np.ndarray, size: np.ndarray) -> np.ndarray:
-    return np.linalg.norm(p, axis=-1) - size[..., 0]
-
-
-def _sdf_capsule(p: np.ndarray, size: np.ndarray) -> np.ndarray:
-    z = np.clip(p[..., 2], -size[..., 1], size[..., 1])
-    return np.sqrt(p[..., 0] ** 2 + p[..., 1] ** 2 + (p[..., 2] - z) ** 2) - size[..., 0]
-
-
-def _sdf_cylinder(p: np.ndarray, size: np.ndarray) -> np.ndarray:
-    dr = np.hypot(p[..., 0], p[..., 1]) - size[..., 0]
-    dz = np.abs(p[..., 2]) - size[..., 1]
-    return np.minimum(np.maximum(dr, dz), 0.0) + np.hypot(np.maximum(dr, 0.0), np.maximum(dz, 0.0))
-
-
-def _sdf_box(p: np.ndarray, size: np.ndarray) -> np.ndarray:
-    q = np.abs(p) - size
-    return np.linalg.norm(np.maximum(q, 0.0), axis=-1) + np.minimum(q.max(-1), 0.0)
-
-
-def _sdf_ellipsoid(p: np.ndarray, size: np.ndarray) -> np.ndarray:
-    k0 = np.linalg.norm(p / size, axis=-1)
-    k1 = np.linalg.norm(p / size**2, axis=-1)
-    return k0 * (k0 - 1.0) / np.maximum(k1, 1e-9)
-
-
 class _UnsupportedSDF(dict):
     def __missing__(self, kind):
         raise ValueError(f"unsupported geom type {kind} for distance queries")
 
 
 _SDF = _UnsupportedSDF({
-    int(mujoco.mjtGeom.mjGEOM_SPHERE): _sdf_sphere, int(mujoco.mjtGeom.mjGEOM_CAPSULE): _sdf_capsule,
-    int(mujoco.mjtGeom.mjGEOM_CYLINDER): _sdf_cylinder, int(mujoco.mjtGeom.mjGEOM_BOX): _sdf_box,
-    int(mujoco.mjtGeom.mjGEOM_ELLIPSOID): _sdf_ellipsoid,
+    int(getattr(mujoco.mjtGeom, f"mjGEOM_{kind.upper()}")): fn for kind, fn in SDF_BY_KIND.items()
 })  # fmt: skip
 
 

@@ -2,8 +2,10 @@
 
 Per hand 450 numbers in the order of :data:`TARGET_FIELDS`; the full target is ``[right 450, left 450]``.
 Only the layout lives here (no NumPy state, no MuJoCo): :mod:`dexfuture.targets` composes the values, and
-policies slice their inputs by name with :func:`target_slice`. Bump :data:`TARGET_LAYOUT_VERSION` when a
-block moves, changes size or changes meaning: checkpoints record it and refuse another one.
+policies slice their inputs by name with :func:`target_slice`. :data:`CURRENT_STATE_BLOCKS` and
+:data:`REFERENCE_BLOCKS` say which blocks describe the present and which the future reference. Bump
+:data:`TARGET_LAYOUT_VERSION` when a block moves, changes size or changes meaning: checkpoints record it
+and refuse another one.
 """
 
 from __future__ import annotations
@@ -67,6 +69,26 @@ if _off != HAND_TARGET_DIM:
     raise AssertionError(f"per-hand target dims sum to {_off}, DESIGN §5 says {HAND_TARGET_DIM}")
 del _off, _name, _dim
 
+#: Blocks that describe the present: entity→link distances of the live state and the entity's shape
+#: descriptor (a constant of the scene). Everything else is derived from the future reference.
+CURRENT_STATE_BLOCKS: tuple[str, ...] = ("entity_link_dist", "entity_bps")
+#: Blocks derived from the future reference: its values (positions, velocities, orientations, fingertip
+#: distances) and their deltas to the live state. Without a reference (the "no target" row) all are 0.
+REFERENCE_BLOCKS: tuple[str, ...] = (
+    "delta_wrist_pos", "wrist_lin_vel", "delta_wrist_lin_vel", "wrist_quat", "delta_wrist_quat", "wrist_ang_vel",
+    "delta_wrist_ang_vel", "delta_link_pos", "link_vel", "delta_link_vel", "delta_entity_pos", "entity_lin_vel",
+    "delta_entity_lin_vel", "entity_quat", "delta_entity_quat", "entity_ang_vel", "delta_entity_ang_vel",
+    "tip_entity_dist",
+)  # fmt: skip
+if sorted(CURRENT_STATE_BLOCKS + REFERENCE_BLOCKS) != sorted(TARGET_OFFSETS):
+    raise AssertionError("CURRENT_STATE_BLOCKS and REFERENCE_BLOCKS must partition the target blocks")
+
+#: What the target holds when a source gives no reference, as policy checkpoints record it
+#: (``tracking.json``): "current_state" = the :data:`CURRENT_STATE_BLOCKS`, every :data:`REFERENCE_BLOCKS`
+#: entry 0. Checkpoints from before it was recorded saw "zeros": the whole 900-D target 0.
+NO_REFERENCE_TARGET = "current_state"
+NO_REFERENCE_TARGETS = ("current_state", "zeros")
+
 
 def _hand_index(hand: int | str) -> int:
     if isinstance(hand, str):
@@ -120,4 +142,3 @@ def join_target(blocks: Mapping[str, np.ndarray], dtype: Any = np.float32) -> np
         arr = np.broadcast_to(arr, batch + expect)
         parts.append(arr.reshape(batch + (NUM_HANDS, dim)))
     return np.concatenate(parts, axis=-1).reshape(batch + (TARGET_DIM,)).astype(dtype)
-

@@ -14,7 +14,7 @@ import mujoco
 import numpy as np
 
 from dexfuture.data.demos.base import PHASES, KinematicDemo
-from dexfuture.data.demos.grasp import GraspResult, close_fingers
+from dexfuture.data.demos.grasp import GraspResult, PressResult, close_fingers, press_fingers
 from dexfuture.data.demos.trajectory import PoseTrack, VectorTrack
 from dexfuture.geometry.rotations import quat_conj, quat_mul, quat_rotate
 from dexfuture.sim.entities import EntitySpec
@@ -49,8 +49,10 @@ def resting_height(entity: EntitySpec, quat) -> float:
 class HandGrasp:
     wrist_in_entity: Pose  # wrist pose in the entity frame
     open_joints: np.ndarray  # (22,) pre-shape
-    closed_joints: np.ndarray  # (22,) contact grasp
+    closed_joints: np.ndarray  # (22,) contact grasp: the fingers touch the entity (geometry queries use it)
     result: GraspResult
+    grip_joints: np.ndarray  # (22,) holding targets: touching phalanges pressed past contact (scripts hold with it)
+    press: PressResult
 
 
 class DemoScript:
@@ -93,9 +95,22 @@ class DemoScript:
         if standoff:
             wrist_in_entity = self._clear_standoff(data, hand, slot, wrist_in_entity)
         res = close_fingers(self.scene, data, hand, open_joints, entity_slots=(slot,), **close_kw)
-        g = HandGrasp(wrist_in_entity, np.asarray(open_joints, float), res.joint_pos, res)
+        press = press_fingers(
+            self.scene, data, hand, res.joint_pos, entity_slots=(slot,), supported=self._on_table(data, slot)
+        )
+        g = HandGrasp(wrist_in_entity, np.asarray(open_joints, float), res.joint_pos, res, press.joint_pos, press)
         self.grasps[hand] = g
         return g
+
+    def _on_table(self, data: mujoco.MjData, slot: int, tolerance: float = 0.002) -> bool:
+        """Whether entity ``slot`` (posed in ``data``) rests on the table."""
+        m = self.scene.model
+        table = m.geom("table").id
+        fromto = np.zeros(6)
+        return any(
+            mujoco.mj_geomDistance(m, data, int(g), table, 0.01, fromto) < tolerance
+            for g in self.scene.entity_geoms(slot)
+        )
 
     def posed_data(self, hand: int, wrist: Pose, joints: np.ndarray) -> mujoco.MjData:
         """Fresh MjData for kinematic queries: entities at rest, ``hand`` at ``wrist`` with finger

@@ -1,7 +1,10 @@
 """The policy's observation groups for N envs, assembled by name (:mod:`dexfuture.spec.layout`).
 
 ``proprio (N, 2·83)``, ``privileged (N, 2·20)`` and ``target (N, 900)`` float32, every field computed
-for the whole batch at once; NaN/inf never leave (they become 0).
+for the whole batch at once; NaN/inf never leave (they become 0). Without a reference (the ``none``
+source) the target holds the current state only (:meth:`~dexfuture.targets.TargetBuilder.build_current`:
+entity→link distances and BPS, every reference-derived entry 0), so the "no target" row observes all the
+oracle does except the future reference.
 """
 
 from __future__ import annotations
@@ -10,7 +13,7 @@ import numpy as np
 
 from dexfuture.sim.scene import TABLE_TOP_Z
 from dexfuture.spec.layout import PRIVILEGED, PROPRIO, HandLayout
-from dexfuture.targets import TARGET_DIM, LiveState, Reference, TargetBuilder
+from dexfuture.targets import LiveState, Reference, TargetBuilder
 
 
 def _assemble(layout: HandLayout, fields: dict[str, np.ndarray]) -> np.ndarray:
@@ -44,7 +47,7 @@ class ObservationBuilder:
     ) -> dict[str, np.ndarray]:
         """All arrays batch ``(N,)``: joints ``(N, 2, 22)``, ``prev_action (N, 56)``, ``entity_mass (N, 2)`` kg,
         ``tip_entity_dist (N, 2, 5)`` m, ``progress (N,)``, ``entity_bps (N, 2, 128)``; ``reference`` None →
-        a zero target."""
+        the current-state target (:data:`~dexfuture.spec.target_layout.NO_REFERENCE_TARGET`)."""
         n = len(progress)
         proprio = _assemble(PROPRIO, {
             "joint_pos_unit": 2 * (joint_pos - self.lo) / (self.hi - self.lo) - 1,
@@ -65,7 +68,7 @@ class ObservationBuilder:
             "progress": np.broadcast_to(np.asarray(progress, np.float64)[:, None, None], (n, 2, 1)),
         })  # fmt: skip
         if reference is None:
-            target = np.zeros((n, TARGET_DIM), np.float32)
+            target = self.builder.build_current(live, entity_bps)
         else:
             target = self.builder.build(reference, live, entity_bps)
         obs = {"proprio": proprio, "target": target, "privileged": privileged}

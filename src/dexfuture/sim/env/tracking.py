@@ -11,9 +11,14 @@ target source gets a :class:`~dexfuture.target_source.TargetView`, never the env
   :mod:`dexfuture.spec.layout`).
 - Reward: the named terms of :mod:`dexfuture.sim.reward` against the *demo's* reference frame reached,
   whatever the target source; every term's mean is in ``info["reward_terms"]``.
-- ``terminated`` = failure (:mod:`dexfuture.metrics` rule) or instability; ``truncated`` = success
-  (the end of the reference minus ``SUCCESS_MARGIN_STEPS``) or time-out. No NaN leaves the env: an
-  unstable episode (NaN, exploding velocities) is ended with zero reward and reset.
+- ``terminated`` = failure (:mod:`dexfuture.metrics` rule, the missing-contact rule included) or
+  instability; ``truncated`` = survival (the end of the reference minus ``SUCCESS_MARGIN_STEPS``) or
+  time-out. No NaN leaves the env: an unstable episode (NaN, exploding velocities) is ended with zero
+  reward and reset.
+- Finished episodes (``info["episodes"]``) carry ``survived``, ``completed`` and ``success`` = both: the
+  env records the simulated tool and object poses of every step and hands them, with the reference
+  frames they stand for, to the injected :class:`~dexfuture.completion.CompletionJudge` (without one,
+  ``completed`` is None and success = survival).
 """
 
 from __future__ import annotations
@@ -24,6 +29,7 @@ from collections.abc import Mapping, Sequence
 import mujoco
 import numpy as np
 
+from dexfuture.completion import CompletionJudge
 from dexfuture.metrics import SUCCESS_MARGIN_STEPS, EpisodeMetrics, FailureThresholds, tracking_errors
 from dexfuture.sim.env.actions import ActionDecoder
 from dexfuture.sim.env.config import EnvConfig
@@ -39,17 +45,26 @@ from dexfuture.targets import LiveState, Reference, TargetBuilder
 
 
 class TrackingEnv:
-    """``TrackingEnv(episodes, config, target_source)``; see the module docstring for the contract."""
+    """``TrackingEnv(episodes, config, target_source, completion)``; see the module docstring for the contract."""
 
     obs_dims: Mapping[str, int] = OBS_DIMS
     action_dim: int = ACTION_DIM
 
-    def __init__(self, episodes: Sequence[EpisodeData], config: EnvConfig, target_source: TargetSource):
+    def __init__(
+        self,
+        episodes: Sequence[EpisodeData],
+        config: EnvConfig,
+        target_source: TargetSource,
+        completion: CompletionJudge | None = None,
+    ):
         if not episodes:
             raise ValueError("TrackingEnv needs at least one episode")
         if not isinstance(target_source, TargetSource):
             raise TypeError(f"target_source must implement dexfuture.target_source.TargetSource, got {target_source!r}")
+        if completion is not None and not isinstance(completion, CompletionJudge):
+            raise TypeError(f"completion must implement dexfuture.completion.CompletionJudge, got {completion!r}")
         self.config = config
+        self.completion = completion
         self.episodes = list(episodes)
         self.target_source = target_source
         self.needs = target_source.needs
@@ -78,6 +93,9 @@ class TrackingEnv:
         self._rgb: np.ndarray | None = None  # (N, K + 1, H, W, 3) egocentric frames (when the source asks)
         self._renderers: OrderedDict[int, object] = OrderedDict()
         self.tasks = self.sampler.tasks
+        t_max = int(self.bank.lengths.max())  # simulated tool/object poses of each step of the running episodes
+        self._entity_pos_track = np.zeros((n, t_max, 2, 3))
+        self._entity_quat_track = np.zeros((n, t_max, 2, 4))
 
     # ---- episodes and scenes ------------------------------------------------------------------
     def _scene(self, episode: int) -> Scene:
@@ -210,7 +228,7 @@ class TrackingEnv:
         self._renderers.move_to_end(key)
         return self._renderers[key].render(self.sim.datas[i])
 
-    def _observe(self, live: LiveState) -> dict[str, np.ndarray]:
+    def _observe(self, live: LiveState, tip_dist: np.ndarray | None = None) -> dict[str, np.ndarray]:
         view = self._view(live)
         if view.episode_start.any():
             self.target_source.reset(np.flatnonzero(view.episode_start), view)
@@ -220,7 +238,8 @@ class TrackingEnv:
         return self.observations.build(
             live=live, joint_pos=self.state.joint_pos(), joint_vel=self.state.joint_vel(),
             prev_action=self.actions.prev_action, entity_mass=self.state.entity_mass(),
-            tip_entity_dist=self.state.tip_entity_distances(), progress=progress, reference=ref, entity_bps=self._bps,
+            tip_entity_dist=self.state.tip_entity_distances() if tip_dist is None else tip_dist, progress=progress,
+            reference=ref, entity_bps=self._bps,
         )  # fmt: skip
 
     # ---- step ---------------------------------------------------------------------------------
@@ -243,15 +262,19 @@ class TrackingEnv:
             sync_kinematics(self.sim.scenes[i].model, d)
             self.state.capture(int(i), d)
         live = self.state.live_state()
+        rows_n = np.arange(n)
+        self._entity_pos_track[rows_n, self.steps - 1] = live.entity_pos
+        self._entity_quat_track[rows_n, self.steps - 1] = live.entity_quat
         ref = self.demo_reference(self.frame)  # reward and metrics always against the demo
         errors = tracking_errors(ref, live, self.hands)
+        tip_dist = self.state.tip_entity_distances()
         wrench = wrist if force_mode else self.state.drive_wrench()
         wrist_power = np.abs(wrench[..., :3] * live.wrist_lin_vel).sum(-1) + np.abs(
             wrench[..., 3:] * live.wrist_ang_vel
         ).sum(-1)
         terms = reward_terms(self.config.reward, ref, live, errors, self.state.finger_power(), wrist_power)
         reward = sum(terms.values())
-        failed = self.metrics.update(errors) | unstable
+        failed = self.metrics.update(errors, tip_dist=(ref.tip_entity_dist, tip_dist)) | unstable
         lengths = self.episode_lengths()
         # the success rule of the metrics: the end of the reference minus the margin reached without failing
         succeeded = ~failed & (self.frame - self.start_frame >= lengths - self.start_frame - 1 - SUCCESS_MARGIN_STEPS)
@@ -265,16 +288,25 @@ class TrackingEnv:
             "failed": failed, "succeeded": succeeded, "timed_out": timed_out, "unstable": unstable,
             "episodes": [],
         }  # fmt: skip
-        obs = self._observe(live)
+        obs = self._observe(live, tip_dist)
         if np.any(done):
             ids = np.flatnonzero(done)
             info["final_obs"] = {k: v.copy() for k, v in obs.items()}
-            rows = self.metrics.rows(reached_step=self.frame - self.start_frame, ref_length=lengths - self.start_frame)
+            verdicts = {int(i): self._judge(int(i)) for i in ids} if self.completion is not None else {}
+            completed = np.array([verdicts[i].completed if i in verdicts else True for i in range(n)])
+            rows = self.metrics.rows(
+                reached_step=self.frame - self.start_frame, ref_length=lengths - self.start_frame, completed=completed
+            )
             for i in ids:
                 e = int(self.episode_of_env[i])
                 ep = self.episodes[e]
                 row = dict(rows[i], task=ep.task, episode=ep.index, env=int(i), unstable=bool(unstable[i]))
-                row["success"] = bool(row["success"] and not unstable[i])
+                row["survived"] = bool(row["survived"] and not unstable[i])
+                if verdicts:
+                    row["completion_share"] = verdicts[int(i)].share
+                else:
+                    row["completed"] = None
+                row["success"] = bool(row["survived"] and row["completed"] is not False)
                 info["episodes"].append(row)
                 self.sampler.record(e, row["success"])
             self._reset_envs(ids)
@@ -282,6 +314,13 @@ class TrackingEnv:
             obs = {k: np.where(done[:, None], fresh[k], v) for k, v in obs.items()}
         info["log"] = self._log()  # after the finished episodes moved the running success rates
         return obs, reward.astype(np.float32), terminated, truncated, info
+
+    def _judge(self, i: int):
+        """The completion verdict on env ``i``'s episode, from the poses of its tracked steps."""
+        k = int(self.steps[i])
+        frames = self.start_frame[i] + 1 + np.arange(k)
+        ep = self.episodes[int(self.episode_of_env[i])]
+        return self.completion.judge(ep, frames, self._entity_pos_track[i, :k], self._entity_quat_track[i, :k])
 
     # ---- exact save / restore (for resumable training) -----------------------------------------
     _STATE_SPEC = mujoco.mjtState.mjSTATE_INTEGRATION
@@ -299,9 +338,9 @@ class TrackingEnv:
             "episode_of_env": self.episode_of_env.copy(), "frame": self.frame.copy(),
             "start_frame": self.start_frame.copy(), "steps": self.steps.copy(),
             **self.actions.get_state(), "task_success": self.sampler.task_success.copy(),
-            "metrics": {"steps": m.steps.copy(), "failed_at": m.failed_at.copy(),
-                        "sums": {k: v.copy() for k, v in m._sums.items()}},
-            "physics": physics,
+            "metrics": m.get_state(), "physics": physics,
+            "entity_track": [(self._entity_pos_track[i, :k].copy(), self._entity_quat_track[i, :k].copy())
+                             for i, k in enumerate(self.steps.tolist())],
         }  # fmt: skip
         if self._history is not None:
             state["state_history"] = self._history.to_dict()
@@ -318,9 +357,12 @@ class TrackingEnv:
         self.actions.set_state(state)
         if "task_success" in state:  # absent from checkpoints written before failure-weighted sampling
             self.sampler.task_success[:] = state["task_success"]
-        self.metrics.steps = np.array(state["metrics"]["steps"], copy=True)
-        self.metrics.failed_at = np.array(state["metrics"]["failed_at"], copy=True)
-        self.metrics._sums = {k: np.array(v, copy=True) for k, v in state["metrics"]["sums"].items()}
+        self.metrics.set_state(state["metrics"])
+        self._entity_pos_track[:] = 0.0
+        self._entity_quat_track[:] = 0.0
+        for i, (pos, quat) in enumerate(state.get("entity_track", ())):  # absent before completion criteria
+            self._entity_pos_track[i, : len(pos)] = pos
+            self._entity_quat_track[i, : len(quat)] = quat
         for i, buf in enumerate(state["physics"]):
             scene = self._scene(int(self.episode_of_env[i]))
             data = self.sim.replace(i, scene)

@@ -67,11 +67,14 @@ THUMB_LENGTHS = (0.046, 0.032, 0.026)
 THUMB_RADII = (0.0120, 0.0105, 0.0095)
 PALM_RADIUS = 0.0115
 
-# Joint limits (rad) and position-actuator stiffness (N·m/rad) per DoF kind.
+# Joint limits (rad) and position-actuator stiffness (N·m/rad) per DoF kind. The stiffness sets how far
+# past contact a grasp's targets must be for a given grip: at these values a fingertip pressing with 1 N
+# is about 1.3 mm past the surface (a quarter of the stiffness put it 5 mm inside, and the reference's
+# fingertips so deep in the tool that they no longer look like touching it).
 FINGER_LIMITS = {"1z": (-0.35, 1.60), "2": (-0.05, 1.80), "3": (-0.05, 1.40)}
 THUMB_LIMITS = {"1x": (-0.70, 0.70), "1y": (-0.60, 0.60), "1z": (-0.50, 1.00), "2y": (-0.40, 0.40),
                 "2z": (-0.30, 1.10), "3": (-0.30, 1.30)}  # fmt: skip
-KP = {"1y": 1.0, "1z": 2.0, "2": 1.2, "3": 0.6, "t1x": 1.0, "t1y": 1.5, "t1z": 2.0, "t2y": 1.0, "t2z": 1.2, "t3": 0.6}
+KP = {"1y": 4.0, "1z": 8.0, "2": 4.8, "3": 2.4, "t1x": 4.0, "t1y": 6.0, "t1z": 8.0, "t2y": 4.0, "t2z": 4.8, "t3": 2.4}
 MAX_FINGER_TORQUE = 1.5  # N·m
 JOINT_DAMPING = 0.02
 JOINT_ARMATURE = 5e-4

@@ -29,9 +29,10 @@ from tqdm import tqdm
 
 from dexfuture.atomic import atomic_dir, write_text_atomic
 from dexfuture.control.target_sources import make_target_source
+from dexfuture.data.completion import TaskCompletion
 from dexfuture.data.io import DemoDataset
 from dexfuture.metrics import summarize
-from dexfuture.models.checkpoint import load_checkpoint, write_policy
+from dexfuture.models.checkpoint import TRAIN_SEEDS_KEY, load_checkpoint, train_seeds_record, write_policy
 from dexfuture.models.policy import PolicyConfig, make_policy
 from dexfuture.sim.env import EnvConfig, TrackingEnv, load_episodes
 from dexfuture.spec.vec_env import VecEnv
@@ -105,7 +106,7 @@ def make_env(config: TrainConfig) -> TrackingEnv:
         dataset, split=None if config.split in (None, "all") else config.split, tasks=config.tasks or None
     )
     env_cfg = EnvConfig(num_envs=config.num_envs, random_start=config.random_start, seed=config.seed, **config.env)
-    return TrackingEnv(episodes, env_cfg, make_target_source(config.target))
+    return TrackingEnv(episodes, env_cfg, make_target_source(config.target), completion=TaskCompletion())
 
 
 class PPORunner:
@@ -128,6 +129,8 @@ class PPORunner:
         self.iteration = 0
         self.env_steps = 0
         self.obs = None
+        # {task: demo seeds} earlier segments of this run trained on (None: a checkpoint that did not record them)
+        self._earlier_train_seeds: dict[str, frozenset[int]] | None = {}
         latest = self.run / "latest"
         if resume and latest.exists():
             self._load(self.run / latest.read_text().strip())
@@ -149,8 +152,24 @@ class PPORunner:
         """Training progress recorded in every saved policy folder (``tracking.json``, beside the target
         source, the fully resolved env config and the PPO hyper-parameters)."""
         c = self.config
-        return {"arch": c.arch, "iteration": self.iteration, "env_steps": self.env_steps, "seed": c.seed,
-                "data": c.data, "tasks": list(c.tasks), "git_commit": _git_commit()}  # fmt: skip
+        meta = {"arch": c.arch, "iteration": self.iteration, "env_steps": self.env_steps, "seed": c.seed,
+                "data": c.data, "split": c.split, "tasks": list(c.tasks), "git_commit": _git_commit()}  # fmt: skip
+        seeds = self.trained_seeds()
+        if seeds is not None:
+            meta[TRAIN_SEEDS_KEY] = seeds
+        return meta
+
+    def trained_seeds(self) -> dict[str, list[int]] | None:
+        """``{task: demo seeds}`` this run trained on: its env's episodes that have a seed, and, after a resume,
+        every seed the resumed checkpoint recorded (a resume on other data adds to them). None when unknown:
+        an injected env that is not the tracking env, or a resume from a checkpoint that recorded none.
+        Evaluation refuses to score a policy on these demos (``dexfuture.eval.protocol``)."""
+        if not isinstance(self.env, TrackingEnv) or self._earlier_train_seeds is None:
+            return None
+        now = [(ep.task, ep.meta["seed"]) for ep in self.env.episodes
+               if isinstance(ep.meta.get("seed"), int) and ep.meta["seed"] >= 0]  # fmt: skip
+        earlier = [(task, seed) for task, seeds in self._earlier_train_seeds.items() for seed in seeds]
+        return train_seeds_record([*earlier, *now])
 
     def save(self) -> Path:
         """Write ``checkpoints/iter_N`` (policy folder + training state) as one atomic folder, then point
@@ -174,7 +193,10 @@ class PPORunner:
         state_path = ckpt / "training_state.pt"
         if not state_path.is_file():
             raise FileNotFoundError(f"{state_path}: missing (checkpoint incomplete?)")
-        self.policy = load_checkpoint(ckpt / "policy").policy
+        saved = load_checkpoint(ckpt / "policy")
+        self.policy, self._earlier_train_seeds = saved.policy, saved.train_seeds
+        if saved.train_seeds is None:
+            log.warning("%s records no training seeds: neither will the checkpoints of this run", ckpt / "policy")
         self.ppo = PPO(self.policy, self.config.ppo)
         state = torch.load(state_path, weights_only=False)
         self.ppo.load_state_dict(state["ppo"])

@@ -72,8 +72,8 @@ def grasp_and_hold(script: DemoScript, hand: int, times: dict[str, float]) -> No
     g = script.grasps[hand]
     loose = g.open_joints * 0.5 + g.closed_joints * 0.5  # on the closure path, so collision-free
     script.key_fingers(hand, times["grasp"], loose)
-    script.key_fingers(hand, times["approach"] - 0.1, g.closed_joints)
-    script.key_fingers(hand, times["release"], g.closed_joints)
+    script.key_fingers(hand, times["approach"] - 0.1, g.grip_joints)
+    script.key_fingers(hand, times["release"], g.grip_joints)
     script.key_fingers(hand, times["release"] + 0.6 * (times["end"] - times["release"]), loose)
     script.key_fingers(hand, times["end"], loose)
     script.hold(hand, times["approach"] - 0.1, times["release"])

@@ -215,7 +215,7 @@ def generate_cut(scene, entities: list[EntitySpec], rng: np.random.Generator, *,
     s.key_entity(RIGHT, t_r + 0.3 * (t_l - t_r), above)
     s.key_entity(RIGHT, t_l, start)
     s.key_entity(RIGHT, times["end"], start)
-    closed = s.grasps[RIGHT].closed_joints
+    closed = s.grasps[RIGHT].grip_joints
     s.key_fingers(RIGHT, 0.0, closed)
     s.key_fingers(RIGHT, times["end"], closed)
     s.hold(RIGHT, 0.0, times["end"] + 1.0)

@@ -7,6 +7,7 @@ import mujoco
 import numpy as np
 
 from dexfuture.data.demos.base import PHASES
+from dexfuture.data.demos.grasp import close_fingers
 from dexfuture.data.demos.script import DemoScript, Pose
 from dexfuture.data.demos.tasks.common import LEFT, preshape, uniform
 from dexfuture.geometry.rotations import mat_to_quat, quat_rotate
@@ -49,15 +50,26 @@ def footprint_gap(a: EntitySpec, pose_a: Pose, b: EntitySpec, pose_b: Pose) -> f
     return float(np.sqrt(((pa[:, None] - pb[None]) ** 2).sum(-1)).min())
 
 
+MAX_OPEN_SPEED = 3.0  # rad/s: peak joint speed of a hand opening after the release
+
+
 def hold_then_open(s: DemoScript, hand: int, times: dict[str, float]) -> float:
     """Fingers close during the grasp phase, stay closed while holding and open fully after release
-    (back to the pre-shape, which is collision-free at the grasp); returns when they are open."""
+    (back to the pre-shape, which is collision-free at the grasp); returns when they are open.
+
+    The opening takes half the time from release to end, or longer if its largest joint travel would
+    otherwise peak above :data:`MAX_OPEN_SPEED` (a minimum-jerk move peaks at 1.875 × its mean speed;
+    the bowl grasp's 1.3 rad in 0.25–0.35 s peaked at 8–11 rad/s, and the finger servos lagged 0.5 rad
+    behind it). ``times["end"]`` then moves later by as much: callers read it after this call."""
     g = s.grasps[hand]
     loose = g.open_joints * 0.5 + g.closed_joints * 0.5
-    t_open = times["release"] + 0.5 * (times["end"] - times["release"])
+    after = times["end"] - times["release"]
+    opening = max(0.5 * after, 1.875 * float(np.abs(g.grip_joints - g.open_joints).max()) / MAX_OPEN_SPEED)
+    t_open = times["release"] + opening
+    times["end"] = max(times["end"], t_open + 0.5 * after)
     s.key_fingers(hand, times["grasp"], loose)
-    s.key_fingers(hand, times["approach"] - 0.1, g.closed_joints)
-    s.key_fingers(hand, times["release"], g.closed_joints)
+    s.key_fingers(hand, times["approach"] - 0.1, g.grip_joints)
+    s.key_fingers(hand, times["release"], g.grip_joints)
     s.key_fingers(hand, t_open, g.open_joints)
     s.key_fingers(hand, times["end"], g.open_joints)
     s.hold(hand, times["approach"] - 0.1, times["release"])
@@ -218,16 +230,31 @@ def edge_grasp(
     plate leans into the curled fingers by ``lean`` rad (default 30–45°), so it must lie on them (a
     horizontal sheet, a tilted board); a hanging sheet needs :func:`pinch_grasp`. A heavy plate needs
     a steeper lean (more of its weight on the fingers): a 150–250 g board at 30–45° pivots out of the
-    grip at once. Compute it with the plate high in the air: the table is an obstacle of the closure."""
+    grip at once. Compute it with the plate high in the air: the table is an obstacle of the closure.
+
+    Two things make it hold in physics. The hand sits along the edge so that the curled fingertips
+    touch behind the plate 1.5–3 cm short of the centre of mass (along the edge, on the wrist's side):
+    the thumb, pressing from the other face nearer the wrist still, and the weight beyond them then
+    balance about the fingertips (with the hand wherever the edge point fell, 10–45 % of the
+    half-length off the middle, the weight often acted on the thumb's side and the plate tipped out of
+    the grip). And the thumb's pre-shape is chosen (:func:`_opposed_thumb`) so that its pad closes
+    onto the free face nearer the edge than the fingertips: the plate is clamped by a lever against
+    its weight's torque about the edge. With the pre-shape alone the thumb met the face with its base
+    and stopped 6–11 mm off it, and a sheet held that way pivoted out of the grip in the first steps."""
     a, b, c = plate.meta["half_extents"]
     beta = uniform(rng, *lean)
     cb, sb = np.cos(beta), np.sin(beta)
     plate_axes_in_hand = np.stack([[1, 0, 0], [0, -cb, -sb], [0, sb, -cb]], axis=1)
     r_hand = plate_axes_in_hand.T  # hand axes in plate coordinates (columns)
-    edge = np.array([uniform(rng, -0.45, -0.1) * a, b, 0.0])
     p_hand = np.array([0.07, uniform(rng, 0.03, 0.037), -0.0355 - c - 0.001])
-    pos = edge - r_hand @ p_hand
-    s.grasp(LEFT, Pose.of(pos, mat_to_quat(r_hand)), preshape(curl=0.2, thumb_opposition=uniform(rng, 0.5, 0.7)))
+    shape = preshape(curl=0.2, thumb_opposition=uniform(rng, 0.5, 0.7))
+    centre_x = -uniform(rng, 0.015, 0.03)  # where the fingertips' support lands along the edge
+    g = s.grasp(LEFT, Pose.of(np.array([0.0, b, 0.0]) - r_hand @ p_hand, mat_to_quat(r_hand)), shape)
+    tips = [p for _, d, p in _distal_contacts(s, LEFT, g) if d < _PAD_TOUCH]
+    shift = centre_x - (np.mean(tips, axis=0)[0] if tips else 0.0)
+    shift = float(np.clip(shift, -0.9 * a, 0.9 * a))
+    g = s.grasp(LEFT, Pose(g.wrist_in_entity.pos + np.array([shift, 0.0, 0.0]), g.wrist_in_entity.quat), shape)
+    s.grasp(LEFT, g.wrist_in_entity, _opposed_thumb(s, LEFT, g), standoff=False)
 
 
 # Thumb-index pad pinch of the MANO hand: with these joint angles the distal pads of thumb and index
@@ -283,3 +310,67 @@ def pinch_grasp(s: DemoScript, plate: EntitySpec, rng: np.random.Generator, hand
     wrist_in_plate = Pose.of(centre, mat_to_quat(np.stack([x, y, z], axis=1))).inverse()
     # the pads already press in: closing stops at once and marks them as touching
     s.grasp(hand, wrist_in_plate, pinch, standoff=False, fingers=("thumb", "index"), margin=-0.0002)
+
+
+# thumb pre-shapes tried by _opposed_thumb: CMC (1x, 1y) and MCP abduction (2y) angles, rad
+_THUMB_GRID = {"thumb1x": np.linspace(-0.6, 0.7, 6), "thumb1y": np.linspace(-0.5, 0.6, 5), "thumb2y": (-0.3, 0.0, 0.3)}
+_PAD_TOUCH = 0.0015  # m: the thumb's distal phalanx this close to the face touches it
+_EDGE_LEVER = 0.015  # m: wanted distance (towards the edge) of the thumb's contact from the fingertips' ones
+
+
+def _distal_contacts(s: DemoScript, hand: int, g, joints=None, fingers=("index", "middle", "ring", "pinky")):
+    """[(finger, distance m, closest plate point in the entity frame)] of each finger's distal phalanx
+    for grasp ``g`` (fingers at ``joints``, default its contact pose)."""
+    scene = s.scene
+    m = scene.model
+    slot = HAND_ENTITY_SLOT[hand]
+    rest = s.entity_rest[slot]
+    inv = rest.inverse()
+    names = scene.hands[hand].link_names
+    data = s.posed_data(hand, rest.compose(g.wrist_in_entity), g.closed_joints if joints is None else joints)
+    out = []
+    for finger in fingers:
+        best = (np.inf, np.zeros(3))
+        for gg in np.flatnonzero(m.geom_bodyid == scene.link_body_ids[hand, names.index(f"{finger}3")]):
+            for e in scene.entity_geoms(slot):
+                d = mujoco.mj_geomDistance(m, data, int(gg), int(e), 0.05, _GEOM_FROMTO)
+                if d < best[0]:
+                    best = (d, inv.pos + quat_rotate(inv.quat, _GEOM_FROMTO[3:]))
+        out.append((finger, *best))
+    return out
+
+
+def _opposed_thumb(s: DemoScript, hand: int, g) -> np.ndarray:
+    """The pre-shape (22,) of edge grasp ``g`` with the thumb CMC/MCP abduction angles (from
+    :data:`_THUMB_GRID`) whose closing brings the thumb's distal phalanx onto the free face, level
+    with the touching fingertips behind it (along the edge) and :data:`_EDGE_LEVER` nearer the edge
+    than they are. Candidates whose open thumb already penetrates the plate, or whose thumb ends on
+    its rim or off it, are skipped; ``g``'s pre-shape is kept if none is left. (The thumb reaches the
+    face only a few cm from the fingertips, towards the wrist: the closest it gets wins.)"""
+    scene = s.scene
+    slot = HAND_ENTITY_SLOT[hand]
+    tips = [p for _, d, p in _distal_contacts(s, hand, g) if d < _PAD_TOUCH]
+    if not tips:
+        return g.open_joints
+    target = np.mean(tips, axis=0)  # plate frame: x along the edge, y towards the edge, fingers at z = −c
+    c_half = s.entities[slot].meta["half_extents"][2]
+    wrist = s.entity_rest[slot].compose(g.wrist_in_entity)
+    thumb = np.char.startswith(np.array(DOF_NAMES), "j_thumb")
+    best, best_cost = g.open_joints, np.inf
+    for a in _THUMB_GRID["thumb1x"]:
+        for b in _THUMB_GRID["thumb1y"]:
+            for c in _THUMB_GRID["thumb2y"]:
+                open_q = with_joints(g.open_joints, thumb1x=a, thumb1y=b, thumb2y=c)
+                start = np.where(thumb, open_q, g.closed_joints)
+                if _distal_contacts(s, hand, g, start, ("thumb",))[0][1] < 0.0:
+                    continue
+                data = s.posed_data(hand, wrist, start)
+                closed = close_fingers(scene, data, hand, start, entity_slots=(slot,), fingers=("thumb",)).joint_pos
+                _, d, point = _distal_contacts(s, hand, g, closed, ("thumb",))[0]
+                if d >= _PAD_TOUCH or point[2] < 0.5 * c_half:
+                    continue  # not touching, or on the rim or the fingers' face instead of the free one
+                lever = point[1] - target[1]  # > 0: the thumb nearer the edge than the fingertips
+                cost = abs(point[0] - target[0]) + 2.0 * max(0.0, _EDGE_LEVER - lever)
+                if cost < best_cost:
+                    best, best_cost = open_q, cost
+    return best

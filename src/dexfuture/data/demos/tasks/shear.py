@@ -296,8 +296,8 @@ def _generate_shear(scene, entities: list[EntitySpec], rng: np.random.Generator,
 
     for h in (RIGHT, LEFT):
         g = s.grasps[h]
-        s.key_fingers(h, 0.0, g.closed_joints)
-        s.key_fingers(h, t_end, g.closed_joints)
+        s.key_fingers(h, 0.0, g.grip_joints)
+        s.key_fingers(h, t_end, g.grip_joints)
         s.hold(h, 0.0, t_end + 1.0)
     s.params.update(
         variant=variant, n_snips=n_snips, snip_m=float(step), crossing_m=float(r0),

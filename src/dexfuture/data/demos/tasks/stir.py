@@ -164,9 +164,9 @@ def generate_stir(scene, entities: list[EntitySpec], rng: np.random.Generator, *
     turn_hz = uniform(rng, 0.8, 1.5)
     use_s = float(np.clip(n_turns / turn_hz, 2.0, 4.5))
     times = standard_timeline(s, rng, use_s=use_s)
-    t_a, t_u, t_r, t_l, t_e = (times[k] for k in ("approach", "use", "retreat", "release", "end"))
     grasp_and_hold(s, RIGHT, times)
-    t_open = hold_then_open(s, LEFT, times)
+    t_open = hold_then_open(s, LEFT, times)  # may move times["end"] later (a slow enough opening)
+    t_a, t_u, t_r, t_l, t_e = (times[k] for k in ("approach", "use", "retreat", "release", "end"))
 
     # Bowl: held steady; drawn a little towards the middle once the spoon is out of it.
     t_out = t_a + 0.3 * (t_u - t_a)

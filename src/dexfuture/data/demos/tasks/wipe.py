@@ -12,11 +12,15 @@ back and lets go. The left hand either
   from the first frame (the OakInk2 primitive starts with the board already picked up), or
 * ``flat``: pins the board, lying on the table, down at its near-left corner with its fingertips.
 
+Only ``flat`` is drawn today (``TILTED_SHARE = 0``): the tilted board falls out of its edge pinch at
+physical grip forces (see :func:`_generate_wipe`).
+
 The thin-plate :func:`~dexfuture.data.demos.tasks.helpers.edge_grasp` it uses is shared with the shear tasks.
 """
 
 from __future__ import annotations
 
+import mujoco
 import numpy as np
 
 from dexfuture.data.demos.script import DemoScript, Pose
@@ -51,6 +55,9 @@ WHITE = (0.95, 0.95, 0.93, 1.0)
 # Thumb pre-shape that starts extended above the palm plane (dorsal), so that closing it brings the
 # thumb down onto a handle or face instead of pointing it into the object (see common.preshape).
 THUMB_ALONG = {"thumb1x": 0.0, "thumb1y": 0.5, "thumb1z": -0.4, "thumb2y": 0.0, "thumb2z": -0.2, "thumb3": 0.0}
+# m: the brush grasp's fingers stay this far above the bristle face (the board under it while wiping is
+# pressed 1–2.5 mm into the bristles' plane; a fingertip on that plane was pushed 0.6 rad off by the board)
+BRUSH_FINGER_CLEARANCE = 0.004
 
 
 # ---- entities ---------------------------------------------------------------------------------
@@ -105,7 +112,19 @@ def _brush_grasp(s: DemoScript, brush: EntitySpec, rng: np.random.Generator) -> 
     x_loc = quat_rotate(q, [1.0, 0.0, 0.0])
     y_loc = quat_rotate(q, [0.0, 1.0, 0.0])
     wrist = gp - x_loc * uniform(rng, 0.097, 0.104) - y_loc * (hh + 0.0125)
-    s.grasp(RIGHT, Pose.of(wrist, q), with_joints(preshape(curl=0.15), **THUMB_ALONG))
+    shape = with_joints(preshape(curl=0.15), **THUMB_ALONG)
+    # Closed without the table: the fingers wrap round the thin handle, their tips under it (closing
+    # against the table stopped them beside the handle where their curl first dips towards it, and the
+    # brush, pressed from above with nothing under it, slid out of the hand at the lift). The wrapped
+    # grasp is used if it clears the table (and so the board under the bristles) by BRUSH_FINGER_CLEARANCE.
+    g = s.grasp(RIGHT, Pose.of(wrist, q), shape, include_table=False)
+    data = s.posed_data(RIGHT, s.entity_rest[0].compose(g.wrist_in_entity), g.grip_joints)
+    m = s.scene.model
+    hand_geoms = np.flatnonzero(np.isin(m.geom_bodyid, s.scene.hand_body_ids[RIGHT]))
+    fromto = np.zeros(6)
+    clearance = min(mujoco.mj_geomDistance(m, data, int(h), m.geom("table").id, 0.05, fromto) for h in hand_geoms)
+    if clearance < BRUSH_FINGER_CLEARANCE:
+        s.grasp(RIGHT, g.wrist_in_entity, shape, standoff=False)
 
 
 def _board_press_grasp(s: DemoScript, board_rest: Pose, board: EntitySpec, rng: np.random.Generator) -> None:
@@ -142,10 +161,16 @@ def generate_wipe(scene, entities: list[EntitySpec], rng: np.random.Generator, *
     return first_clear(scene, lambda: _generate_wipe(scene, entities, rng, task=task, seed=seed))
 
 
+TILTED_SHARE = 0.0  # share of demos with the board held up (it was 0.6 while grasps were held by penetration)
+
+
 def _generate_wipe(scene, entities: list[EntitySpec], rng: np.random.Generator, *, task: str, seed: int):
     brush, board = entities[0], entities[1]
     s = DemoScript(scene, entities, task=task, seed=seed)
-    style = "tilted" if rng.uniform() < 0.6 else "flat"
+    # The tilted variant is kept in the code but not drawn: with grip forces in a physical range (issue 12)
+    # a board held up by one edge between thumb and fingers falls out of the pinch in the first 8 steps
+    # under the PD floor on every seed tried (10 of 10); it needs a grasp that supports the board from below.
+    style = "tilted" if rng.uniform() < TILTED_SHARE else "flat"
     a, b, c = board.meta["half_extents"]
     bx, by, _ = brush.meta["bristle_half_extents"]
 
@@ -259,7 +284,7 @@ def _generate_wipe(scene, entities: list[EntitySpec], rng: np.random.Generator, 
     if style == "tilted":
         g = s.grasps[LEFT]
         for t_k in (times["grasp"], times["end"]):
-            s.key_fingers(LEFT, t_k, g.closed_joints)
+            s.key_fingers(LEFT, t_k, g.grip_joints)
         s.hold(LEFT, 0.0, times["end"] + 1.0)
         s.key_entity(LEFT, times["grasp"], board_start)
         s.key_entity(LEFT, t_a, board_start)

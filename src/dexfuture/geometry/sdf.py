@@ -1,0 +1,53 @@
+"""Analytic signed distances (m) from points to MuJoCo primitives, each in the primitive's own frame.
+
+``p (..., 3)`` points in the primitive frame, ``size (..., 3)`` MuJoCo sizes (box half-extents; capsule /
+cylinder radius and half-length along z; sphere radius; ellipsoid semi-axes) → ``(...)``, negative inside.
+The ellipsoid's is the first-order approximation (exact on its axes). Used by the scene's fingertip
+distances and by the task-completion criteria.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+
+import numpy as np
+
+
+def sdf_sphere(p: np.ndarray, size: np.ndarray) -> np.ndarray:
+    return np.linalg.norm(p, axis=-1) - size[..., 0]
+
+
+def sdf_capsule(p: np.ndarray, size: np.ndarray) -> np.ndarray:
+    z = np.clip(p[..., 2], -size[..., 1], size[..., 1])
+    return np.sqrt(p[..., 0] ** 2 + p[..., 1] ** 2 + (p[..., 2] - z) ** 2) - size[..., 0]
+
+
+def sdf_cylinder(p: np.ndarray, size: np.ndarray) -> np.ndarray:
+    dr = np.hypot(p[..., 0], p[..., 1]) - size[..., 0]
+    dz = np.abs(p[..., 2]) - size[..., 1]
+    return np.minimum(np.maximum(dr, dz), 0.0) + np.hypot(np.maximum(dr, 0.0), np.maximum(dz, 0.0))
+
+
+def sdf_box(p: np.ndarray, size: np.ndarray) -> np.ndarray:
+    q = np.abs(p) - size
+    return np.linalg.norm(np.maximum(q, 0.0), axis=-1) + np.minimum(q.max(-1), 0.0)
+
+
+def sdf_ellipsoid(p: np.ndarray, size: np.ndarray) -> np.ndarray:
+    k0 = np.linalg.norm(p / size, axis=-1)
+    k1 = np.linalg.norm(p / size**2, axis=-1)
+    return k0 * (k0 - 1.0) / np.maximum(k1, 1e-9)
+
+
+SDF_BY_KIND: dict[str, Callable[[np.ndarray, np.ndarray], np.ndarray]] = {
+    "sphere": sdf_sphere, "capsule": sdf_capsule, "cylinder": sdf_cylinder, "box": sdf_box, "ellipsoid": sdf_ellipsoid,
+}  # fmt: skip
+
+
+def sdf(kind: str, p: np.ndarray, size) -> np.ndarray:
+    """Signed distance of points ``p (..., 3)`` (primitive frame) to a primitive ``kind`` of MuJoCo ``size``."""
+    if kind not in SDF_BY_KIND:
+        raise ValueError(f"unsupported primitive kind {kind!r} for distance queries; known: {', '.join(SDF_BY_KIND)}")
+    s = np.zeros(3)
+    s[: len(size)] = size
+    return SDF_BY_KIND[kind](np.asarray(p, np.float64), s)
