@@ -311,9 +311,9 @@ def test_compare_checks_every_policy_and_the_dataset_before_evaluating(tiny_data
         err = capsys.readouterr().err.strip()
         assert err.startswith("dexfuture: error:") and needle in err and "\n" not in err
     assert evaluated == []
-    # all good: the floor first, then each policy, all on the same split and episode count
+    # all good (mlp_demo trained on these seeds: allowed here): the floor first, then each policy, same split and count
     assert main(["eval", "compare", "--data", str(tiny_dataset), "--policies", "bundled:mlp_demo,bundled:mlp_demo",
-                 "--split", "all", "--episodes", "1"]) == 0  # fmt: skip
+                 "--split", "all", "--episodes", "1", "--allow-train-seeds"]) == 0  # fmt: skip
     assert [type(c).__name__ for c in evaluated] == ["FloorCommand", "EvalPolicyCommand", "EvalPolicyCommand"]
     floor_cfg, *policy_cfgs = evaluated
     assert (floor_cfg.split, floor_cfg.max_episodes_per_task) == ("all", 1)
@@ -335,11 +335,13 @@ def test_run_calls_each_step_with_its_config(tmp_path, monkeypatch):
     assert run_main_job(RunCommand(out=tmp_path, per_task=3, image_size=64, eval_per_task=2)) == tmp_path
     names = [name for name, _ in calls]
     assert names == ["generate", "sheet", "video", "floor", "generate", "eval_compare"]
-    demos, _, _, floor_cfg, heldout, compare = (cfg for _, cfg in calls)
+    demos, _, _, floor_cfg, fresh, compare = (cfg for _, cfg in calls)
     assert (demos.per_task, demos.image_size, demos.out, demos.no_rgb) == (3, 64, tmp_path / "demos", False)
     assert (floor_cfg.split, floor_cfg.csv) == ("all", tmp_path / "floor.csv")
-    assert (heldout.per_task, heldout.no_rgb, heldout.out) == (10, True, tmp_path / "heldout_demos")
+    # the policies' demos: seeds no shipped policy trained or was picked on (they trained on 0–39), all of them
+    assert (fresh.per_task, fresh.seed, fresh.no_rgb, fresh.out) == (2, 2000, True, tmp_path / "eval_demos")
     assert compare.policies == tuple(f"bundled:{n}" for n in bundled_policies()) and compare.episodes == 2
+    assert compare.split == "all" and compare.data == fresh.out
     calls.clear()
     run_main_job(RunCommand(out=tmp_path, eval_per_task=0))
     assert [name for name, _ in calls] == ["generate", "sheet", "video", "floor"]

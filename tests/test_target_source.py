@@ -82,6 +82,10 @@ def test_the_view_holds_what_the_source_asked_for(episodes):
     assert v0.episode_start.all() and sorted(src.resets[0].tolist()) == [0, 1]
     assert v0.state_history.batch_shape == (2, 3) and v0.rgb.shape == (2, 2, 32, 32, 3)
     assert v0.intrinsics.shape == (2, 3, 3) and v0.extrinsics.shape == (2, 4, 4)
+    # the intrinsics are those of the frames the source gets (32 px), not of the scene's 224 px camera
+    np.testing.assert_allclose(v0.intrinsics[:, :2, 2], 16.0)
+    scene_k = env.sim.scenes[0].intrinsics
+    np.testing.assert_allclose(v0.intrinsics[0, 0, 0], scene_k[0, 0] * 32 / scene_k[1, 2] / 2)
     np.testing.assert_array_equal(v0.state_history.wrist_pos[:, 0], v0.live.wrist_pos)  # start: repeated
     np.testing.assert_array_equal(v0.target_frame, v0.frame + env.config.lookahead)
     for _ in range(3):

@@ -14,6 +14,7 @@ from dexfuture.assets import bundled_policy
 from dexfuture.control.target_sources import make_target_source
 from dexfuture.data.demos.generate import iter_demos
 from dexfuture.data.io import DatasetWriter, DemoDataset
+from dexfuture.data.tasks import registered_tasks
 from dexfuture.models.checkpoint import (
     FORMAT_VERSION,
     config_from_json,
@@ -246,7 +247,7 @@ def _one_step(ckpt, dataset):
 def test_bundled_policy_ignores_a_changed_env_default(cut_dataset, monkeypatch):
     folder = bundled_policy("mlp_demo")
     before = load_checkpoint(folder)
-    assert before.target == "demo" and before.env_config.thresholds == "test" and before.defaulted == ()
+    assert before.target == "demo" and before.env_config.thresholds == "train" and before.defaulted == ()
     ref = _one_step(before, cut_dataset)
     _patch_default(monkeypatch, EnvConfig, "ema", 0.95)
     _patch_default(monkeypatch, EnvConfig, "joint_residual_scale", 0.1)
@@ -310,7 +311,10 @@ def test_checkpoints_record_the_demo_seeds_they_trained_on(cut_dataset, tmp_path
     PPORunner(dataclasses.replace(cfg, iterations=3)).train(progress=False)
     assert load_checkpoint(run / "checkpoints" / "iter_000003" / "policy").train_seeds is None
     assert "records no training seeds" in caplog.text
-    assert load_checkpoint(bundled_policy("mlp_demo")).train_seeds is None  # shipped before the record existed
+    # the shipped policies record theirs: the training split of seeds 0–39 of the six training tasks
+    shipped = load_checkpoint(bundled_policy("mlp_demo")).train_seeds
+    assert sorted(shipped) == sorted(registered_tasks("train"))
+    assert all(seeds == frozenset(s for s in range(40) if s % 5 != 4) for seeds in shipped.values())
 
 
 def test_malformed_train_seeds_is_one_clear_line(saved):

@@ -69,23 +69,17 @@ def test_the_split_covers_every_entry_once():
     assert sorted(np.concatenate([CURRENT, REFERENCE]).tolist()) == list(range(900))
 
 
-@pytest.mark.parametrize("precision", ["fp32", "bf16"])
-def test_bundled_none_policy_acts_on_any_target_as_it_did_on_zeros(precision):
-    """linktf_none (saved without the field) ignores the target it is shown: its outputs on today's
-    current-state target, and on a full target, equal the raw weights' outputs on the all-zero target."""
+def test_bundled_none_policy_trained_on_the_current_state_target():
+    """The shipped linktf_none (issue 12) records the current-state target, its target normaliser saw
+    non-zero current-state entries and exactly zero reference entries, and it loads unchanged."""
     folder = bundled_policy("linktf_none")
-    assert "no_reference_target" not in json.loads((folder / "tracking.json").read_text())
+    assert json.loads((folder / "tracking.json").read_text())["no_reference_target"] == NO_REFERENCE_TARGET
     ckpt = load_checkpoint(folder)
     assert ckpt.target == "none"
-    raw = make_policy(PolicyConfig(arch="linktf"))
-    raw.load_state_dict(load_file(str(folder / "model.safetensors")))
-    want = _outputs(raw, _obs(8, seed=3, target="zeros"), precision)
-    for shown in ("zeros", "current", "full"):
-        got = _outputs(ckpt.policy, _obs(8, seed=3, target=shown), precision)
-        for g, w in zip(got, want):
-            assert torch.equal(g, w), shown
-    # without the back-compat step the current-state target would change its actions
-    assert not torch.equal(_outputs(raw, _obs(8, seed=3, target="current"), precision)[0], want[0])
+    raw = load_file(str(folder / "model.safetensors"))
+    mean = raw["norms.target.mean"]
+    assert torch.all(mean[torch.as_tensor(REFERENCE)] == 0) and torch.any(mean[torch.as_tensor(CURRENT)] != 0)
+    assert torch.equal(ckpt.policy.norms["target"].var, raw["norms.target.var"])
 
 
 def test_bundled_demo_policies_are_left_as_they_are():

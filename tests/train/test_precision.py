@@ -246,7 +246,8 @@ def test_bf16_ppo_update_matches_fp32(arch, bundled):
 def test_bf16_update_after_fp32_rollout_ratio_noise(name):
     """A bf16 update of an fp32 rollout sees its ratios off 1 by the bf16 error of log π (the trained
     policies' std is small: 0.08 for linktf_demo): bounded here. A rollout in bf16 removes it, since the bf16
-    forward does not depend on the batch it runs in (batch 32 vs 256, checked here)."""
+    forward hardly depends on the batch it runs in (batch 32 vs 256, checked here: ≤ 2e-4 relative on log π;
+    the session-8 MLP showed 1e-4 on 2 of 256 samples, the GEMM blocking differs with the batch)."""
     policy = _bundled_policy(name)
     obs = _obs(256, seed=5)
     with torch.no_grad():
@@ -259,7 +260,7 @@ def test_bf16_update_after_fp32_rollout_ratio_noise(name):
     ratio = (logp16 - logp32).exp()
     assert float((ratio - 1).abs().mean()) < 0.05
     assert float(((ratio - 1) - (logp16 - logp32)).mean()) < 1e-3  # approx KL ≪ the 0.008 target
-    torch.testing.assert_close(logp16_small, logp16, rtol=0, atol=1e-4)
+    torch.testing.assert_close(logp16_small, logp16, rtol=2e-4, atol=1e-4)
 
 
 def test_bf16_update_is_deterministic():

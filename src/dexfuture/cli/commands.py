@@ -310,20 +310,24 @@ def run_main_job(cfg: RunCommand) -> Path:
     return out
 
 
+MAIN_JOB_EVAL_SEED = 2000  # the main job's policy demos: seeds no shipped policy trained or was picked on
+
+
 def _run_bundled_policies(out: Path, per_task: int, workers: int) -> bool:
-    """Held-out demos (seed % 5 == 4) of every task, then the PD floor and every bundled policy on them;
-    False if this install ships no policies."""
+    """Fresh demos of every task (seeds from ``MAIN_JOB_EVAL_SEED``: the shipped policies trained on seeds
+    0–39 and were picked on the held-out ones among them), then the PD floor and every bundled policy on
+    them; False if this install ships no policies."""
     from dexfuture.assets import bundled_policies
 
     names = bundled_policies()
     if not names:
         print("no bundled policies in this install: skipping the policy evaluation")
         return False
-    heldout = out / "heldout_demos"
-    generate(GenerateCommand(per_task=5 * per_task, out=heldout, no_rgb=True, image_size=64, overwrite=True,
-                             workers=workers))  # fmt: skip
+    fresh = out / "eval_demos"
+    generate(GenerateCommand(per_task=per_task, seed=MAIN_JOB_EVAL_SEED, out=fresh, no_rgb=True, image_size=64,
+                             overwrite=True, workers=workers))  # fmt: skip
     eval_compare(EvalCompareCommand(
-        data=heldout, policies=tuple(f"bundled:{n}" for n in names), split="heldout", episodes=per_task,
+        data=fresh, policies=tuple(f"bundled:{n}" for n in names), split="all", episodes=per_task,
         out=out / "policies", markdown=out / "policies.md",
     ))  # fmt: skip
     return True

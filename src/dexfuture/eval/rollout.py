@@ -6,9 +6,10 @@ episode averages of DESIGN §6. Optionally the first episode of every task is re
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, replace
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 import torch
@@ -19,6 +20,14 @@ from dexfuture.eval.video import write_mp4
 from dexfuture.models.policy.base import ActorCritic
 from dexfuture.sim.env import EnvConfig, EpisodeData, TrackingEnv
 from dexfuture.target_source import TargetSource
+
+if TYPE_CHECKING:
+    import mujoco
+
+    from dexfuture.sim.scene import Scene
+
+#: ``observe(env_index, episode, frame, scene, data)``: see :func:`evaluate_policy`
+StepObserver = Callable[[int, EpisodeData, int, "Scene", "mujoco.MjData"], None]
 
 
 @dataclass(frozen=True)
@@ -35,8 +44,20 @@ def evaluate_policy(
     config: EvalConfig = EvalConfig(),
     target_source: TargetSource | None = None,
     env_config: EnvConfig | None = None,
+    observe: StepObserver | None = None,
 ) -> list[dict]:
-    """→ one metrics row per evaluated episode (task, seed, success, E_t, E_r, E_j, E_ft, steps)."""
+    """→ one metrics row per evaluated episode (task, seed, success, E_t, E_r, E_j, E_ft, steps).
+
+    ``observe(env_index, episode, frame, scene, data)``, if given, runs after every env step for each env
+    still in its evaluation episode: ``frame`` is the reference frame the state stands for, ``data`` the
+    env's ``MjData`` with the state, contacts and constraint forces of that step (read it, never write it;
+    the rows are then the same as without an observer). Benchmarks read grasps there.
+
+    The last step of an episode is not observed: :meth:`TrackingEnv.step` puts a finished env's next
+    episode (reset and settled) into its physics before it returns, so an episode of ``steps`` steps from
+    frame 0 is observed at frames 1 … ``steps`` − 1. (:func:`dexfuture.eval.floor.replay_pd`'s observer
+    also sees the failing or last step.)
+    """
     by_task: dict[str, list[EpisodeData]] = {}
     for ep in episodes:
         by_task.setdefault(ep.task, []).append(ep)
@@ -73,7 +94,11 @@ def evaluate_policy(
                     frames[i].append(renderers[i].render(env.sim.datas[i]))
             obs, _, term, trunc, info = env.step(action)
             done += info["episodes"]
-            for row_i in np.flatnonzero((term | trunc) & active):
+            ended = term | trunc
+            if observe is not None:  # a finished env already holds its next episode: skip it
+                for i in np.flatnonzero(active & ~ended):
+                    observe(int(i), group[i], int(env.frame[i]), env.sim.scenes[i], env.sim.datas[i])
+            for row_i in np.flatnonzero(ended & active):
                 active[row_i] = False
         # rows come in completion order; match them back to episodes
         for row, ep in zip(_order(done, group), group):

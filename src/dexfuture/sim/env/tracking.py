@@ -25,6 +25,7 @@ from __future__ import annotations
 
 from collections import OrderedDict
 from collections.abc import Mapping, Sequence
+from dataclasses import replace
 
 import mujoco
 import numpy as np
@@ -209,9 +210,9 @@ class TrackingEnv:
         if needs.rgb:
             frames = np.stack([self._render(i) for i in range(self.num_envs)])
             self._rgb = _push_frames(self._rgb, frames, needs.rgb_history, fresh)
-            scenes = self.sim.scenes
-            view.update(rgb=self._rgb, intrinsics=np.stack([s.intrinsics for s in scenes]),
-                        extrinsics=np.stack([s.extrinsics for s in scenes]))  # fmt: skip
+            scenes, size = self.sim.scenes, needs.rgb_size  # the intrinsics of the frames rendered, not of 224 px
+            view.update(rgb=self._rgb, extrinsics=np.stack([s.extrinsics for s in scenes]), intrinsics=np.stack(
+                [replace(s.config.camera, width=size, height=size).intrinsics for s in scenes]))  # fmt: skip
         self._episode_start[:] = False
         return TargetView(**view)
 
