@@ -90,6 +90,15 @@ def _policy_trained_on(folder, seeds):
     return folder
 
 
+def _policy_without_record(folder):
+    """The bundled MLP policy with no training-seed record (as an older checkpoint)."""
+    shutil.copytree(bundled_policy("mlp_demo"), folder)
+    tracking = json.loads((folder / "tracking.json").read_text())
+    tracking.pop("train_seeds", None)
+    (folder / "tracking.json").write_text(json.dumps(tracking))
+    return folder
+
+
 def test_eval_refuses_a_policy_on_its_training_seeds_before_any_rollout(seeds_3_4, tmp_path, monkeypatch, capsys):
     import dexfuture.eval.rollout
 
@@ -114,16 +123,17 @@ def test_eval_refuses_a_policy_on_its_training_seeds_before_any_rollout(seeds_3_
         assert err.endswith("or pass --allow-train-seeds")
 
 
-def test_compare_below_the_protocol_warns_but_runs(seeds_3_4, monkeypatch, capsys):
+def test_compare_below_the_protocol_warns_but_runs(seeds_3_4, tmp_path, monkeypatch, capsys):
     calls = []
     monkeypatch.setattr(commands, "floor", lambda cfg: calls.append(cfg) or [])
     monkeypatch.setattr(commands, "eval_policy", lambda cfg: calls.append(cfg) or [])
-    assert main(["eval", "compare", "--data", str(seeds_3_4), "--policies", "bundled:mlp_demo", "--split", "all",
+    old = _policy_without_record(tmp_path / "old")
+    assert main(["eval", "compare", "--data", str(seeds_3_4), "--policies", str(old), "--split", "all",
                  "--episodes", "4"]) == 0  # fmt: skip
     out = capsys.readouterr().out
     assert "- episodes per task: 2 over 1 task (protocol minimum 24)" in out
     assert "- WARNING: fewer than 24 episodes per task (every task): a smoke test, not the protocol result" in out
-    assert out.count("WARNING: policy bundled:mlp_demo records no training seeds") == 1
+    assert out.count(f"WARNING: policy {old} records no training seeds") == 1
     passed = [(c.min_episodes_per_task, getattr(c, "allow_train_seeds", None)) for c in calls]
     assert passed == [(24, None), (24, False)]  # the floor has no policy to check
 
@@ -140,8 +150,9 @@ def one_torch_thread():
 def test_compare_with_allowed_train_seeds_pairs_every_method_on_the_same_episodes(seeds_3_4, tmp_path, capsys,
                                                                                    one_torch_thread):  # fmt: skip
     trained = _policy_trained_on(tmp_path / "trained", [0, 1, 2, 3, 4])
+    old = _policy_without_record(tmp_path / "mlp_demo")
     md, out = tmp_path / "compare.md", tmp_path / "compare"
-    assert main(["eval", "compare", "--data", str(seeds_3_4), "--policies", f"{trained},bundled:mlp_demo",
+    assert main(["eval", "compare", "--data", str(seeds_3_4), "--policies", f"{trained},{old}",
                  "--min-episodes-per-task", "1", "--allow-train-seeds", "--markdown", str(md), "--out", str(out),
                  "--no-video"]) == 0  # fmt: skip
     capsys.readouterr()
@@ -150,7 +161,7 @@ def test_compare_with_allowed_train_seeds_pairs_every_method_on_the_same_episode
     assert "- heldout demos of" in head and "(minimum 1 set with --min-episodes-per-task; the protocol's is 24)" in head
     assert "fewer than" not in head
     clash = f"- WARNING: --allow-train-seeds: policy {trained} trained on 1 of the evaluated demos (cut_bread seed 4)"
-    assert clash in head and "- WARNING: policy bundled:mlp_demo records no training seeds" in head
+    assert clash in head and f"- WARNING: policy {old} records no training seeds" in head
     rows = [line for line in text.splitlines() if line.startswith("| ") and not line.startswith("| method")]
     assert [r.split(" | ")[0] for r in rows] == ["| PD floor", "| trained", "| mlp_demo"]
     for row in rows[1:]:  # one episode each: at most one discordant pair, p = 1
