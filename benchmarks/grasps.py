@@ -10,7 +10,7 @@ task of ``--split``, in dataset order (the ones ``dexfuture floor`` and ``eval c
 with :class:`dexfuture.sim.contacts.ContactReader`:
 
 - **reset**: the demo's frame 0 and ``--starts`` random frames are written kinematically and settled
-  the way the env and the floor start an episode (:func:`dexfuture.sim.physics.settle_grasp` onto the
+  the way the env and the floor start an episode (:func:`dexfuture.sim.physics.settle_reference_frame` onto the
   squeezed reference fingers), then ``mj_forward`` at rest;
 - **floor**: the PD floor (:func:`dexfuture.eval.floor.replay_pd`) replays the demo; every control step
   it reaches is read;
@@ -60,7 +60,7 @@ from dexfuture.models.checkpoint import PolicyCheckpoint, load_checkpoint
 from dexfuture.sim.contacts import ContactReader
 from dexfuture.sim.env import EnvConfig, EpisodeData
 from dexfuture.sim.hands.mano import DOF_NAMES
-from dexfuture.sim.physics import GRASP_SQUEEZE, settle_grasp
+from dexfuture.sim.physics import settle_reference_frame, squeezed_fingers
 from dexfuture.sim.scene import HAND_ENTITY_SLOT, Scene
 
 SLIP_M = 0.01  # a held mug that moves this far in its wrist frame has slipped
@@ -161,24 +161,11 @@ class Samples:
                 self.grip_ratio.append(float(ratio[h]))
 
 
-def squeezed(scene, joint_pos: np.ndarray) -> np.ndarray:
-    """The finger targets (2, 22) that the env and the floor drive a reference frame's grasp with."""
-    lo = np.stack([h.dof_lower for h in scene.hands])
-    hi = np.stack([h.dof_upper for h in scene.hands])
-    return np.clip(joint_pos + GRASP_SQUEEZE * np.stack([h.flexion_mask for h in scene.hands]), lo, hi)
-
-
 def settled_contacts(scene, reader: ContactReader, frames, t: int):
     """Contacts of reference frame ``t`` after the reset's grasp settling, read at rest."""
     data = mujoco.MjData(scene.model)
-    n = scene.num_entities
-    scene.set_configuration(
-        data, wrist_pos=frames["wrist_pos"][t], wrist_quat=frames["wrist_quat"][t],
-        joint_pos=frames["joint_pos"][t], entity_pos=frames["entity_pos"][t, :n],
-        entity_quat=frames["entity_quat"][t, :n], forward=False,
-    )  # fmt: skip
-    targets = squeezed(scene, frames["joint_pos"][t])
-    settle_grasp(scene, data, targets, scene.config.grasp_settle_steps)
+    targets = squeezed_fingers(scene, frames["joint_pos"][t])
+    settle_reference_frame(scene, data, frames, t, targets)
     data.ctrl[scene.actuator_ids.reshape(-1)] = targets.reshape(-1)
     mujoco.mj_forward(scene.model, data)
     return reader.read(data)

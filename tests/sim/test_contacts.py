@@ -8,7 +8,7 @@ from dexfuture.data.demos.base import record_demo
 from dexfuture.data.demos.generate import make_demo, scene_config
 from dexfuture.data.demos.tasks import registered_generators
 from dexfuture.sim.contacts import ContactReader
-from dexfuture.sim.physics import GRASP_SQUEEZE, settle_grasp
+from dexfuture.sim.physics import settle_reference_frame, squeezed_fingers
 
 MAX_DEPTH_M = 0.002  # deepest hand–entity penetration allowed after the reset's settling
 MAX_GRIP_N = 30.0  # summed normal force of a hand on its entity
@@ -19,15 +19,8 @@ MIN_LIFTED_RATIO = 1.0  # a hand holding its entity off the table presses at lea
 def _settled(scene, frames, t: int) -> mujoco.MjData:
     """Reference frame ``t`` written and settled the way the env and the floor start an episode, at rest."""
     data = mujoco.MjData(scene.model)
-    n = scene.num_entities
-    scene.set_configuration(
-        data, wrist_pos=frames["wrist_pos"][t], wrist_quat=frames["wrist_quat"][t],
-        joint_pos=frames["joint_pos"][t], entity_pos=frames["entity_pos"][t, :n],
-        entity_quat=frames["entity_quat"][t, :n], forward=False,
-    )  # fmt: skip
-    lo, hi = (np.stack([getattr(h, k) for h in scene.hands]) for k in ("dof_lower", "dof_upper"))
-    targets = np.clip(frames["joint_pos"][t] + GRASP_SQUEEZE * np.stack([h.flexion_mask for h in scene.hands]), lo, hi)
-    settle_grasp(scene, data, targets, scene.config.grasp_settle_steps)
+    targets = squeezed_fingers(scene, frames["joint_pos"][t])
+    settle_reference_frame(scene, data, frames, t, targets)
     data.ctrl[scene.actuator_ids.reshape(-1)] = targets.reshape(-1)
     mujoco.mj_forward(scene.model, data)
     return data

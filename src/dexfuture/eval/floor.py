@@ -27,7 +27,8 @@ from dexfuture.sim.physics import (
     apply_controls,
     control_step,
     is_unstable,
-    settle_grasp,
+    settle_reference_frame,
+    squeezed_fingers,
     sync_kinematics,
     wrist_pd_wrench,
 )  # fmt: skip
@@ -71,19 +72,10 @@ def replay_pd(
     m = scene.model
     data = mujoco.MjData(m)
     ref = Reference.from_frames(frames)
-    n_ent = scene.num_entities
     t_len = len(frames["wrist_pos"])
-    scene.set_configuration(
-        data,
-        wrist_pos=frames["wrist_pos"][0],
-        wrist_quat=frames["wrist_quat"][0],
-        joint_pos=frames["joint_pos"][0],
-        entity_pos=frames["entity_pos"][0, :n_ent],
-        entity_quat=frames["entity_quat"][0, :n_ent],
-    )
     squeeze = config.grasp_squeeze * np.stack([h.flexion_mask for h in scene.hands])
-    lo, hi = (np.stack([getattr(h, k) for h in scene.hands]) for k in ("dof_lower", "dof_upper"))
-    settle_grasp(scene, data, np.clip(frames["joint_pos"][0] + squeeze, lo, hi), scene.config.grasp_settle_steps)
+    start_fingers = squeezed_fingers(scene, frames["joint_pos"][0], config.grasp_squeeze)
+    settle_reference_frame(scene, data, frames, 0, start_fingers, forward=True)
     metrics = EpisodeMetrics(1, config.thresholds)
     unstable = False
     reached = 0

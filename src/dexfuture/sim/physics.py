@@ -18,7 +18,7 @@ from __future__ import annotations
 
 import itertools
 import os
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 
@@ -93,6 +93,28 @@ def settle_grasp(scene: Scene, data: mujoco.MjData, finger_targets: np.ndarray, 
         data.qvel[held_dofs] = 0.0
     data.qvel[:] = 0.0
     mujoco.mj_kinematics(m, data)
+
+
+def squeezed_fingers(scene: Scene, joint_pos: np.ndarray, squeeze: float = GRASP_SQUEEZE) -> np.ndarray:
+    """Finger targets (2, 22) rad that drive reference joint angles ``joint_pos`` (2, 22): the flexion
+    joints closed by ``squeeze`` rad, clipped to the joint limits."""
+    lo, hi = (np.stack([getattr(h, k) for h in scene.hands]) for k in ("dof_lower", "dof_upper"))
+    return np.clip(np.asarray(joint_pos) + squeeze * np.stack([h.flexion_mask for h in scene.hands]), lo, hi)
+
+
+def settle_reference_frame(
+    scene: Scene, data: mujoco.MjData, frames: Mapping, t: int, finger_targets: np.ndarray, *, forward: bool = False
+) -> None:
+    """Reference frame ``t`` of ``frames`` (wrist poses, joint angles, entity poses) written into ``data``
+    and its grasps settled onto ``finger_targets`` (:func:`settle_grasp`): how the env and the floor
+    start an episode. Velocities are zero afterwards; the caller sets its own and runs ``mj_forward``."""
+    n = scene.num_entities
+    scene.set_configuration(
+        data, wrist_pos=frames["wrist_pos"][t], wrist_quat=frames["wrist_quat"][t],
+        joint_pos=frames["joint_pos"][t], entity_pos=frames["entity_pos"][t, :n],
+        entity_quat=frames["entity_quat"][t, :n], forward=forward,
+    )  # fmt: skip
+    settle_grasp(scene, data, finger_targets, scene.config.grasp_settle_steps)
 
 
 _CLEAR_DEPTH = 0.001  # m: a finger deeper than this inside an entity is moved out before the settling

@@ -36,7 +36,7 @@ from dexfuture.sim.env.actions import ActionDecoder
 from dexfuture.sim.env.config import EnvConfig
 from dexfuture.sim.env.episodes import EpisodeData, EpisodeSampler, ReferenceBank
 from dexfuture.sim.env.observations import ObservationBuilder
-from dexfuture.sim.physics import BatchedSim, settle_grasp, sync_kinematics
+from dexfuture.sim.physics import BatchedSim, settle_reference_frame, sync_kinematics
 from dexfuture.sim.reward import reward_terms
 from dexfuture.sim.scene import Scene
 from dexfuture.sim.state import StateBuffers
@@ -171,14 +171,9 @@ class TrackingEnv:
         scene: Scene, data: mujoco.MjData, frames: Mapping, t: int, finger_targets: np.ndarray
     ) -> None:
         """Reference frame ``t`` as the sim state: pose, grasps settled onto ``finger_targets`` (2, 22)
-        rad (:func:`settle_grasp`), then the reference velocities."""
+        rad (:func:`settle_reference_frame`), then the reference velocities."""
         n = scene.num_entities
-        scene.set_configuration(
-            data, wrist_pos=frames["wrist_pos"][t], wrist_quat=frames["wrist_quat"][t],
-            joint_pos=frames["joint_pos"][t], entity_pos=frames["entity_pos"][t, :n],
-            entity_quat=frames["entity_quat"][t, :n], forward=False,
-        )  # fmt: skip
-        settle_grasp(scene, data, finger_targets, scene.config.grasp_settle_steps)
+        settle_reference_frame(scene, data, frames, t, finger_targets)
         for h in range(2):  # start with the reference velocities (zero at frame 0 of a demo)
             a = scene.wrist_dof_adr[h]
             data.qvel[a : a + 3] = frames["wrist_lin_vel"][t, h]
