@@ -393,12 +393,12 @@ def summarize(rows: Iterable[Mapping[str, Any]], success_only_errors: bool = Fal
     if n == 0:
         nan = float("nan")
         return {"episodes": 0, "SR": nan, **{k: nan for k in METRIC_KEYS}, "steps": nan}
-    success = np.array([_as_bool(r["success"]) for r in rows])
+    success = np.array([as_flag(r["success"]) for r in rows])
     pick = success if success_only_errors else np.ones(n, dtype=bool)
     out: dict[str, float] = {"episodes": n, "SR": 100.0 * float(success.mean())}
     for key, name in (("survived", "survival"), ("completed", "completion")):
         if all(r.get(key) is not None and r.get(key) != "" for r in rows):
-            out[name] = 100.0 * float(np.mean([_as_bool(r[key]) for r in rows]))
+            out[name] = 100.0 * float(np.mean([as_flag(r[key]) for r in rows]))
     for k in METRIC_KEYS:
         vals = np.array([r[k] for r in rows], dtype=np.float64)[pick]
         vals = vals[~np.isnan(vals)]
@@ -407,9 +407,16 @@ def summarize(rows: Iterable[Mapping[str, Any]], success_only_errors: bool = Fal
     return out
 
 
-def _as_bool(v: Any) -> bool:
-    """A row's flag, also as read back from a CSV ("True" / "False")."""
-    return v.strip().lower() == "true" if isinstance(v, str) else bool(v)
+def as_flag(value: Any) -> bool:
+    """An episode row's outcome flag as a bool; rows read back from a CSV hold ``"True"`` / ``"False"``."""
+    if isinstance(value, str):
+        text = value.strip().lower()
+        if text in ("true", "1"):
+            return True
+        if text in ("false", "0"):
+            return False
+        raise ValueError(f"episode outcome {value!r} is not a boolean")
+    return bool(value)
 
 
 def group_by_task(

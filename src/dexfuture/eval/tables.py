@@ -26,24 +26,12 @@ from typing import Any
 
 from dexfuture.atomic import write_text_atomic
 from dexfuture.eval.stats import discordant_pairs, mcnemar_exact, mean_interval, wilson_interval
-from dexfuture.metrics import METRIC_KEYS
+from dexfuture.metrics import METRIC_KEYS, as_flag
 
 BASELINE = "PD floor"
 #: episode outcome key → its column in tables and CSVs; ``success`` always, the other two where rows have them
 OUTCOMES = {"success": "SR", "survived": "survived", "completed": "completed"}
 ALL = "all"  # the scope of a record over every task
-
-
-def _flag(value: Any) -> bool:
-    """An outcome as a bool; rows read back from a CSV hold ``"True"`` / ``"False"``."""
-    if isinstance(value, str):
-        text = value.strip().lower()
-        if text in ("true", "1"):
-            return True
-        if text in ("false", "0"):
-            return False
-        raise ValueError(f"episode outcome {value!r} is not a boolean")
-    return bool(value)
 
 
 def outcome_keys(rows: Sequence[Mapping]) -> tuple[str, ...]:
@@ -84,7 +72,7 @@ def paired_outcomes(
         parts = [f"{len(k)} only in {m} ({_some(k)})" for m, k in ((method, only_mine), (baseline, only_theirs)) if k]
         raise ValueError(f"cannot pair {method} with {baseline}: their episode sets differ: {'; '.join(parts)}")
     keys = sorted(mine)
-    return discordant_pairs([_flag(mine[k][key]) for k in keys], [_flag(theirs[k][key]) for k in keys])
+    return discordant_pairs([as_flag(mine[k][key]) for k in keys], [as_flag(theirs[k][key]) for k in keys])
 
 
 def _record(method: str, scope: str, rows: Sequence[Mapping], outcomes: Sequence[str]) -> dict[str, Any]:
@@ -92,7 +80,7 @@ def _record(method: str, scope: str, rows: Sequence[Mapping], outcomes: Sequence
     rec: dict[str, Any] = {"method": method, "task": scope, "episodes": n}
     for key in outcomes:
         col = OUTCOMES[key]
-        k = sum(_flag(r[key]) for r in rows)
+        k = sum(as_flag(r[key]) for r in rows)
         low, high = wilson_interval(k, n)
         rec.update({f"n_{key}": k, col: 100.0 * k / n if n else math.nan,
                     f"{col}_low": 100.0 * low, f"{col}_high": 100.0 * high})  # fmt: skip
