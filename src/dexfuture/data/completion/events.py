@@ -19,6 +19,7 @@ import numpy as np
 from dexfuture.geometry.rotations import quat_conj, quat_rotate
 from dexfuture.geometry.sdf import sdf
 from dexfuture.sim.entities import EntitySpec, Primitive
+from dexfuture.sim.scene import SceneConfig
 
 CUT_CONTACT_M = 0.003  # the knife's edge at most this far above the food's surface counts as on it
 WIPE_CONTACT_M = 0.004  # a bristle-face point at most this far from the board touches it
@@ -28,7 +29,7 @@ POUR_LIP_ABOVE_M = (-0.01, 0.12)  # the lip between 1 cm below and 12 cm above t
 STIR_RIM_SLACK_M = 0.005  # the spoon head may sit this far above the rim plane and still be "in" the bowl
 STIR_AXIS_M = 0.01  # the demo's head this far off the bowl's axis has an azimuth to follow
 STIR_SWEEP_RAD_S = 1.0  # the demo's head turning at least this fast round the axis is stirring
-CONTROL_HZ = 60.0  # frames per second of a reference
+CONTROL_HZ = SceneConfig.control_hz  # frames per second of a reference (the control rate it is tracked at)
 STIR_AZIMUTH_RAD = float(np.deg2rad(45.0))  # the simulated head within this of the demo's azimuth
 SHEAR_EDGE_SLACK_M = 0.002  # the sheet's extent, plus this, along the scissors' axis
 SHEAR_PLANE_M = 0.01  # an axis point this close to the sheet's plane is on it
