@@ -6,9 +6,9 @@
 - env control steps/s for a batch of envs stepped on all cores (BatchedSim, 60 Hz, 4 substeps);
 - ratio env control step ÷ raw mj_step work for the same step (overhead of our stepping layer);
 - the tracking env (observations, targets, reward, metrics, resets) next to the bare batched physics of the
-  same work in the same run: the env's own per-step controls replayed from the same start states with
-  ``BatchedSim.step`` alone (ratio = bare ÷ env; an episode the env reset is stepped on by the replay), over
-  the whole suite and over one task;
+  same work in the same run: every control step's physics re-run with ``BatchedSim.step`` alone from exactly
+  the state the env stepped from, with the env's controls (ratio = env time ÷ bare time; the env's reset
+  settling counts as env work), over the whole suite and over one task;
 - render ms/frame at 224×224 (EGL, shadows/reflections off);
 - demos generated per minute (kinematics + plausibility + RGB), and without RGB.
 """
@@ -40,10 +40,26 @@ def _held_state(scene, demo, data, t):
     data.ctrl[scene.actuator_ids.reshape(-1)] = demo.joint_pos[t].reshape(-1) + 0.1  # squeeze
 
 
-def _recording_step(sim_step, controls: list, fingers, after=None, **wrist) -> None:
-    controls.append((fingers.copy(), {k: np.copy(v) if isinstance(v, np.ndarray) else tuple(np.copy(x) for x in v)
-                                      for k, v in wrist.items()}))  # fmt: skip
+_STATE = mujoco.mjtState.mjSTATE_INTEGRATION
+
+
+def _recording_step(sim_step, recorded: list, sim: BatchedSim, fingers, after=None, **wrist) -> None:
+    """``BatchedSim.step`` that first records each env's scene and full integration state and the controls."""
+    states = []
+    for s, d in zip(sim.scenes, sim.datas):
+        buf = np.empty(mujoco.mj_stateSize(s.model, _STATE))
+        mujoco.mj_getState(s.model, d, buf, _STATE)
+        states.append(buf)
+    wrist_copy = {k: np.copy(v) if isinstance(v, np.ndarray) else tuple(np.copy(x) for x in v) for k, v in wrist.items()}
+    recorded.append((list(sim.scenes), states, fingers.copy(), wrist_copy))
     sim_step(fingers, after=after, **wrist)
+
+
+def _restore(sim: BatchedSim, scenes: list, states: list) -> None:
+    for i, (scene, buf) in enumerate(zip(scenes, states)):
+        if sim.scenes[i] is not scene:
+            sim.replace(i, scene)
+        mujoco.mj_setState(scene.model, sim.datas[i], buf, _STATE)
 
 
 def main() -> None:
@@ -116,25 +132,38 @@ def main() -> None:
             env = TrackingEnv(episodes, EnvConfig(num_envs=args.envs, wrist_action=mode, random_start=True),
                               make_target_source("demo"))  # fmt: skip
             env.reset()
-            start = env.get_state()
             zero = np.zeros((args.envs, ACTION_DIM))
-            controls = []  # the env's own controls, step by step, to replay as bare physics
-            sim_step = env.sim.step
-            env.sim.step = functools.partial(_recording_step, sim_step, controls)
+            for _ in range(20):  # into mid-episode states
+                env.step(zero)
+            start = env.get_state()
             steps = args.steps
-            t0 = time.perf_counter()
+            # pass 1 (untimed): every physics state the env steps from, with the controls it applies
+            recorded = []
+            sim_step = env.sim.step
+            env.sim.step = functools.partial(_recording_step, sim_step, recorded, env.sim)
             for _ in range(steps):
                 env.step(zero)
-            tracking_sps = steps * args.envs / (time.perf_counter() - t0)
             env.sim.step = sim_step
-            env.set_state(start)  # the same start states; replay the same controls without the env around them
+            # pass 2 (timed): the same episodes again from the same start (the env resumes bit-identically)
+            env.set_state(start)
+            resets = 0
             t0 = time.perf_counter()
-            for fingers, wrist in controls:
+            for _ in range(steps):
+                _, _, term, trunc, _ = env.step(zero)
+                resets += int(np.sum(term | trunc))
+            tracking_sps = steps * args.envs / (time.perf_counter() - t0)
+            # bare: the same control-step physics from exactly those states, BatchedSim.step alone (the
+            # state writes are not timed); the env's reset settling is env work and not in it
+            bare_s = 0.0
+            for scenes, states, fingers, wrist in recorded:
+                _restore(env.sim, scenes, states)
+                t0 = time.perf_counter()
                 sim_step(fingers, **wrist)
-            bare_sps = steps * args.envs / (time.perf_counter() - t0)
+                bare_s += time.perf_counter() - t0
+            bare_sps = steps * args.envs / bare_s
             print(f"tracking env ({mode} wrist, {label}): {tracking_sps:,.0f} control steps/s for {args.envs} envs; "
-                  f"bare batched physics of the same scenes {bare_sps:,.0f}/s on {env.sim.num_threads} threads; "
-                  f"ratio {bare_sps / tracking_sps:.2f}")  # fmt: skip
+                  f"bare batched physics of the same states {bare_sps:,.0f}/s on {env.sim.num_threads} threads; "
+                  f"ratio {bare_sps / tracking_sps:.2f} ({resets} resets)")  # fmt: skip
             env.close()
 
     with EgoRenderer(scene.model) as r:

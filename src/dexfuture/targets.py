@@ -130,7 +130,22 @@ class LiveState:
     @classmethod
     def fields(cls) -> tuple[str, ...]:
         """Field names in declaration order."""
-        return tuple(f.name for f in fields(cls))
+        names = cls.__dict__.get("_field_names")
+        if names is None:  # computed once per class (this runs several times per env step)
+            names = tuple(f.name for f in fields(cls))
+            type.__setattr__(cls, "_field_names", names)
+        return names
+
+    @classmethod
+    def trusted(cls: type[_S], **arrays: np.ndarray) -> _S:
+        """Build from float arrays the caller guarantees have the field shapes, without the per-field checks
+        of the constructor (the env's batched readers build several per step); the field names are checked."""
+        if arrays.keys() != set(cls.fields()):
+            raise TypeError(f"{cls.__name__}.trusted: fields {sorted(arrays)} != {sorted(cls.fields())}")
+        obj = object.__new__(cls)
+        for name, arr in arrays.items():
+            object.__setattr__(obj, name, arr)
+        return obj
 
     @classmethod
     def field_shapes(cls) -> dict[str, tuple[int, ...]]:

@@ -13,13 +13,19 @@ from collections.abc import Callable
 import numpy as np
 
 
+def _norm3(x: np.ndarray, y: np.ndarray, z: np.ndarray) -> np.ndarray:
+    return np.sqrt(x * x + y * y + z * z)
+
+
+# Component-wise arithmetic throughout: a reduction over a trailing axis of length 3 costs NumPy several
+# times more than three element-wise products (these run on every control step for the whole batch).
 def sdf_sphere(p: np.ndarray, size: np.ndarray) -> np.ndarray:
-    return np.linalg.norm(p, axis=-1) - size[..., 0]
+    return _norm3(p[..., 0], p[..., 1], p[..., 2]) - size[..., 0]
 
 
 def sdf_capsule(p: np.ndarray, size: np.ndarray) -> np.ndarray:
     z = np.clip(p[..., 2], -size[..., 1], size[..., 1])
-    return np.sqrt(p[..., 0] ** 2 + p[..., 1] ** 2 + (p[..., 2] - z) ** 2) - size[..., 0]
+    return _norm3(p[..., 0], p[..., 1], p[..., 2] - z) - size[..., 0]
 
 
 def sdf_cylinder(p: np.ndarray, size: np.ndarray) -> np.ndarray:
@@ -29,13 +35,15 @@ def sdf_cylinder(p: np.ndarray, size: np.ndarray) -> np.ndarray:
 
 
 def sdf_box(p: np.ndarray, size: np.ndarray) -> np.ndarray:
-    q = np.abs(p) - size
-    return np.linalg.norm(np.maximum(q, 0.0), axis=-1) + np.minimum(q.max(-1), 0.0)
+    qx, qy, qz = (np.abs(p[..., k]) - size[..., k] for k in range(3))
+    outside = _norm3(np.maximum(qx, 0.0), np.maximum(qy, 0.0), np.maximum(qz, 0.0))
+    return outside + np.minimum(np.maximum(np.maximum(qx, qy), qz), 0.0)
 
 
 def sdf_ellipsoid(p: np.ndarray, size: np.ndarray) -> np.ndarray:
-    k0 = np.linalg.norm(p / size, axis=-1)
-    k1 = np.linalg.norm(p / size**2, axis=-1)
+    ux, uy, uz = (p[..., k] / size[..., k] for k in range(3))
+    k0 = _norm3(ux, uy, uz)
+    k1 = _norm3(ux / size[..., 0], uy / size[..., 1], uz / size[..., 2])
     return k0 * (k0 - 1.0) / np.maximum(k1, 1e-9)
 
 

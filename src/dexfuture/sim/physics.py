@@ -243,9 +243,10 @@ def weld_forces(data: mujoco.MjData, weld_ids: np.ndarray, *, only_welds: bool =
     if data.nefc == 0:
         return np.zeros((2, 6))
     n = 2 * _WELD_ROWS
-    if only_welds and sorted(np.asarray(weld_ids).tolist()) == [0, 1] and data.nefc >= n \
-            and data.efc_type[n - 1] == _EQUALITY:  # fmt: skip
-        return data.efc_force[:n].reshape(2, 6)[np.argsort(np.argsort(weld_ids))]
+    if only_welds and data.nefc >= n and data.efc_type[n - 1] == _EQUALITY:
+        # the model's two equalities are the welds, so ``weld_ids`` is a permutation of (0, 1): weld h's rows
+        # are block weld_ids[h]
+        return data.efc_force[:n].reshape(2, 6)[np.asarray(weld_ids)]
     out = np.zeros((2, 6))
     rows = np.flatnonzero(data.efc_type[: data.nefc] == _EQUALITY)
     for h, eq in enumerate(weld_ids):
@@ -271,16 +272,17 @@ def sync_kinematics(model: mujoco.MjModel, data: mujoco.MjData) -> None:
 
 
 MAX_SPEED = 500.0  # m/s or rad/s on any DoF: beyond it the simulation has exploded
-_DIVERGED_WARNINGS = tuple(int(w) for w in (mujoco.mjtWarning.mjWARN_BADQPOS, mujoco.mjtWarning.mjWARN_BADQVEL,
-                                            mujoco.mjtWarning.mjWARN_BADQACC))  # fmt: skip
+_DIVERGED_WARNINGS = np.array([int(w) for w in (mujoco.mjtWarning.mjWARN_BADQPOS, mujoco.mjtWarning.mjWARN_BADQVEL,
+                                                mujoco.mjtWarning.mjWARN_BADQACC)])  # fmt: skip
 
 
 def take_divergence(data: mujoco.MjData) -> bool:
     """True if MuJoCo found the simulation diverged since the last call (NaN/huge qpos, qvel or qacc) and,
     as it does, silently reset ``data`` to the model's default pose; the warning counters are cleared."""
-    hit = any(data.warning[w].number for w in _DIVERGED_WARNINGS)
-    for w in _DIVERGED_WARNINGS:
-        data.warning[w].number = 0
+    counts = data.warning.number  # a view of the warning counters
+    hit = bool(counts[_DIVERGED_WARNINGS].any())
+    if hit:
+        counts[_DIVERGED_WARNINGS] = 0
     return hit
 
 

@@ -363,23 +363,56 @@ class Scene:
         return project_points(points_world, self.intrinsics, self.extrinsics)
 
     def tip_entity_distances(self, data: mujoco.MjData, max_dist: float = 0.5) -> np.ndarray:
-        """Distance (m) from each fingertip (thumb..pinky) to the surface of its hand's entity → (2, 5).
-
-        Analytic point–primitive distances (negative inside → clipped at 0), vectorised over tips."""
-        out = np.full((2, 5), max_dist)
+        """Distance (m) from each fingertip (thumb..pinky) to the surface of its hand's entity → (2, 5):
+        :func:`tip_entity_distances` for this one scene."""
         geoms, owner = self._tip_query
-        if not len(geoms):
-            return out
-        tips = data.xpos[self._tip_body_ids]  # (10, 3): right tips, then left tips
-        dist = points_geoms_distance(self.model, data, geoms, tips)  # (G, 10)
-        for h in range(2):
-            mine = owner == h
-            if mine.any():
-                out[h] = np.clip(dist[mine, 5 * h : 5 * h + 5].min(0), 0.0, max_dist)
-        return out
+        m = self.model
+        return tip_entity_distances(
+            data.xpos[self._tip_body_ids].reshape(1, 2, 5, 3), data.geom_xpos[geoms][None],
+            data.geom_xmat[geoms].reshape(1, -1, 3, 3), m.geom_type[geoms][None], m.geom_size[geoms][None],
+            owner[None], max_dist,
+        )[0]  # fmt: skip
 
     def render_camera(self) -> str:
         return "ego"
+
+
+def tip_entity_distances(
+    tips: np.ndarray,
+    geom_pos: np.ndarray,
+    geom_rot: np.ndarray,
+    geom_type: np.ndarray,
+    geom_size: np.ndarray,
+    geom_owner: np.ndarray,
+    max_dist: float,
+) -> np.ndarray:
+    """Distance (m) from each fingertip to the surface of its hand's entity, for a batch of scenes → (N, 2, 5).
+
+    ``tips (N, 2, 5, 3)`` world fingertip positions (hand, thumb..pinky); per scene the primitive geoms of
+    the hands' entities, padded to ``G``: world ``geom_pos (N, G, 3)``, ``geom_rot (N, G, 3, 3)``, MuJoCo
+    ``geom_type (N, G)`` and ``geom_size (N, G, 3)``, ``geom_owner (N, G)`` the hand whose entity the geom
+    belongs to (−1 = padding). Each geom is measured from its own hand's five tips only, analytically (negative
+    inside → clipped at 0; ``max_dist`` where a hand has no entity). The env's batched reader and
+    :meth:`Scene.tip_entity_distances` both call this, so they agree bit for bit."""
+    n, g = geom_owner.shape
+    out = np.full((n, 2, 5), max_dist)
+    if g == 0:
+        return out
+    own_tips = tips[np.arange(n)[:, None], np.maximum(geom_owner, 0)]  # (N, G, 5, 3)
+    local = np.matmul(own_tips - geom_pos[:, :, None], geom_rot).reshape(n * g, 5, 3)  # R^T (p − c), row form
+    kinds, sizes = geom_type.reshape(-1), geom_size.reshape(-1, 3)
+    valid = geom_owner.reshape(-1) >= 0
+    dist = np.full((n * g, 5), np.inf)
+    for kind in np.unique(kinds[valid]):
+        sel = np.flatnonzero(valid & (kinds == kind))
+        dist[sel] = _SDF[int(kind)](local[sel], sizes[sel][:, None, :])
+    dist = dist.reshape(n, g, 5)
+    for h in range(2):
+        mine = geom_owner == h  # (N, G)
+        has = mine.any(1)
+        nearest = np.where(mine[..., None], dist, np.inf).min(1)  # (N, 5)
+        out[has, h] = np.clip(nearest[has], 0.0, max_dist)
+    return out
 
 
 def points_geoms_distance(

@@ -19,7 +19,7 @@ import mujoco
 import numpy as np
 
 from dexfuture.sim.physics import MAX_SPEED, take_divergence, weld_forces
-from dexfuture.sim.scene import _SDF, HAND_ENTITY_SLOT, Scene
+from dexfuture.sim.scene import HAND_ENTITY_SLOT, Scene, tip_entity_distances
 from dexfuture.targets import LiveState
 
 TIP_DIST_CLIP = 0.2  # m: fingertip→entity distances are clipped here (observation scale)
@@ -80,6 +80,16 @@ def read_tables(scene: Scene) -> ReadTables:
     if tables is None:
         tables = scene.__dict__["_read_tables"] = ReadTables.of(scene)
     return tables
+
+
+def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """``np.cross`` of ``(..., 3)`` vectors with the same float operations (bit-identical), without its
+    generic-axis overhead."""
+    out = np.empty(np.broadcast_shapes(a.shape, b.shape))
+    out[..., 0] = a[..., 1] * b[..., 2] - a[..., 2] * b[..., 1]
+    out[..., 1] = a[..., 2] * b[..., 0] - a[..., 0] * b[..., 2]
+    out[..., 2] = a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0]
+    return out
 
 
 class StateBuffers:
@@ -147,14 +157,11 @@ class StateBuffers:
                 out[i, : len(v)] = v
             return out
 
-        geom_valid = np.zeros((self.num_envs, ng), bool)
-        for i, t in enumerate(tabs):
-            geom_valid[i, : len(t.tip_geoms)] = True
         stack = {name: np.stack([getattr(t, name) for t in tabs]) for name in (
             "link_body", "link_root", "joint_qpos", "joint_dof", "actuator", "wrist_qpos", "entity_body",
             "entity_root", "entity_valid", "entity_mass", "tip_body")}  # fmt: skip
         stack.update(tip_geom_owner=pad("tip_geom_owner", -1), tip_geom_type=pad("tip_geom_type", -1),
-                     tip_geom_size=pad("tip_geom_size", 1.0), tip_geom_valid=geom_valid)  # fmt: skip
+                     tip_geom_size=pad("tip_geom_size", 1.0))  # fmt: skip
         return stack
 
     # ---- capture (one env, any thread) -----------------------------------------------------------
@@ -196,19 +203,19 @@ class StateBuffers:
         gathered per hand."""
         ix = self._index
         link_pos = self._gather(self.xpos, ix["link_body"])  # (N, 2, 28, 3)
-        omega = self._gather(self.cvel, ix["link_body"])[..., :3]
-        lin = self._gather(self.cvel, ix["link_body"])[..., 3:]
-        v = lin + np.cross(omega, link_pos - self._gather(self.subtree_com, ix["link_root"]))
+        link_cvel = self._gather(self.cvel, ix["link_body"])
+        omega, lin = link_cvel[..., :3], link_cvel[..., 3:]
+        v = lin + _cross(omega, link_pos - self._gather(self.subtree_com, ix["link_root"]))
         wrist_quat = self._gather(self.xquat, ix["link_body"][:, :, 0])
         valid = ix["entity_valid"][..., None]
         ent_pos = self._gather(self.xpos, ix["entity_body"])
         ent_quat = self._gather(self.xquat, ix["entity_body"])
         ent_cvel = self._gather(self.cvel, ix["entity_body"])
-        ent_lin = ent_cvel[..., 3:] + np.cross(
+        ent_lin = ent_cvel[..., 3:] + _cross(
             ent_cvel[..., :3], ent_pos - self._gather(self.subtree_com, ix["entity_root"])
         )
         identity = np.array([0.0, 0.0, 0.0, 1.0])
-        return LiveState(
+        return LiveState.trusted(
             wrist_pos=link_pos[:, :, 0].copy(),
             wrist_quat=np.concatenate([wrist_quat[..., 1:4], wrist_quat[..., 0:1]], -1),
             wrist_lin_vel=v[:, :, 0].copy(),
@@ -250,24 +257,9 @@ class StateBuffers:
 
     def tip_entity_distances(self, max_dist: float = TIP_DIST_CLIP) -> np.ndarray:
         """``(N, 2, 5)`` m from each fingertip to its hand's entity surface, clipped to ``[0, max_dist]``
-        (as :meth:`Scene.tip_entity_distances`)."""
+        (:func:`dexfuture.sim.scene.tip_entity_distances`, as :meth:`Scene.tip_entity_distances`)."""
         ix = self._index
-        n = self.num_envs
-        tips = self._gather(self.xpos, ix["tip_body"]).reshape(n, 10, 3)  # right tips, then left tips
-        r = self.geom_xmat  # (N, G, 3, 3)
-        local = np.einsum("ngkj,ngji->ngki", tips[:, None] - self.geom_xpos[:, :, None], r)  # (N, G, 10, 3)
-        types, sizes, valid = ix["tip_geom_type"], ix["tip_geom_size"], ix["tip_geom_valid"]
-        dist = np.full(local.shape[:3], np.inf)
-        for kind in np.unique(types[valid]):
-            sel = valid & (types == kind)
-            dist[sel] = _SDF[int(kind)](local[sel], sizes[sel][:, None, :])
-        out = np.full((n, 2, 5), max_dist)
-        owner = ix["tip_geom_owner"]
-        for h in range(2):
-            mine = owner == h  # (N, G)
-            d = np.where(mine[..., None], dist[:, :, 5 * h : 5 * h + 5], np.inf).min(1)  # (N, 5)
-            has = mine.any(1)
-            out[has, h] = np.clip(d[has], 0.0, max_dist)
-        return out
-
-
+        return tip_entity_distances(
+            self._gather(self.xpos, ix["tip_body"]), self.geom_xpos, self.geom_xmat, ix["tip_geom_type"],
+            ix["tip_geom_size"], ix["tip_geom_owner"], max_dist,
+        )  # fmt: skip

@@ -133,12 +133,12 @@ def join_target(blocks: Mapping[str, np.ndarray], dtype: Any = np.float32) -> np
     batch = np.broadcast_shapes(
         *(np.shape(blocks[n])[: np.ndim(blocks[n]) - 1 - len(TARGET_FIELD_SHAPES[n])] for n in TARGET_OFFSETS)
     )
-    parts = []
-    for name, dim in TARGET_FIELDS:
+    out = np.empty(batch + (NUM_HANDS, HAND_TARGET_DIM), dtype=dtype)
+    for name, dim in TARGET_FIELDS:  # each block written (broadcast, cast) into its slice of the output
         arr = np.asarray(blocks[name], dtype=np.float64)
         expect = (NUM_HANDS, *TARGET_FIELD_SHAPES[name])
         if arr.shape[arr.ndim - len(expect) :] != expect:
             raise ValueError(f"block {name}: expected shape (..., {expect}), got {arr.shape}")
-        arr = np.broadcast_to(arr, batch + expect)
-        parts.append(arr.reshape(batch + (NUM_HANDS, dim)))
-    return np.concatenate(parts, axis=-1).reshape(batch + (TARGET_DIM,)).astype(dtype)
+        off = TARGET_OFFSETS[name]
+        out[..., off : off + dim] = arr.reshape(arr.shape[: arr.ndim - len(expect)] + (NUM_HANDS, dim))
+    return out.reshape(batch + (TARGET_DIM,))

@@ -57,7 +57,7 @@ class ReferenceBank:
         """Reference at per-env ``frame (N,)`` of per-env ``episode (N,)``, each clamped to its episode's end."""
         episode = np.asarray(episode)
         rows = self.offsets[episode] + np.minimum(np.asarray(frame), self.lengths[episode] - 1)
-        return Reference(**{k: v[rows] for k, v in self.fields.items()})
+        return Reference.trusted(**{k: v[rows] for k, v in self.fields.items()})
 
 
 class EpisodeSampler:

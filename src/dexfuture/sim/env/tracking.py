@@ -280,7 +280,7 @@ class TrackingEnv:
         truncated = succeeded | timed_out
         done = terminated | truncated
         info = {
-            "reward_terms": {k: float(v.mean()) for k, v in terms.items()},
+            "reward_terms": dict(zip(terms, np.stack(list(terms.values())).mean(1).tolist())),
             "failed": failed, "succeeded": succeeded, "timed_out": timed_out, "unstable": unstable,
             "episodes": [],
         }  # fmt: skip
