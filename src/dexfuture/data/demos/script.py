@@ -235,5 +235,6 @@ class DemoScript:
             task=self.task, seed=self.seed, fps=self.fps,
             wrist_pos=wrist_pos, wrist_quat=wrist_quat, joint_pos=joints,
             entity_pos=ent_pos, entity_quat=ent_quat, phase=phase, attached=attached,
-            params=dict(self.params),
+            params={**self.params, "grasp_contacts": {  # which fingers each hand's grasp closed onto its entity
+                h: dict(g.result.contacts) for h, g in enumerate(self.grasps) if g is not None}},
         )  # fmt: skip

@@ -230,8 +230,7 @@ def generate_cut(scene, entities: list[EntitySpec], rng: np.random.Generator, *,
 
     s.add_wrist_offset(RIGHT, saw)
     s.params.update(n_strokes=n_strokes, stroke_amplitude_m=amp, press_m=press, slide_m=float(-slide[1]),
-                    cut_offset_m=float(cut_offset_y),
-                    grasp_contacts={h: dict(s.grasps[h].result.contacts) for h in (RIGHT, LEFT)})  # fmt: skip
+                    cut_offset_m=float(cut_offset_y))  # fmt: skip
     return s.build(times["end"])
 
 

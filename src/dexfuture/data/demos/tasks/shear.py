@@ -303,7 +303,6 @@ def _generate_shear(scene, entities: list[EntitySpec], rng: np.random.Generator,
         variant=variant, n_snips=n_snips, snip_m=float(step), crossing_m=float(r0),
         blade_gap_m=float(2 * r0 * np.sin(half)),
         heading_deg=[float(np.rad2deg(g)) for g in gammas],
-        grasp_contacts={h: dict(s.grasps[h].result.contacts) for h in (RIGHT, LEFT)},
     )  # fmt: skip
     return s.build(t_end)
 

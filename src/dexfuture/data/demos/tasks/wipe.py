@@ -304,7 +304,6 @@ def _generate_wipe(scene, entities: list[EntitySpec], rng: np.random.Generator, 
     s.params.update(
         style=style, tilt_deg=float(np.rad2deg(alpha)), n_strokes=n_strokes, stroke_amplitude_m=float(amp),
         zigzag=zigzag, drift_m=float(drift), press_m=press, brush_angle_rad=float(psi),
-        grasp_contacts={h: dict(s.grasps[h].result.contacts) for h in (RIGHT, LEFT)},
     )  # fmt: skip
     return s.build(times["end"])
 
