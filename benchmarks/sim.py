@@ -50,7 +50,8 @@ def _recording_step(sim_step, recorded: list, sim: BatchedSim, fingers, after=No
         buf = np.empty(mujoco.mj_stateSize(s.model, _STATE))
         mujoco.mj_getState(s.model, d, buf, _STATE)
         states.append(buf)
-    wrist_copy = {k: np.copy(v) if isinstance(v, np.ndarray) else tuple(np.copy(x) for x in v) for k, v in wrist.items()}
+    wrist_copy = {k: np.copy(v) if isinstance(v, np.ndarray) else tuple(np.copy(x) for x in v)
+                  for k, v in wrist.items()}  # fmt: skip
     recorded.append((list(sim.scenes), states, fingers.copy(), wrist_copy))
     sim_step(fingers, after=after, **wrist)
 
