@@ -69,6 +69,8 @@ def main() -> None:
     ap.add_argument("--seconds", type=float, default=3.0)
     ap.add_argument("--task", default="cut_bread")
     ap.add_argument("--steps", type=int, default=300, help="control steps of the tracking-env comparison")
+    ap.add_argument("--repeats", type=int, default=3,
+                    help="timed runs of the env and of the bare physics (the fastest counts)")
     args = ap.parse_args()
     print(f"cores: {os.cpu_count()}  mujoco {mujoco.__version__}  task {args.task}")
 
@@ -145,26 +147,33 @@ def main() -> None:
             for _ in range(steps):
                 env.step(zero)
             env.sim.step = sim_step
-            # pass 2 (timed): the same episodes again from the same start (the env resumes bit-identically)
-            env.set_state(start)
-            resets = 0
-            t0 = time.perf_counter()
-            for _ in range(steps):
-                _, _, term, trunc, _ = env.step(zero)
-                resets += int(np.sum(term | trunc))
-            tracking_sps = steps * args.envs / (time.perf_counter() - t0)
-            # bare: the same control-step physics from exactly those states, BatchedSim.step alone (the
-            # state writes are not timed); the env's reset settling is env work and not in it
-            bare_s = 0.0
-            for scenes, states, fingers, wrist in recorded:
-                _restore(env.sim, scenes, states)
+            # pass 2 (timed, --repeats times, alternating with the bare runs; the fastest of each counts, the
+            # least disturbed by other work on a shared machine): the same episodes again from the same start
+            # (the env resumes bit-identically), then the same control-step physics from exactly the recorded
+            # states with BatchedSim.step alone (the state writes not timed; the env's reset settling is env
+            # work and not in it)
+            env_s, bare_s = [], []
+            for _ in range(args.repeats):
+                env.set_state(start)
+                resets = 0
                 t0 = time.perf_counter()
-                sim_step(fingers, **wrist)
-                bare_s += time.perf_counter() - t0
-            bare_sps = steps * args.envs / bare_s
+                for _ in range(steps):
+                    _, _, term, trunc, _ = env.step(zero)
+                    resets += int(np.sum(term | trunc))
+                env_s.append(time.perf_counter() - t0)
+                bare = 0.0
+                for scenes, states, fingers, wrist in recorded:
+                    _restore(env.sim, scenes, states)
+                    t0 = time.perf_counter()
+                    sim_step(fingers, **wrist)
+                    bare += time.perf_counter() - t0
+                bare_s.append(bare)
+            tracking_sps = steps * args.envs / min(env_s)
+            bare_sps = steps * args.envs / min(bare_s)
             print(f"tracking env ({mode} wrist, {label}): {tracking_sps:,.0f} control steps/s for {args.envs} envs; "
                   f"bare batched physics of the same states {bare_sps:,.0f}/s on {env.sim.num_threads} threads; "
-                  f"ratio {bare_sps / tracking_sps:.2f} ({resets} resets)")  # fmt: skip
+                  f"ratio {bare_sps / tracking_sps:.2f} (fastest of {args.repeats} runs each; {resets} resets)"
+                  )  # fmt: skip
             env.close()
 
     with EgoRenderer(scene.model) as r:

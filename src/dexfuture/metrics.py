@@ -65,6 +65,32 @@ def _rot_err(q_ref: np.ndarray, q_cur: np.ndarray) -> np.ndarray:
     return quat_angle(quat_mul(quat_normalize(q_cur), quat_conj(quat_normalize(q_ref))))
 
 
+def _norm3(d: np.ndarray) -> np.ndarray:
+    """``np.linalg.norm(d, axis=-1)`` of ``(..., 3)`` vectors, the same float operations (bit-identical)
+    without its per-call overhead (this runs several times per env step)."""
+    return np.sqrt(d[..., 0] * d[..., 0] + d[..., 1] * d[..., 1] + d[..., 2] * d[..., 2])
+
+
+_LINK_GROUPS: dict[tuple[int, int], tuple[tuple, dict[str, np.ndarray]]] = {}
+
+
+def _link_groups(hands: Sequence[Hand]) -> dict[str, np.ndarray]:
+    """``{group: (2, K) link indices}`` of both hands (tips in TIP_ORDER, level-1, level-2, non-tip links)."""
+    key = (id(hands[0]), id(hands[1]))
+    if key not in _LINK_GROUPS:
+        groups = {
+            "tip": [h.tip_indices for h in hands], "level1": [h.level1_links for h in hands],
+            "level2": [h.level2_links for h in hands], "non_tip": [h.non_tip_links for h in hands],
+        }  # fmt: skip
+        for name, per_hand in groups.items():
+            if len(per_hand[0]) != len(per_hand[1]):
+                raise ValueError(f"tracking_errors: the two hands' {name} link groups differ in size")
+        _LINK_GROUPS[key] = (tuple(hands), {k: np.array(v, dtype=np.intp) for k, v in groups.items()})
+    return _LINK_GROUPS[key][1]
+
+
+
+
 def tracking_errors(reference: Reference | LiveState, live: LiveState, hands: Sequence[Hand]) -> dict:
     """Per-step tracking errors of the live state w.r.t. the reference (batched over ``...``).
 
@@ -87,28 +113,34 @@ def tracking_errors(reference: Reference | LiveState, live: LiveState, hands: Se
     if len(hands) != 2:
         raise ValueError(f"hands must be (right, left), got {len(hands)}")
     f8 = np.float64
-    link_err = np.linalg.norm(np.asarray(reference.link_pos, dtype=f8) - np.asarray(live.link_pos, dtype=f8), axis=-1)
+    groups = _link_groups(hands)
+    link_err = _norm3(np.asarray(reference.link_pos, dtype=f8) - np.asarray(live.link_pos, dtype=f8))
 
-    def per_hand(fn) -> np.ndarray:
-        return np.stack([fn(link_err[..., h, :], hand) for h, hand in enumerate(hands)], axis=-1)
+    # each hand gathered on its own and stacked, as always: the layout fixes the order later reductions sum in
+    def group(name: str) -> np.ndarray:  # (..., 2, K)
+        idx = groups[name]
+        return np.stack([link_err[..., h, idx[h]] for h in range(2)], axis=-2)
 
-    tip_err = np.stack([link_err[..., h, list(hand.tip_indices)] for h, hand in enumerate(hands)], axis=-2)
-    errors = {
-        "entity_pos_err": np.linalg.norm(
-            np.asarray(reference.entity_pos, dtype=f8) - np.asarray(live.entity_pos, dtype=f8), axis=-1
-        ),
-        "entity_rot_err": _rot_err(reference.entity_quat, live.entity_quat),
-        "tip_err": tip_err,
+    def group_mean(name: str) -> np.ndarray:  # (..., 2)
+        idx = groups[name]
+        return np.stack([link_err[..., h, idx[h]].mean(-1) for h in range(2)], axis=-1)
+
+    # the wrist and the entity orientations in one pass: hand axis [wrist r, wrist l, entity r, entity l]
+    rot = _rot_err(
+        np.concatenate([np.asarray(reference.wrist_quat), np.asarray(reference.entity_quat)], axis=-2),
+        np.concatenate([np.asarray(live.wrist_quat), np.asarray(live.entity_quat)], axis=-2),
+    )
+    return {
+        "entity_pos_err": _norm3(np.asarray(reference.entity_pos, dtype=f8) - np.asarray(live.entity_pos, dtype=f8)),
+        "entity_rot_err": rot[..., 2:],
+        "tip_err": group("tip"),
         "link_err": link_err,
-        "wrist_pos_err": np.linalg.norm(
-            np.asarray(reference.wrist_pos, dtype=f8) - np.asarray(live.wrist_pos, dtype=f8), axis=-1
-        ),
-        "wrist_rot_err": _rot_err(reference.wrist_quat, live.wrist_quat),
-        "level1_err": per_hand(lambda e, hand: e[..., list(hand.level1_links)].mean(-1)),
-        "level2_err": per_hand(lambda e, hand: e[..., list(hand.level2_links)].mean(-1)),
-        "non_tip_err": per_hand(lambda e, hand: e[..., list(hand.non_tip_links)].mean(-1)),
+        "wrist_pos_err": _norm3(np.asarray(reference.wrist_pos, dtype=f8) - np.asarray(live.wrist_pos, dtype=f8)),
+        "wrist_rot_err": rot[..., :2],
+        "level1_err": group_mean("level1"),
+        "level2_err": group_mean("level2"),
+        "non_tip_err": group_mean("non_tip"),
     }
-    return errors
 
 
 @dataclass(frozen=True)

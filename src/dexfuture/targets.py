@@ -271,15 +271,19 @@ class TargetBuilder:
         ``...`` is the broadcast of the reference's, the live state's and ``entity_bps``'s batch shapes.
         """
         f8 = np.float64
-        r = {k: np.asarray(v, dtype=f8) for k, v in reference.to_dict().items()}
-        c = {k: np.asarray(v, dtype=f8) for k, v in live.to_dict().items() if k in LiveState.fields()}
+        r = {k: np.asarray(getattr(reference, k), dtype=f8) for k in Reference.fields()}
+        c = {k: np.asarray(getattr(live, k), dtype=f8) for k in LiveState.fields()}
         current = self._current_state_blocks(live, entity_bps)
+        # the wrist and entity quaternions in one pass (hand axis [wrist r, wrist l, entity r, entity l])
+        r_quat = np.concatenate([r["wrist_quat"], r["entity_quat"]], axis=-2)
+        ref_quat = _canonical_quat(r_quat)
+        delta_quat = _delta_quat(np.concatenate([c["wrist_quat"], c["entity_quat"]], axis=-2), r_quat)
         blocks = {
             "delta_wrist_pos": r["wrist_pos"] - c["wrist_pos"],
             "wrist_lin_vel": r["wrist_lin_vel"],
             "delta_wrist_lin_vel": r["wrist_lin_vel"] - c["wrist_lin_vel"],
-            "wrist_quat": _canonical_quat(r["wrist_quat"]),
-            "delta_wrist_quat": _delta_quat(c["wrist_quat"], r["wrist_quat"]),
+            "wrist_quat": ref_quat[..., :2, :],
+            "delta_wrist_quat": delta_quat[..., :2, :],
             "wrist_ang_vel": r["wrist_ang_vel"],
             "delta_wrist_ang_vel": r["wrist_ang_vel"] - c["wrist_ang_vel"],
             "delta_link_pos": r["link_pos"][..., 1:, :] - c["link_pos"][..., 1:, :],
@@ -288,8 +292,8 @@ class TargetBuilder:
             "delta_entity_pos": r["entity_pos"] - c["entity_pos"],
             "entity_lin_vel": r["entity_lin_vel"],
             "delta_entity_lin_vel": r["entity_lin_vel"] - c["entity_lin_vel"],
-            "entity_quat": _canonical_quat(r["entity_quat"]),
-            "delta_entity_quat": _delta_quat(c["entity_quat"], r["entity_quat"]),
+            "entity_quat": ref_quat[..., 2:, :],
+            "delta_entity_quat": delta_quat[..., 2:, :],
             "entity_ang_vel": r["entity_ang_vel"],
             "delta_entity_ang_vel": r["entity_ang_vel"] - c["entity_ang_vel"],
             "tip_entity_dist": r["tip_entity_dist"],
@@ -305,7 +309,8 @@ class TargetBuilder:
             raise ValueError(f"entity_bps must have shape (..., {NUM_HANDS}, {BPS_DIM}), got {bps.shape}")
         entity_pos = np.asarray(live.entity_pos, dtype=np.float64)
         link_pos = np.asarray(live.link_pos, dtype=np.float64)
-        entity_link_dist = np.linalg.norm(entity_pos[..., None, :] - link_pos, axis=-1)
+        d = entity_pos[..., None, :] - link_pos  # the float operations of np.linalg.norm(d, axis=-1)
+        entity_link_dist = np.sqrt(d[..., 0] * d[..., 0] + d[..., 1] * d[..., 1] + d[..., 2] * d[..., 2])
         return {"entity_link_dist": entity_link_dist, "entity_bps": bps}
 
     def build_current_blocks(self, live: LiveState, entity_bps: np.ndarray) -> dict[str, np.ndarray]:

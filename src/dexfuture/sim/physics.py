@@ -316,19 +316,29 @@ class BatchedSim:
         self.substeps = self.scenes[0].config.physics_substeps
         self.num_threads = num_threads or min(len(self.scenes), os.cpu_count() or 1)
         self._pool = ThreadPoolExecutor(self.num_threads - 1) if self.num_threads > 1 else None
+        self._spare: dict[int, tuple] = {}  # id(model) → (model, [MjData no slot uses now])
 
     def __len__(self) -> int:
         return len(self.scenes)
 
     def replace(self, i: int, scene: Scene) -> mujoco.MjData:
-        """Put a (possibly different) scene into slot ``i`` with fresh MjData (reset in place when slot ``i``
-        already holds this scene: ``mj_resetData`` is what a new MjData starts from); returns the data."""
+        """Put a (possibly different) scene into slot ``i`` with MjData in its initial state (``mj_resetData``,
+        what a new MjData starts from): the slot's own when it already holds this scene, else one a slot gave
+        back earlier for this scene's model, else a new one; returns the data."""
         if self.scenes[i] is scene:
             mujoco.mj_resetData(scene.model, self.datas[i])
+            return self.datas[i]
+        # the slot's old MjData is kept for the next env that gets its scene (allocating one costs ~0.6 ms)
+        old = self.scenes[i].model
+        self._spare.setdefault(id(old), (old, []))[1].append(self.datas[i])
+        spare = self._spare.get(id(scene.model), (None, []))[1]
+        if spare:
+            data = spare.pop()
+            mujoco.mj_resetData(scene.model, data)
         else:
-            self.scenes[i] = scene
-            self.datas[i] = mujoco.MjData(scene.model)
-        return self.datas[i]
+            data = mujoco.MjData(scene.model)
+        self.scenes[i], self.datas[i] = scene, data
+        return data
 
     def map(self, fn: Callable[[int], None], ids: Sequence[int] | np.ndarray | None = None) -> None:
         """Run ``fn(i)`` for every env index in ``ids`` (default: all) on the calling thread and the pool,

@@ -53,11 +53,6 @@ class RewardConfig:
         return 2.0 * (sum(w for w, _ in singles) + sum(w for w, _ in self.tips.values()))
 
 
-def _term(cfg: tuple[float, float], err: np.ndarray) -> np.ndarray:
-    w, k = cfg
-    return (w * np.exp(-k * err)).sum(axis=-1)  # sum over the hand axis
-
-
 def reward_terms(
     config: RewardConfig,
     reference: Reference | LiveState,
@@ -73,21 +68,20 @@ def reward_terms(
         d = np.abs(np.asarray(getattr(reference, name)) - np.asarray(getattr(live, name)))
         return d.reshape(d.shape[:2] + (-1,)).mean(-1)  # (N, 2)
 
-    terms = {
-        "wrist_pos": _term(config.wrist_pos, errors["wrist_pos_err"]),
-        "wrist_rot": _term(config.wrist_rot, errors["wrist_rot_err"]),
-        "level1": _term(config.level1, errors["level1_err"]),
-        "level2": _term(config.level2, errors["level2_err"]),
-        "entity_pos": _term(config.entity_pos, errors["entity_pos_err"]),
-        "entity_rot": _term(config.entity_rot, errors["entity_rot_err"]),
-        "wrist_vel": _term(config.wrist_vel, mae("wrist_lin_vel")),
-        "wrist_ang_vel": _term(config.wrist_ang_vel, mae("wrist_ang_vel")),
-        "link_vel": _term(config.link_vel, mae("link_vel")),
-        "entity_vel": _term(config.entity_vel, mae("entity_lin_vel")),
-        "entity_ang_vel": _term(config.entity_ang_vel, mae("entity_ang_vel")),
-        "finger_power": _term(config.finger_power, finger_power),
-        "wrist_power": _term(config.wrist_power, wrist_power),
-    }
+    errs = {
+        "wrist_pos": errors["wrist_pos_err"], "wrist_rot": errors["wrist_rot_err"], "level1": errors["level1_err"],
+        "level2": errors["level2_err"], "entity_pos": errors["entity_pos_err"], "entity_rot": errors["entity_rot_err"],
+        "wrist_vel": mae("wrist_lin_vel"), "wrist_ang_vel": mae("wrist_ang_vel"), "link_vel": mae("link_vel"),
+        "entity_vel": mae("entity_lin_vel"), "entity_ang_vel": mae("entity_ang_vel"), "finger_power": finger_power,
+        "wrist_power": wrist_power,
+    }  # fmt: skip
+    cfgs = [getattr(config, name) for name in errs]
     for k, finger in enumerate(TIP_TERMS):
-        terms[f"tip_{finger}"] = _term(config.tips[finger], errors["tip_err"][..., k])
+        errs[f"tip_{finger}"] = errors["tip_err"][..., k]
+        cfgs.append(config.tips[finger])
+    # every term w·exp(−k·e) summed over the hand axis, all terms in one array pass (elementwise: the same
+    # numbers as term by term)
+    w, k = (np.array(v, dtype=np.float64).reshape(-1, *(1,) * np.ndim(errs["wrist_pos"])) for v in zip(*cfgs))
+    values = (w * np.exp(-k * np.stack([np.asarray(e, dtype=np.float64) for e in errs.values()]))).sum(axis=-1)
+    terms = dict(zip(errs, values))
     return terms

@@ -82,6 +82,12 @@ def read_tables(scene: Scene) -> ReadTables:
     return tables
 
 
+# ReadTables fields stacked over the batch as they are, and the per-geom ones padded to the most geoms (fill)
+_STACKED = ("link_body", "link_root", "joint_qpos", "joint_dof", "actuator", "wrist_qpos", "entity_body",
+            "entity_root", "entity_valid", "entity_mass", "tip_body")  # fmt: skip
+_PADDED = {"tip_geom_owner": -1, "tip_geom_type": -1, "tip_geom_size": 1.0}
+
+
 def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """``np.cross`` of ``(..., 3)`` vectors with the same float operations (bit-identical), without its
     generic-axis overhead."""
@@ -134,10 +140,20 @@ class StateBuffers:
     def set_scene(self, i: int, scene: Scene) -> None:
         t = read_tables(scene)
         dims = (t.nq, t.nv, t.nbody, t.nu, len(t.tip_geoms))
-        if any(d > have for d, have in zip(dims, self._dims)):
+        grown = any(d > have for d, have in zip(dims, self._dims))
+        if grown:
             self._alloc(*(max(d, have) for d, have in zip(dims, self._dims)))
         self._tables[i] = t
-        self.__dict__.pop("_index", None)  # the stacked index tables are rebuilt on next use
+        if grown or "_index" not in self.__dict__:
+            self.__dict__.pop("_index", None)  # the stacked index tables are rebuilt on next use
+        else:  # same padding: only this env's rows change
+            ix = self._index
+            for name in _STACKED:
+                ix[name][i] = getattr(t, name)
+            for name, fill in _PADDED.items():
+                v = getattr(t, name)
+                ix[name][i] = fill
+                ix[name][i, : len(v)] = v
         # a smaller scene leaves stale padding behind: zero this env's rows
         for arr in (self.qpos, self.qvel, self.actuator_force, self.xpos, self.cvel, self.subtree_com, self.geom_xpos):
             arr[i] = 0.0
@@ -157,11 +173,8 @@ class StateBuffers:
                 out[i, : len(v)] = v
             return out
 
-        stack = {name: np.stack([getattr(t, name) for t in tabs]) for name in (
-            "link_body", "link_root", "joint_qpos", "joint_dof", "actuator", "wrist_qpos", "entity_body",
-            "entity_root", "entity_valid", "entity_mass", "tip_body")}  # fmt: skip
-        stack.update(tip_geom_owner=pad("tip_geom_owner", -1), tip_geom_type=pad("tip_geom_type", -1),
-                     tip_geom_size=pad("tip_geom_size", 1.0))  # fmt: skip
+        stack = {name: np.stack([getattr(t, name) for t in tabs]) for name in _STACKED}
+        stack.update({name: pad(name, fill) for name, fill in _PADDED.items()})
         return stack
 
     # ---- capture (one env, any thread) -----------------------------------------------------------
