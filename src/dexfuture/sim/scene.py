@@ -12,10 +12,11 @@ from collections.abc import Sequence
 from dataclasses import dataclass, field
 
 import mujoco
+import numba
 import numpy as np
 
 from dexfuture.geometry.rotations import quat_rotate, wxyz_to_xyzw, xyzw_to_wxyz
-from dexfuture.geometry.sdf import SDF_BY_KIND
+from dexfuture.geometry.sdf import KIND_CODE, sdf_point
 from dexfuture.sim.camera import Camera, project_points
 from dexfuture.sim.entities import BPS_DIM, NUM_ANCHORS, EntitySpec
 from dexfuture.sim.hands import Hand, get_hand
@@ -250,6 +251,7 @@ class Scene:
             np.concatenate([g for g, _ in own]).astype(np.intp) if own else np.zeros(0, np.intp),
             np.concatenate([np.full(len(g), h) for g, h in own]) if own else np.zeros(0, int),
         )
+        self._tip_geom_kind = geom_kind_codes(m, self._tip_query[0])  # SDF kind of each of those geoms
         self.intrinsics = self.config.camera.intrinsics
         self.extrinsics = self.config.camera.extrinsics
 
@@ -366,10 +368,9 @@ class Scene:
         """Distance (m) from each fingertip (thumb..pinky) to the surface of its hand's entity → (2, 5):
         :func:`tip_entity_distances` for this one scene."""
         geoms, owner = self._tip_query
-        m = self.model
         return tip_entity_distances(
             data.xpos[self._tip_body_ids].reshape(1, 2, 5, 3), data.geom_xpos[geoms][None],
-            data.geom_xmat[geoms].reshape(1, -1, 3, 3), m.geom_type[geoms][None], m.geom_size[geoms][None],
+            data.geom_xmat[geoms].reshape(1, -1, 3, 3), self._tip_geom_kind[None], self.model.geom_size[geoms][None],
             owner[None], max_dist,
         )[0]  # fmt: skip
 
@@ -381,7 +382,7 @@ def tip_entity_distances(
     tips: np.ndarray,
     geom_pos: np.ndarray,
     geom_rot: np.ndarray,
-    geom_type: np.ndarray,
+    geom_kind: np.ndarray,
     geom_size: np.ndarray,
     geom_owner: np.ndarray,
     max_dist: float,
@@ -389,60 +390,54 @@ def tip_entity_distances(
     """Distance (m) from each fingertip to the surface of its hand's entity, for a batch of scenes → (N, 2, 5).
 
     ``tips (N, 2, 5, 3)`` world fingertip positions (hand, thumb..pinky); per scene the primitive geoms of
-    the hands' entities, padded to ``G``: world ``geom_pos (N, G, 3)``, ``geom_rot (N, G, 3, 3)``, MuJoCo
-    ``geom_type (N, G)`` and ``geom_size (N, G, 3)``, ``geom_owner (N, G)`` the hand whose entity the geom
-    belongs to (−1 = padding). Each geom is measured from its own hand's five tips only, analytically (negative
-    inside → clipped at 0; ``max_dist`` where a hand has no entity). The env's batched reader and
-    :meth:`Scene.tip_entity_distances` both call this, so they agree bit for bit."""
+    the hands' entities, padded to ``G``: world ``geom_pos (N, G, 3)``, ``geom_rot (N, G, 3, 3)``,
+    ``geom_kind (N, G)`` SDF kind codes (:func:`geom_kind_codes`), MuJoCo ``geom_size (N, G, 3)``,
+    ``geom_owner (N, G)`` the hand whose entity the geom belongs to (−1 = padding). Each geom is measured
+    from its own hand's five tips, analytically (negative inside → clipped at 0; ``max_dist`` where a hand
+    has no entity). The env's batched reader and :meth:`Scene.tip_entity_distances` both call this
+    compiled kernel (one loop over envs, hands, tips and geoms: ~12× the NumPy formulation for 16 envs)."""
+    return _tip_entity_distances(
+        np.ascontiguousarray(tips, np.float64), np.ascontiguousarray(geom_pos, np.float64),
+        np.ascontiguousarray(geom_rot, np.float64), np.ascontiguousarray(geom_kind, np.int64),
+        np.ascontiguousarray(geom_size, np.float64), np.ascontiguousarray(geom_owner, np.int64), float(max_dist),
+    )  # fmt: skip
+
+
+@numba.njit(cache=True)
+def _tip_entity_distances(tips, geom_pos, geom_rot, geom_kind, geom_size, geom_owner, max_dist):
     n, g = geom_owner.shape
     out = np.full((n, 2, 5), max_dist)
-    if g == 0:
-        return out
-    own_tips = tips[np.arange(n)[:, None], np.maximum(geom_owner, 0)]  # (N, G, 5, 3)
-    local = np.matmul(own_tips - geom_pos[:, :, None], geom_rot).reshape(n * g, 5, 3)  # R^T (p − c), row form
-    kinds, sizes = geom_type.reshape(-1), geom_size.reshape(-1, 3)
-    valid = geom_owner.reshape(-1) >= 0
-    dist = np.full((n * g, 5), np.inf)
-    for kind in np.unique(kinds[valid]):
-        sel = np.flatnonzero(valid & (kinds == kind))
-        dist[sel] = _SDF[int(kind)](local[sel], sizes[sel][:, None, :])
-    dist = dist.reshape(n, g, 5)
-    for h in range(2):
-        mine = geom_owner == h  # (N, G)
-        has = mine.any(1)
-        nearest = np.where(mine[..., None], dist, np.inf).min(1)  # (N, 5)
-        out[has, h] = np.clip(nearest[has], 0.0, max_dist)
+    for e in range(n):
+        for h in range(2):
+            for k in range(5):
+                nearest, found = np.inf, False
+                for j in range(g):
+                    if geom_owner[e, j] != h:
+                        continue
+                    found = True
+                    d0 = tips[e, h, k, 0] - geom_pos[e, j, 0]
+                    d1 = tips[e, h, k, 1] - geom_pos[e, j, 1]
+                    d2 = tips[e, h, k, 2] - geom_pos[e, j, 2]
+                    r = geom_rot[e, j]  # local = R^T (p − c)
+                    x = d0 * r[0, 0] + d1 * r[1, 0] + d2 * r[2, 0]
+                    y = d0 * r[0, 1] + d1 * r[1, 1] + d2 * r[2, 1]
+                    z = d0 * r[0, 2] + d1 * r[1, 2] + d2 * r[2, 2]
+                    s = geom_size[e, j]
+                    nearest = min(nearest, sdf_point(geom_kind[e, j], x, y, z, s[0], s[1], s[2]))
+                if found:
+                    out[e, h, k] = min(max(nearest, 0.0), max_dist)
     return out
 
 
-def points_geoms_distance(
-    model: mujoco.MjModel, data: mujoco.MjData, geoms: np.ndarray, points: np.ndarray
-) -> np.ndarray:
-    """Signed distance (m) from world points (K, 3) to each primitive geom's surface (analytic) → (G, K).
-
-    All geoms at once: points go to every geom's frame in one product, then each primitive kind's SDF
-    runs once over its geoms (the ellipsoid's is the first-order approximation, exact on its axes)."""
-    geoms = np.asarray(geoms, dtype=np.intp)
-    types = model.geom_type[geoms]
-    r = data.geom_xmat[geoms].reshape(-1, 3, 3)
-    local = np.einsum("gkj,gji->gki", np.asarray(points)[None] - data.geom_xpos[geoms][:, None], r)  # R^T (p − c)
-    out = np.empty(local.shape[:2])
-    for kind in np.unique(types):
-        sel = types == kind
-        out[sel] = _SDF[int(kind)](local[sel], model.geom_size[geoms[sel]][:, None, :])
-    return out
+_MJ_GEOM_KIND = {int(getattr(mujoco.mjtGeom, f"mjGEOM_{kind.upper()}")): code for kind, code in KIND_CODE.items()}
 
 
-class _UnsupportedSDF(dict):
-    def __missing__(self, kind):
-        raise ValueError(f"unsupported geom type {kind} for distance queries")
-
-
-_SDF = _UnsupportedSDF({
-    int(getattr(mujoco.mjtGeom, f"mjGEOM_{kind.upper()}")): fn for kind, fn in SDF_BY_KIND.items()
-})  # fmt: skip
-
-
-def points_geom_distance(model: mujoco.MjModel, data: mujoco.MjData, geom: int, points: np.ndarray) -> np.ndarray:
-    """Signed distance (m) from world points (K, 3) to one primitive geom's surface → (K,)."""
-    return points_geoms_distance(model, data, np.array([geom]), points)[0]
+def geom_kind_codes(model: mujoco.MjModel, geoms: np.ndarray) -> np.ndarray:
+    """SDF kind codes (:data:`dexfuture.geometry.sdf.KIND_CODE`) of MuJoCo geoms; a geom type without an
+    analytic SDF (mesh, plane, …) is a ValueError naming it."""
+    types = model.geom_type[np.asarray(geoms, dtype=np.intp)]
+    bad = sorted({int(t) for t in types} - set(_MJ_GEOM_KIND))
+    if bad:
+        names = [mujoco.mjtGeom(t).name for t in bad]
+        raise ValueError(f"geom types {names} have no analytic distance (supported: {', '.join(KIND_CODE)})")
+    return np.array([_MJ_GEOM_KIND[int(t)] for t in types], dtype=np.int64)

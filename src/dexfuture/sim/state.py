@@ -16,6 +16,7 @@ from dataclasses import dataclass
 from functools import cached_property
 
 import mujoco
+import numba
 import numpy as np
 
 from dexfuture.sim.physics import MAX_SPEED, take_divergence, weld_forces
@@ -46,7 +47,7 @@ class ReadTables:
     tip_body: np.ndarray  # (2, 5) fingertip bodies, TIP_ORDER
     tip_geoms: np.ndarray  # (G,) geoms of the hands' entities
     tip_geom_owner: np.ndarray  # (G,) hand whose entity the geom belongs to
-    tip_geom_type: np.ndarray  # (G,)
+    tip_geom_kind: np.ndarray  # (G,) SDF kind codes
     tip_geom_size: np.ndarray  # (G, 3)
     only_welds: bool  # the two wrist welds are the model's only equality constraints
     weld_ids: np.ndarray | None  # (2,) equality ids of the wrist welds (impedance drive), else None
@@ -68,7 +69,7 @@ class ReadTables:
             wrist_qpos=scene.wrist_qpos_adr, entity_body=ent_body.astype(np.intp),
             entity_root=m.body_rootid[ent_body], entity_valid=valid, entity_mass=ent_mass,
             tip_body=scene._tip_body_ids.reshape(2, 5), tip_geoms=geoms, tip_geom_owner=owner,
-            tip_geom_type=m.geom_type[geoms], tip_geom_size=m.geom_size[geoms],
+            tip_geom_kind=scene._tip_geom_kind, tip_geom_size=m.geom_size[geoms],
             only_welds=m.neq == 2,
             weld_ids=None if weld is None else np.asarray(weld),
         )  # fmt: skip
@@ -85,17 +86,61 @@ def read_tables(scene: Scene) -> ReadTables:
 # ReadTables fields stacked over the batch as they are, and the per-geom ones padded to the most geoms (fill)
 _STACKED = ("link_body", "link_root", "joint_qpos", "joint_dof", "actuator", "wrist_qpos", "entity_body",
             "entity_root", "entity_valid", "entity_mass", "tip_body")  # fmt: skip
-_PADDED = {"tip_geom_owner": -1, "tip_geom_type": -1, "tip_geom_size": 1.0}
+_PADDED = {"tip_geom_owner": -1, "tip_geom_kind": -1, "tip_geom_size": 1.0}
 
 
-def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """``np.cross`` of ``(..., 3)`` vectors with the same float operations (bit-identical), without its
-    generic-axis overhead."""
-    out = np.empty(np.broadcast_shapes(a.shape, b.shape))
-    out[..., 0] = a[..., 1] * b[..., 2] - a[..., 2] * b[..., 1]
-    out[..., 1] = a[..., 2] * b[..., 0] - a[..., 0] * b[..., 2]
-    out[..., 2] = a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0]
-    return out
+_LIVE_FIELDS = ("wrist_pos", "wrist_quat", "wrist_lin_vel", "wrist_ang_vel", "link_pos", "link_vel", "entity_pos",
+                "entity_quat", "entity_lin_vel", "entity_ang_vel")  # the order _live_state returns them in
+
+
+@numba.njit(cache=True)
+def _live_state(xpos, xquat, cvel, subtree_com, link_body, link_root, entity_body, entity_root, entity_valid):
+    """The :class:`LiveState` fields (:data:`_LIVE_FIELDS` order) from the captured MjData arrays: a point's
+    velocity is ``v + ω × (p − subtree_com[root])`` from ``cvel = [ω, v]``; quaternions wxyz → xyzw; an
+    invalid entity slot gives zeros and the identity."""
+    n, _, n_links = link_body.shape
+    link_pos = np.empty((n, 2, n_links, 3))
+    link_vel = np.empty((n, 2, n_links, 3))
+    link_omega = np.empty((n, 2, 3))
+    wrist_quat = np.empty((n, 2, 4))
+    ent_pos = np.zeros((n, 2, 3))
+    ent_quat = np.zeros((n, 2, 4))
+    ent_lin = np.zeros((n, 2, 3))
+    ent_ang = np.zeros((n, 2, 3))
+    for e in range(n):
+        for h in range(2):
+            for k in range(n_links):
+                b, r = link_body[e, h, k], link_root[e, h, k]
+                p = xpos[e, b]
+                c = cvel[e, b]
+                dx, dy, dz = p[0] - subtree_com[e, r, 0], p[1] - subtree_com[e, r, 1], p[2] - subtree_com[e, r, 2]
+                link_pos[e, h, k] = p
+                link_vel[e, h, k, 0] = c[3] + (c[1] * dz - c[2] * dy)
+                link_vel[e, h, k, 1] = c[4] + (c[2] * dx - c[0] * dz)
+                link_vel[e, h, k, 2] = c[5] + (c[0] * dy - c[1] * dx)
+                if k == 0:
+                    link_omega[e, h] = c[:3]
+                    q = xquat[e, b]
+                    wrist_quat[e, h, :3] = q[1:]
+                    wrist_quat[e, h, 3] = q[0]
+            if not entity_valid[e, h]:
+                ent_quat[e, h, 3] = 1.0
+                continue
+            b, r = entity_body[e, h], entity_root[e, h]
+            p = xpos[e, b]
+            c = cvel[e, b]
+            dx, dy, dz = p[0] - subtree_com[e, r, 0], p[1] - subtree_com[e, r, 1], p[2] - subtree_com[e, r, 2]
+            ent_pos[e, h] = p
+            q = xquat[e, b]
+            ent_quat[e, h, :3] = q[1:]
+            ent_quat[e, h, 3] = q[0]
+            ent_lin[e, h, 0] = c[3] + (c[1] * dz - c[2] * dy)
+            ent_lin[e, h, 1] = c[4] + (c[2] * dx - c[0] * dz)
+            ent_lin[e, h, 2] = c[5] + (c[0] * dy - c[1] * dx)
+            ent_ang[e, h] = c[:3]
+    wrist_pos = link_pos[:, :, 0].copy()
+    wrist_lin = link_vel[:, :, 0].copy()
+    return wrist_pos, wrist_quat, wrist_lin, link_omega, link_pos, link_vel, ent_pos, ent_quat, ent_lin, ent_ang
 
 
 class StateBuffers:
@@ -213,33 +258,13 @@ class StateBuffers:
 
     def live_state(self) -> LiveState:
         """:class:`LiveState` of every env (batch ``(N,)``), equal to ``Scene.read_pose`` + ``read_velocities``
-        gathered per hand."""
+        gathered per hand (bit for bit: the same float operations, in one compiled pass)."""
         ix = self._index
-        link_pos = self._gather(self.xpos, ix["link_body"])  # (N, 2, 28, 3)
-        link_cvel = self._gather(self.cvel, ix["link_body"])
-        omega, lin = link_cvel[..., :3], link_cvel[..., 3:]
-        v = lin + _cross(omega, link_pos - self._gather(self.subtree_com, ix["link_root"]))
-        wrist_quat = self._gather(self.xquat, ix["link_body"][:, :, 0])
-        valid = ix["entity_valid"][..., None]
-        ent_pos = self._gather(self.xpos, ix["entity_body"])
-        ent_quat = self._gather(self.xquat, ix["entity_body"])
-        ent_cvel = self._gather(self.cvel, ix["entity_body"])
-        ent_lin = ent_cvel[..., 3:] + _cross(
-            ent_cvel[..., :3], ent_pos - self._gather(self.subtree_com, ix["entity_root"])
-        )
-        identity = np.array([0.0, 0.0, 0.0, 1.0])
-        return LiveState.trusted(
-            wrist_pos=link_pos[:, :, 0].copy(),
-            wrist_quat=np.concatenate([wrist_quat[..., 1:4], wrist_quat[..., 0:1]], -1),
-            wrist_lin_vel=v[:, :, 0].copy(),
-            wrist_ang_vel=omega[:, :, 0].copy(),
-            link_pos=link_pos,
-            link_vel=v,
-            entity_pos=np.where(valid, ent_pos, 0.0),
-            entity_quat=np.where(valid, np.concatenate([ent_quat[..., 1:4], ent_quat[..., 0:1]], -1), identity),
-            entity_lin_vel=np.where(valid, ent_lin, 0.0),
-            entity_ang_vel=np.where(valid, ent_cvel[..., :3], 0.0),
-        )
+        fields = _live_state(
+            self.xpos, self.xquat, self.cvel, self.subtree_com, ix["link_body"], ix["link_root"],
+            ix["entity_body"], ix["entity_root"], ix["entity_valid"],
+        )  # fmt: skip
+        return LiveState.trusted(**dict(zip(_LIVE_FIELDS, fields)))
 
     def joint_pos(self) -> np.ndarray:
         """``(N, 2, 22)`` rad."""
@@ -273,6 +298,6 @@ class StateBuffers:
         (:func:`dexfuture.sim.scene.tip_entity_distances`, as :meth:`Scene.tip_entity_distances`)."""
         ix = self._index
         return tip_entity_distances(
-            self._gather(self.xpos, ix["tip_body"]), self.geom_xpos, self.geom_xmat, ix["tip_geom_type"],
+            self._gather(self.xpos, ix["tip_body"]), self.geom_xpos, self.geom_xmat, ix["tip_geom_kind"],
             ix["tip_geom_size"], ix["tip_geom_owner"], max_dist,
         )  # fmt: skip
