@@ -24,13 +24,14 @@ not exposed per frame).
 
 from __future__ import annotations
 
+import math
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass, replace
 from typing import TYPE_CHECKING, Any
 
+import numba
 import numpy as np
 
-from dexfuture.geometry.rotations import quat_angle, quat_conj, quat_mul, quat_normalize
 from dexfuture.spec.hands import TIP_ORDER
 from dexfuture.targets import LiveState, Reference
 
@@ -59,36 +60,30 @@ ERROR_SHAPES: dict[str, tuple[int, ...]] = {
 }
 
 
-def _rot_err(q_ref: np.ndarray, q_cur: np.ndarray) -> np.ndarray:
-    """Geodesic angle (rad, [0, π]) between orientations; via the relative quaternion, which stays
-    accurate near zero (``arccos`` of the dot product does not)."""
-    return quat_angle(quat_mul(quat_normalize(q_cur), quat_conj(quat_normalize(q_ref))))
+_LINK_GROUPS: dict[tuple[int, int], tuple[tuple, tuple[np.ndarray, ...]]] = {}
+_GROUPS = ("tip", "level1", "level2", "non_tip")
 
 
-def _norm3(d: np.ndarray) -> np.ndarray:
-    """``np.linalg.norm(d, axis=-1)`` of ``(..., 3)`` vectors, the same float operations (bit-identical)
-    without its per-call overhead (this runs several times per env step)."""
-    return np.sqrt(d[..., 0] * d[..., 0] + d[..., 1] * d[..., 1] + d[..., 2] * d[..., 2])
-
-
-_LINK_GROUPS: dict[tuple[int, int], tuple[tuple, dict[str, np.ndarray]]] = {}
-
-
-def _link_groups(hands: Sequence[Hand]) -> dict[str, np.ndarray]:
-    """``{group: (2, K) link indices}`` of both hands (tips in TIP_ORDER, level-1, level-2, non-tip links)."""
+def _link_groups(hands: Sequence[Hand]) -> tuple[np.ndarray, ...]:
+    """``(2, K)`` link indices of both hands per group of :data:`_GROUPS` (tips in TIP_ORDER, level-1, level-2,
+    non-tip links)."""
     key = (id(hands[0]), id(hands[1]))
     if key not in _LINK_GROUPS:
-        groups = {
-            "tip": [h.tip_indices for h in hands], "level1": [h.level1_links for h in hands],
-            "level2": [h.level2_links for h in hands], "non_tip": [h.non_tip_links for h in hands],
-        }  # fmt: skip
-        for name, per_hand in groups.items():
+        groups = ([h.tip_indices for h in hands], [h.level1_links for h in hands],
+                  [h.level2_links for h in hands], [h.non_tip_links for h in hands])  # fmt: skip
+        for name, per_hand in zip(_GROUPS, groups):
             if len(per_hand[0]) != len(per_hand[1]):
                 raise ValueError(f"tracking_errors: the two hands' {name} link groups differ in size")
-        _LINK_GROUPS[key] = (tuple(hands), {k: np.array(v, dtype=np.intp) for k, v in groups.items()})
+        _LINK_GROUPS[key] = (tuple(hands), tuple(np.array(g, dtype=np.int64) for g in groups))
     return _LINK_GROUPS[key][1]
 
 
+def _flat(arr, batch: tuple[int, ...], trail: tuple[int, ...]) -> np.ndarray:
+    """``arr (..., *trail)`` broadcast to ``batch`` and flattened to ``(M, *trail)`` float64, contiguous."""
+    a = np.asarray(arr, np.float64)
+    if a.shape != batch + trail:
+        a = np.broadcast_to(a, batch + trail)
+    return np.ascontiguousarray(a.reshape((-1, *trail)))
 
 
 def tracking_errors(reference: Reference | LiveState, live: LiveState, hands: Sequence[Hand]) -> dict:
@@ -109,38 +104,80 @@ def tracking_errors(reference: Reference | LiveState, live: LiveState, hands: Se
         - ``wrist_pos_err (..., 2)``, ``wrist_rot_err (..., 2)``
         - ``level1_err (..., 2)``, ``level2_err (..., 2)``, ``non_tip_err (..., 2)``: mean link error
           over each hand's level-1 links, level-2 links and non-tip links (1..27 minus the tips)
+
+    Rotation errors are the angle of the relative quaternion (accurate near zero, unlike ``arccos`` of the
+    dot product). Computed in one compiled pass over the flattened batch (this runs every env step).
     """
     if len(hands) != 2:
         raise ValueError(f"hands must be (right, left), got {len(hands)}")
-    f8 = np.float64
     groups = _link_groups(hands)
-    link_err = _norm3(np.asarray(reference.link_pos, dtype=f8) - np.asarray(live.link_pos, dtype=f8))
+    batch = np.broadcast_shapes(np.shape(reference.wrist_pos)[:-2], np.shape(live.wrist_pos)[:-2])
+    n_links = np.shape(live.link_pos)[-2]
+    args = []
+    for name, trail in (("link_pos", (2, n_links, 3)), ("wrist_pos", (2, 3)), ("wrist_quat", (2, 4)),
+                        ("entity_pos", (2, 3)), ("entity_quat", (2, 4))):  # fmt: skip
+        args += [_flat(getattr(reference, name), batch, trail), _flat(getattr(live, name), batch, trail)]
+    link_err, entity_pos, wrist_pos, level1, level2, non_tip, rot_sin, rot_cos = _tracking_errors(*args, *groups[1:])
+    rot = 2.0 * np.arctan2(rot_sin, rot_cos)  # NumPy's arctan2 (its SIMD one differs from libm's in the last bit)
+    link_err = link_err.reshape(batch + link_err.shape[1:])
+    tips = groups[0]  # gathered per hand and stacked, the layout whose reductions the episode metrics sum in
+    errors = {"link_err": link_err, "tip_err": np.stack([link_err[..., h, tips[h]] for h in range(2)], axis=-2)}
+    for name, arr in (("entity_pos_err", entity_pos), ("entity_rot_err", rot[1]), ("wrist_pos_err", wrist_pos),
+                      ("wrist_rot_err", rot[0]), ("level1_err", level1), ("level2_err", level2),
+                      ("non_tip_err", non_tip)):  # fmt: skip
+        errors[name] = arr.reshape(batch + (2,))
+    return errors
 
-    # each hand gathered on its own and stacked, as always: the layout fixes the order later reductions sum in
-    def group(name: str) -> np.ndarray:  # (..., 2, K)
-        idx = groups[name]
-        return np.stack([link_err[..., h, idx[h]] for h in range(2)], axis=-2)
 
-    def group_mean(name: str) -> np.ndarray:  # (..., 2)
-        idx = groups[name]
-        return np.stack([link_err[..., h, idx[h]].mean(-1) for h in range(2)], axis=-1)
+@numba.njit(cache=True)
+def _dist3(a, b) -> float:
+    d0, d1, d2 = a[0] - b[0], a[1] - b[1], a[2] - b[2]
+    return math.sqrt(d0 * d0 + d1 * d1 + d2 * d2)
 
-    # the wrist and the entity orientations in one pass: hand axis [wrist r, wrist l, entity r, entity l]
-    rot = _rot_err(
-        np.concatenate([np.asarray(reference.wrist_quat), np.asarray(reference.entity_quat)], axis=-2),
-        np.concatenate([np.asarray(live.wrist_quat), np.asarray(live.entity_quat)], axis=-2),
-    )
-    return {
-        "entity_pos_err": _norm3(np.asarray(reference.entity_pos, dtype=f8) - np.asarray(live.entity_pos, dtype=f8)),
-        "entity_rot_err": rot[..., 2:],
-        "tip_err": group("tip"),
-        "link_err": link_err,
-        "wrist_pos_err": _norm3(np.asarray(reference.wrist_pos, dtype=f8) - np.asarray(live.wrist_pos, dtype=f8)),
-        "wrist_rot_err": rot[..., :2],
-        "level1_err": group_mean("level1"),
-        "level2_err": group_mean("level2"),
-        "non_tip_err": group_mean("non_tip"),
-    }
+
+@numba.njit(cache=True)
+def _unit_quat(q):
+    n = max(math.sqrt(q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3]), 1e-12)
+    return q[0] / n, q[1] / n, q[2] / n, q[3] / n
+
+
+@numba.njit(cache=True)
+def _rot_half_angle(q_ref, q_cur):
+    """``(|xyz|, |w|)`` of ``q_cur ⊗ q_ref⁻¹`` (xyzw, both normalised first, the product normalised too): the
+    rotation angle between them is ``2·atan2`` of the pair."""
+    ax, ay, az, aw = _unit_quat(q_cur)
+    bx, by, bz, bw = _unit_quat(q_ref)
+    bx, by, bz = -bx, -by, -bz
+    x = aw * bx + ax * bw + ay * bz - az * by
+    y = aw * by - ax * bz + ay * bw + az * bx
+    z = aw * bz + ax * by - ay * bx + az * bw
+    w = aw * bw - ax * bx - ay * by - az * bz
+    x, y, z, w = _unit_quat(np.array([x, y, z, w]))
+    return math.sqrt(x * x + y * y + z * z), abs(w)
+
+
+@numba.njit(cache=True)
+def _tracking_errors(r_link, c_link, r_wpos, c_wpos, r_wquat, c_wquat, r_epos, c_epos, r_equat, c_equat,
+                     level1, level2, non_tip):  # fmt: skip
+    m, _, n_links, _ = c_link.shape
+    link_err = np.empty((m, 2, n_links))
+    per_hand = np.empty((5, m, 2))  # entity pos, wrist pos, level-1, level-2, non-tip means
+    rot_sin = np.empty((2, m, 2))  # [wrist, entity] rotation: |xyz| and |w| of the relative quaternion
+    rot_cos = np.empty((2, m, 2))
+    for i in range(m):
+        for h in range(2):
+            for k in range(n_links):
+                link_err[i, h, k] = _dist3(r_link[i, h, k], c_link[i, h, k])
+            per_hand[0, i, h] = _dist3(r_epos[i, h], c_epos[i, h])
+            per_hand[1, i, h] = _dist3(r_wpos[i, h], c_wpos[i, h])
+            rot_sin[0, i, h], rot_cos[0, i, h] = _rot_half_angle(r_wquat[i, h], c_wquat[i, h])
+            rot_sin[1, i, h], rot_cos[1, i, h] = _rot_half_angle(r_equat[i, h], c_equat[i, h])
+            for out, group in ((2, level1), (3, level2), (4, non_tip)):
+                acc = 0.0
+                for j in range(group.shape[1]):
+                    acc += link_err[i, h, group[h, j]]
+                per_hand[out, i, h] = acc / group.shape[1]
+    return link_err, per_hand[0], per_hand[1], per_hand[2], per_hand[3], per_hand[4], rot_sin, rot_cos
 
 
 @dataclass(frozen=True)
