@@ -130,9 +130,8 @@ def join_target(blocks: Mapping[str, np.ndarray], dtype: Any = np.float32) -> np
     missing = [n for n, _ in TARGET_FIELDS if n not in blocks]
     if missing:
         raise KeyError(f"join_target: missing blocks {missing}")
-    batch = np.broadcast_shapes(
-        *(np.shape(blocks[n])[: np.ndim(blocks[n]) - 1 - len(TARGET_FIELD_SHAPES[n])] for n in TARGET_OFFSETS)
-    )
+    leading = {np.shape(blocks[n])[: np.ndim(blocks[n]) - 1 - len(TARGET_FIELD_SHAPES[n])] for n in TARGET_OFFSETS}
+    batch = leading.pop() if len(leading) == 1 else np.broadcast_shapes(*leading)
     out = np.empty(batch + (NUM_HANDS, HAND_TARGET_DIM), dtype=dtype)
     for name, dim in TARGET_FIELDS:  # each block written (broadcast, cast) into its slice of the output
         arr = np.asarray(blocks[name], dtype=np.float64)

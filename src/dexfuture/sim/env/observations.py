@@ -17,12 +17,17 @@ from dexfuture.targets import LiveState, Reference, TargetBuilder
 
 
 def _assemble(layout: HandLayout, fields: dict[str, np.ndarray]) -> np.ndarray:
-    """``{field: (N, 2, dim)}`` → ``(N, 2 · hand_dim)`` in the layout's order (every field required)."""
+    """``{field: (N, 2, dim)}`` → ``(N, 2 · hand_dim)`` float32 in the layout's order (every field required),
+    each field cast into its slice of the output."""
     missing = [name for name, _ in layout.fields if name not in fields]
     if missing:
         raise KeyError(f"{layout.name} observation: fields {missing} not computed")
-    out = np.concatenate([fields[name] for name, _ in layout.fields], axis=-1)
-    return out.reshape(out.shape[0], -1)
+    n = len(next(iter(fields.values())))
+    out = np.empty((n, 2, layout.hand_dim), np.float32)
+    for name, dim in layout.fields:
+        off = layout.offsets[name]
+        out[:, :, off : off + dim] = fields[name]
+    return out.reshape(n, -1)
 
 
 class ObservationBuilder:
@@ -71,5 +76,6 @@ class ObservationBuilder:
             target = self.builder.build_current(live, entity_bps)
         else:
             target = self.builder.build(reference, live, entity_bps)
-        obs = {"proprio": proprio, "target": target, "privileged": privileged}
-        return {k: np.nan_to_num(v.astype(np.float32), nan=0.0, posinf=0.0, neginf=0.0) for k, v in obs.items()}
+        obs = {"proprio": proprio, "target": target, "privileged": privileged}  # fresh float32 arrays: cleaned in place
+        return {k: np.nan_to_num(v.astype(np.float32, copy=False), copy=False, nan=0.0, posinf=0.0, neginf=0.0)
+                for k, v in obs.items()}  # fmt: skip
