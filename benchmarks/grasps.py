@@ -17,8 +17,8 @@ with :class:`dexfuture.sim.contacts.ContactReader`:
 - **policy** (``--policy SPEC``, repeatable or comma-separated; a spec as ``dexfuture eval policy --ckpt``
   takes: ``bundled:NAME``, a policy, checkpoint or run folder): the policy's deterministic rollout from
   frame 0 in the tracking env it trained with, test-mode failure rule
-  (:func:`dexfuture.eval.rollout.evaluate_policy`); every step is read but each episode's last, which the
-  env has already replaced by its next episode when ``step`` returns (the floor's tables include it).
+  (:func:`dexfuture.eval.rollout.evaluate_policy`); every step is read, each episode's last included (the
+  observer runs right after the physics, before the env resets a finished env).
 
 Per state: the deepest hand–entity penetration (mm; palm and fingers, both hands), and for each hand
 that the demo says holds its entity at that frame, the summed normal force on it (N) and that force
@@ -418,8 +418,8 @@ def main() -> None:
     for spec, run in policies.items():
         ckpt = run["ckpt"]
         print()
-        title = (f"through policy {spec} episodes ({ckpt.path}, target={ckpt.target}; every step but each "
-                 f"episode's last; {run['seconds']:.0f} s)")  # fmt: skip
+        title = (f"through policy {spec} episodes ({ckpt.path}, target={ckpt.target}; every step; "
+                 f"{run['seconds']:.0f} s)")  # fmt: skip
         print(table(title, run["samples"], success_by_task(run["rows"])))
     if not args.no_floor:
         print()

@@ -1,6 +1,6 @@
-"""The per-step observer of :func:`evaluate_policy`: it sees every step of each evaluation episode but the
-last (the env resets a finished env's physics inside ``step``), and reading the state, contacts included,
-leaves the metrics rows bit-identical."""
+"""The per-step observer of :func:`evaluate_policy`: it sees every step of each evaluation episode, the last
+included (it runs right after the physics, before the env resets a finished env), and reading the state,
+contacts included, leaves the metrics rows bit-identical."""
 
 from __future__ import annotations
 
@@ -44,7 +44,7 @@ def _evaluate(episodes, observe=None) -> list[dict]:
     )  # fmt: skip
 
 
-def test_observer_sees_every_step_but_the_last_and_changes_nothing(episodes):
+def test_observer_sees_every_step_and_changes_nothing(episodes):
     plain = _evaluate(episodes)
     seen: dict[int, list[int]] = {}
     readers: dict[int, ContactReader] = {}
@@ -61,5 +61,5 @@ def test_observer_sees_every_step_but_the_last_and_changes_nothing(episodes):
     np.testing.assert_equal(observed, plain)  # bit-identical rows (NaN == NaN)
     assert len(plain) == len(episodes)
     for row in plain:
-        assert seen[row["episode"]] == list(range(1, row["steps"])), row
+        assert seen[row["episode"]] == list(range(1, row["steps"] + 1)), row
     assert np.all(np.isfinite(depth))

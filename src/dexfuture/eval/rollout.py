@@ -53,10 +53,9 @@ def evaluate_policy(
     env's ``MjData`` with the state, contacts and constraint forces of that step (read it, never write it;
     the rows are then the same as without an observer). Benchmarks read grasps there.
 
-    The last step of an episode is not observed: :meth:`TrackingEnv.step` puts a finished env's next
-    episode (reset and settled) into its physics before it returns, so an episode of ``steps`` steps from
-    frame 0 is observed at frames 1 … ``steps`` − 1. (:func:`dexfuture.eval.floor.replay_pd`'s observer
-    also sees the failing or last step.)
+    It runs right after each step's physics (:attr:`TrackingEnv.after_physics`), before the env resets a
+    finished env, so an episode of ``steps`` steps from frame 0 is observed at frames 1 … ``steps``, its
+    failing or last step included (as :func:`dexfuture.eval.floor.replay_pd`'s observer).
     """
     by_task: dict[str, list[EpisodeData]] = {}
     for ep in episodes:
@@ -86,6 +85,12 @@ def evaluate_policy(
 
             renderers = {i: EgoRenderer(env.sim.scenes[i].model) for i in frames}
         active = np.ones(len(group), bool)
+        if observe is not None:  # every env still in its evaluation episode, after each step's physics
+            def after_physics(e: TrackingEnv, active=active, group=group) -> None:  # (active changes in place)
+                for i in np.flatnonzero(active):
+                    observe(int(i), group[i], int(e.frame[i]), e.sim.scenes[i], e.sim.datas[i])
+
+            env.after_physics = after_physics
         while active.any():
             with torch.no_grad():
                 action = policy.act({k: torch.from_numpy(v) for k, v in obs.items()}, deterministic=True).numpy()
@@ -95,9 +100,6 @@ def evaluate_policy(
             obs, _, term, trunc, info = env.step(action)
             done += info["episodes"]
             ended = term | trunc
-            if observe is not None:  # a finished env already holds its next episode: skip it
-                for i in np.flatnonzero(active & ~ended):
-                    observe(int(i), group[i], int(env.frame[i]), env.sim.scenes[i], env.sim.datas[i])
             for row_i in np.flatnonzero(ended & active):
                 active[row_i] = False
         # rows come in completion order; match them back to episodes

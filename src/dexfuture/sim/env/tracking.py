@@ -24,7 +24,7 @@ target source gets a :class:`~dexfuture.target_source.TargetView`, never the env
 from __future__ import annotations
 
 from collections import OrderedDict
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import replace
 
 import mujoco
@@ -93,6 +93,9 @@ class TrackingEnv:
         self._history: LiveState | None = None  # (N, K + 1) live states, oldest first (when the source asks)
         self._rgb: np.ndarray | None = None  # (N, K + 1, H, W, 3) egocentric frames (when the source asks)
         self._renderers: OrderedDict[int, object] = OrderedDict()
+        # called with the env right after each step's physics (``frame`` already advanced), before rewards,
+        # metrics and resets: a reader of ``sim.datas`` there sees the last step of an ending episode too
+        self.after_physics: Callable[[TrackingEnv], None] | None = None
         self.tasks = self.sampler.tasks
         t_max = int(self.bank.lengths.max())  # simulated tool/object poses of each step of the running episodes
         self._entity_pos_track = np.zeros((n, t_max, 2, 3))
@@ -257,6 +260,8 @@ class TrackingEnv:
             d.qvel[:] = 0.0
             sync_kinematics(self.sim.scenes[i].model, d)
             self.state.capture(int(i), d)
+        if self.after_physics is not None:  # before any episode ends: its last state is still in the physics
+            self.after_physics(self)
         live = self.state.live_state()
         rows_n = np.arange(n)
         self._entity_pos_track[rows_n, self.steps - 1] = live.entity_pos
