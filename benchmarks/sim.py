@@ -69,8 +69,8 @@ def main() -> None:
     ap.add_argument("--seconds", type=float, default=3.0)
     ap.add_argument("--task", default="cut_bread")
     ap.add_argument("--steps", type=int, default=300, help="control steps of the tracking-env comparison")
-    ap.add_argument("--repeats", type=int, default=3,
-                    help="timed runs of the env and of the bare physics (the fastest counts)")
+    ap.add_argument("--repeats", type=int, default=5,
+                    help="timed runs of the env, each followed by one of the bare physics")
     args = ap.parse_args()
     print(f"cores: {os.cpu_count()}  mujoco {mujoco.__version__}  task {args.task}")
 
@@ -147,8 +147,7 @@ def main() -> None:
             for _ in range(steps):
                 env.step(zero)
             env.sim.step = sim_step
-            # pass 2 (timed, --repeats times, alternating with the bare runs; the fastest of each counts, the
-            # least disturbed by other work on a shared machine): the same episodes again from the same start
+            # pass 2 (timed, --repeats times, alternating with the bare runs): the same episodes again from the start
             # (the env resumes bit-identically), then the same control-step physics from exactly the recorded
             # states with BatchedSim.step alone (the state writes not timed; the env's reset settling is env
             # work and not in it)
@@ -170,9 +169,12 @@ def main() -> None:
                 bare_s.append(bare)
             tracking_sps = steps * args.envs / min(env_s)
             bare_sps = steps * args.envs / min(bare_s)
+            # each env run against the bare run right after it (both slowed alike by other load), median
+            ratio = float(np.median(np.array(env_s) / np.array(bare_s)))
             print(f"tracking env ({mode} wrist, {label}): {tracking_sps:,.0f} control steps/s for {args.envs} envs; "
-                  f"bare batched physics of the same states {bare_sps:,.0f}/s on {env.sim.num_threads} threads; "
-                  f"ratio {bare_sps / tracking_sps:.2f} (fastest of {args.repeats} runs each; {resets} resets)"
+                  f"bare batched physics of the same states {bare_sps:,.0f}/s on {env.sim.num_threads} threads "
+                  f"(fastest of {args.repeats} runs each); ratio {ratio:.2f} (median over the runs, range "
+                  f"{min(np.array(env_s) / bare_s):.2f}-{max(np.array(env_s) / bare_s):.2f}; {resets} resets)"
                   )  # fmt: skip
             env.close()
 
