@@ -69,8 +69,8 @@ def main() -> None:
     ap.add_argument("--seconds", type=float, default=3.0)
     ap.add_argument("--task", default="cut_bread")
     ap.add_argument("--steps", type=int, default=300, help="control steps of the tracking-env comparison")
-    ap.add_argument("--repeats", type=int, default=5,
-                    help="timed runs of the env, each followed by one of the bare physics")
+    ap.add_argument("--repeats", type=int, default=3, help="timed runs of the env and of the bare physics")
+    ap.add_argument("--chunk", type=int, default=25, help="env steps timed before each bare twin")
     args = ap.parse_args()
     print(f"cores: {os.cpu_count()}  mujoco {mujoco.__version__}  task {args.task}")
 
@@ -147,34 +147,41 @@ def main() -> None:
             for _ in range(steps):
                 env.step(zero)
             env.sim.step = sim_step
-            # pass 2 (timed, --repeats times, alternating with the bare runs): the same episodes again from the start
-            # (the env resumes bit-identically), then the same control-step physics from exactly the recorded
-            # states with BatchedSim.step alone (the state writes not timed; the env's reset settling is env
-            # work and not in it)
-            env_s, bare_s = [], []
+            # pass 2 (timed, --repeats times): the same episodes again from the start (the env resumes
+            # bit-identically), in chunks of --chunk steps, each followed by the same control-step physics from
+            # exactly the recorded states with BatchedSim.step alone (state writes untimed; the env's reset
+            # settling is env work and not in it); then the env is put back where its chunk ended. Pairing each
+            # chunk with its bare twin a moment later keeps the ratio honest on a machine whose speed drifts.
+            env_s, bare_s, pair_ratio = [], [], []
             for _ in range(args.repeats):
                 env.set_state(start)
-                resets = 0
-                t0 = time.perf_counter()
-                for _ in range(steps):
-                    _, _, term, trunc, _ = env.step(zero)
-                    resets += int(np.sum(term | trunc))
-                env_s.append(time.perf_counter() - t0)
-                bare = 0.0
-                for scenes, states, fingers, wrist in recorded:
-                    _restore(env.sim, scenes, states)
+                resets, t_env, t_bare = 0, 0.0, 0.0
+                for c0 in range(0, steps, args.chunk):
+                    chunk = recorded[c0 : c0 + args.chunk]
                     t0 = time.perf_counter()
-                    sim_step(fingers, **wrist)
-                    bare += time.perf_counter() - t0
-                bare_s.append(bare)
+                    for _ in chunk:
+                        _, _, term, trunc, _ = env.step(zero)
+                        resets += int(np.sum(term | trunc))
+                    dt_env = time.perf_counter() - t0
+                    resume = env.get_state()
+                    dt_bare = 0.0
+                    for scenes, states, fingers, wrist in chunk:
+                        _restore(env.sim, scenes, states)
+                        t0 = time.perf_counter()
+                        sim_step(fingers, **wrist)
+                        dt_bare += time.perf_counter() - t0
+                    env.set_state(resume)
+                    t_env, t_bare = t_env + dt_env, t_bare + dt_bare
+                    pair_ratio.append(dt_env / dt_bare)
+                env_s.append(t_env)
+                bare_s.append(t_bare)
             tracking_sps = steps * args.envs / min(env_s)
             bare_sps = steps * args.envs / min(bare_s)
-            # each env run against the bare run right after it (both slowed alike by other load), median
-            ratio = float(np.median(np.array(env_s) / np.array(bare_s)))
+            q1, ratio, q3 = np.percentile(pair_ratio, [25, 50, 75])
             print(f"tracking env ({mode} wrist, {label}): {tracking_sps:,.0f} control steps/s for {args.envs} envs; "
                   f"bare batched physics of the same states {bare_sps:,.0f}/s on {env.sim.num_threads} threads "
-                  f"(fastest of {args.repeats} runs each); ratio {ratio:.2f} (median over the runs, range "
-                  f"{min(np.array(env_s) / bare_s):.2f}-{max(np.array(env_s) / bare_s):.2f}; {resets} resets)"
+                  f"(fastest of {args.repeats} runs each); ratio {ratio:.2f} (median of {len(pair_ratio)} "
+                  f"{args.chunk}-step pairs, quartiles {q1:.2f}-{q3:.2f}; {resets} resets per run)"
                   )  # fmt: skip
             env.close()
 
