@@ -235,6 +235,13 @@ class DemoScript:
             task=self.task, seed=self.seed, fps=self.fps,
             wrist_pos=wrist_pos, wrist_quat=wrist_quat, joint_pos=joints,
             entity_pos=ent_pos, entity_quat=ent_quat, phase=phase, attached=attached,
-            params={**self.params, "grasp_contacts": {  # which fingers each hand's grasp closed onto its entity
-                h: dict(g.result.contacts) for h, g in enumerate(self.grasps) if g is not None}},
+            params={
+                **self.params,
+                "grasp_contacts": {  # which fingers each hand's grasp closed onto its entity
+                    h: dict(g.result.contacts) for h, g in enumerate(self.grasps) if g is not None},
+                "grasp_press": {  # the holding press each hand plans: total and unbalanced force, N
+                    h: {"planned_n": float(g.press.contact_forces.sum()), "net_n": g.press.net_force_n,
+                        "weight_n": g.press.weight_n, "supported": g.press.supported}
+                    for h, g in enumerate(self.grasps) if g is not None},
+            },
         )  # fmt: skip
