@@ -98,3 +98,18 @@ def test_a_smaller_scene_replacing_a_larger_one_leaves_no_stale_padding():
         np.testing.assert_array_equal(getattr(live, name)[0], getattr(one, name), err_msg=name)
     np.testing.assert_array_equal(buffers.tip_entity_distances()[0], small.tip_entity_distances(d2, max_dist=0.2))
     assert buffers.unstable().tolist() == [False]
+
+
+def test_replace_reuses_freed_mjdata_and_keeps_at_most_one_spare_per_slot():
+    scenes = [make_demo(task, 0, scene_config(64))[0] for task in registered_tasks()[:4]]
+    sim = BatchedSim(scenes[:2], num_threads=1)
+    first = sim.datas[0]
+    mujoco.mj_step(scenes[0].model, first)
+    sim.replace(0, scenes[2])  # slot 0's data is kept for scene 0's model
+    assert sim.datas[0] is not first
+    data = sim.replace(1, scenes[0])  # ... and handed to the next slot that gets scene 0, reset
+    assert data is first and sim.datas[1] is first and data.time == 0.0 and not data.qvel.any()
+    for k in range(8):  # churn through the scenes: the pool never holds more than one spare per slot
+        sim.replace(k % 2, scenes[k % 4])
+        assert sum(len(v) for _, v in sim._spare.values()) <= len(sim.scenes)
+    sim.close()

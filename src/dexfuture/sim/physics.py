@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import itertools
 import os
+from collections import OrderedDict
 from collections.abc import Callable, Mapping, Sequence
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
@@ -316,7 +317,7 @@ class BatchedSim:
         self.substeps = self.scenes[0].config.physics_substeps
         self.num_threads = num_threads or min(len(self.scenes), os.cpu_count() or 1)
         self._pool = ThreadPoolExecutor(self.num_threads - 1) if self.num_threads > 1 else None
-        self._spare: dict[int, tuple] = {}  # id(model) → (model, [MjData no slot uses now])
+        self._spare: OrderedDict[int, tuple] = OrderedDict()  # id(model) → (model, [MjData no slot uses now])
 
     def __len__(self) -> int:
         return len(self.scenes)
@@ -328,15 +329,24 @@ class BatchedSim:
         if self.scenes[i] is scene:
             mujoco.mj_resetData(scene.model, self.datas[i])
             return self.datas[i]
-        # the slot's old MjData is kept for the next env that gets its scene (allocating one costs ~0.6 ms)
+        # the slot's old MjData is kept for the next env that gets its scene (allocating one costs ~0.6 ms);
+        # at most one spare per slot is kept, the longest unused dropped (each reserves a ~18 MB arena)
         old = self.scenes[i].model
         self._spare.setdefault(id(old), (old, []))[1].append(self.datas[i])
+        self._spare.move_to_end(id(old))
         spare = self._spare.get(id(scene.model), (None, []))[1]
         if spare:
             data = spare.pop()
+            if not spare:
+                del self._spare[id(scene.model)]
             mujoco.mj_resetData(scene.model, data)
         else:
             data = mujoco.MjData(scene.model)
+        while sum(len(v) for _, v in self._spare.values()) > len(self.scenes):
+            key, (_, datas) = next(iter(self._spare.items()))
+            datas.pop(0)
+            if not datas:
+                del self._spare[key]
         self.scenes[i], self.datas[i] = scene, data
         return data
 
