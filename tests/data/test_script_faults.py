@@ -27,17 +27,20 @@ def _floor(task: str, seed: int, observe):
     return row, demo
 
 
-def test_shear_paper_sheet_stays_in_the_edge_grip():
-    """The sheet is clamped by the thumb pad near the edge against fingertips further in (measured 1.2 mm
-    after 8 floor steps on seed 0; the thumb 6–11 mm off the face let it pivot out by 4–6 cm)."""
+@pytest.mark.parametrize("seed", [0, 2, 3, 5, 7])
+def test_shear_paper_sheet_stays_in_the_tray_grip(seed):
+    """The sheet lies on the palm-up fingers, clamped by the thumb near the edge (``tray_grasp``): after
+    the reset settling and 8 floor steps it is 0.0–1.1 mm off its reference on these seeds (seeds 0–23:
+    at most 2.3 mm). With the edge grasp it pivoted out of the grip during the settling on seeds 2, 3,
+    5 and 7 (7–38 mm, then 37–63 mm by step 8)."""
     off = {}
 
     def observe(t, scene, demo, frames, data):
         if t == 8:
             off["m"] = float(np.linalg.norm(data.xpos[scene.entity_body_ids[1]] - frames["entity_pos"][8, 1]))
 
-    _floor("shear_paper", 0, observe)
-    assert off["m"] < 0.01, off
+    _floor("shear_paper", seed, observe)
+    assert off["m"] < 0.005, off
 
 
 @pytest.mark.parametrize("seed", [0, 1])

@@ -7,7 +7,7 @@ import mujoco
 import numpy as np
 
 from dexfuture.data.demos.base import PHASES
-from dexfuture.data.demos.grasp import close_fingers
+from dexfuture.data.demos.grasp import FINGERS, FLEX_SUFFIX, close_fingers
 from dexfuture.data.demos.script import DemoScript, Pose
 from dexfuture.data.demos.tasks.common import LEFT, preshape, uniform
 from dexfuture.geometry.rotations import mat_to_quat, quat_rotate
@@ -315,6 +315,7 @@ def pinch_grasp(s: DemoScript, plate: EntitySpec, rng: np.random.Generator, hand
 # thumb pre-shapes tried by _opposed_thumb: CMC (1x, 1y) and MCP abduction (2y) angles, rad
 _THUMB_GRID = {"thumb1x": np.linspace(-0.6, 0.7, 6), "thumb1y": np.linspace(-0.5, 0.6, 5), "thumb2y": (-0.3, 0.0, 0.3)}
 _PAD_TOUCH = 0.0015  # m: the thumb's distal phalanx this close to the face touches it
+_RIM_CLEAR = 0.003  # m: the thumb's contact at least this far in from the edge (on the rim it pushes the plate out)
 _EDGE_LEVER = 0.015  # m: wanted distance (towards the edge) of the thumb's contact from the fingertips' ones
 
 
@@ -341,19 +342,43 @@ def _distal_contacts(s: DemoScript, hand: int, g, joints=None, fingers=("index",
 
 
 def _opposed_thumb(s: DemoScript, hand: int, g) -> np.ndarray:
-    """The pre-shape (22,) of edge grasp ``g`` with the thumb CMC/MCP abduction angles (from
-    :data:`_THUMB_GRID`) whose closing brings the thumb's distal phalanx onto the free face, level
-    with the touching fingertips behind it (along the edge) and :data:`_EDGE_LEVER` nearer the edge
-    than they are. Candidates whose open thumb already penetrates the plate, or whose thumb ends on
-    its rim or off it, are skipped; ``g``'s pre-shape is kept if none is left. (The thumb reaches the
-    face only a few cm from the fingertips, towards the wrist: the closest it gets wins.)"""
-    scene = s.scene
-    slot = HAND_ENTITY_SLOT[hand]
+    """The pre-shape (22,) of edge grasp ``g`` whose thumb closes onto the free face
+    (:func:`_thumb_onto_face`), level with the touching fingertips behind it (along the edge) and
+    :data:`_EDGE_LEVER` nearer the edge than they are; ``g``'s pre-shape if no fingertip touches.
+    (The thumb reaches the face only a few cm from the fingertips, towards the wrist: the closest it
+    gets wins.)"""
     tips = [p for _, d, p in _distal_contacts(s, hand, g) if d < _PAD_TOUCH]
     if not tips:
         return g.open_joints
     target = np.mean(tips, axis=0)  # plate frame: x along the edge, y towards the edge, fingers at z = −c
-    c_half = s.entities[slot].meta["half_extents"][2]
+
+    def cost(point: np.ndarray) -> float:
+        lever = point[1] - target[1]  # > 0: the thumb nearer the edge than the fingertips
+        return abs(point[0] - target[0]) + 2.0 * max(0.0, _EDGE_LEVER - lever)
+
+    return _thumb_onto_face(s, hand, g, cost)
+
+
+def _thumb_clearance(s: DemoScript, hand: int, data: mujoco.MjData) -> float:
+    """Smallest signed distance (m) between any thumb phalanx of ``hand`` and its entity, posed in ``data``."""
+    m = s.scene.model
+    names = s.scene.hands[hand].link_names
+    bodies = [s.scene.link_body_ids[hand, k] for k, n in enumerate(names) if n.startswith("thumb")]
+    geoms = np.flatnonzero(np.isin(m.geom_bodyid, bodies) & (m.geom_contype > 0))
+    return min(mujoco.mj_geomDistance(m, data, int(g), int(e), 0.05, _GEOM_FROMTO)
+               for g in geoms for e in s.scene.entity_geoms(HAND_ENTITY_SLOT[hand]))  # fmt: skip
+
+
+def _thumb_onto_face(s: DemoScript, hand: int, g, cost) -> np.ndarray:
+    """The pre-shape (22,) of grasp ``g`` of a thin plate (half extents in ``meta``, held by its +y
+    edge, the fingers on its −z face) with the thumb CMC/MCP abduction angles (from
+    :data:`_THUMB_GRID`) whose closing brings the thumb's distal phalanx onto the free +z face at the
+    plate point (plate frame, m) of least ``cost(point)``. Candidates whose open thumb already
+    penetrates the plate, or whose thumb ends on its rim or off it, are skipped; ``g``'s pre-shape is
+    kept if none is left."""
+    scene = s.scene
+    slot = HAND_ENTITY_SLOT[hand]
+    b_half, c_half = s.entities[slot].meta["half_extents"][1:]
     wrist = s.entity_rest[slot].compose(g.wrist_in_entity)
     thumb = np.char.startswith(np.array(DOF_NAMES), "j_thumb")
     best, best_cost = g.open_joints, np.inf
@@ -362,15 +387,59 @@ def _opposed_thumb(s: DemoScript, hand: int, g) -> np.ndarray:
             for c in _THUMB_GRID["thumb2y"]:
                 open_q = with_joints(g.open_joints, thumb1x=a, thumb1y=b, thumb2y=c)
                 start = np.where(thumb, open_q, g.closed_joints)
-                if _distal_contacts(s, hand, g, start, ("thumb",))[0][1] < 0.0:
-                    continue
                 data = s.posed_data(hand, wrist, start)
+                if _thumb_clearance(s, hand, data) < 0.0:
+                    continue
                 closed = close_fingers(scene, data, hand, start, entity_slots=(slot,), fingers=("thumb",)).joint_pos
                 _, d, point = _distal_contacts(s, hand, g, closed, ("thumb",))[0]
-                if d >= _PAD_TOUCH or point[2] < 0.5 * c_half:
+                if d >= _PAD_TOUCH or point[2] < 0.5 * c_half or point[1] > b_half - _RIM_CLEAR:
                     continue  # not touching, or on the rim or the fingers' face instead of the free one
-                lever = point[1] - target[1]  # > 0: the thumb nearer the edge than the fingertips
-                cost = abs(point[0] - target[0]) + 2.0 * max(0.0, _EDGE_LEVER - lever)
-                if cost < best_cost:
-                    best, best_cost = open_q, cost
+                if _thumb_clearance(s, hand, s.posed_data(hand, wrist, closed)) < -_PAD_TOUCH:
+                    continue  # a proximal phalanx closed into the plate (the thumb's base across its edge)
+                c_point = cost(point)
+                if c_point < best_cost:
+                    best, best_cost = open_q, c_point
     return best
+
+
+def tray_grasp(s: DemoScript, plate: EntitySpec, rng: np.random.Generator, hand: int = LEFT) -> None:
+    """``hand`` holds a horizontal thin plate by its +y edge the way a sheet is carried: palm up, the
+    fingers nearly straight under the plate pointing into it (towards −y), the palm just outside the
+    edge, the thumb closing onto the top face near the edge. The plate's weight rests on the fingers
+    along a span that reaches past its centre of mass, so it cannot tip about the edge, and the four
+    fingers side by side keep it from rolling about their axis; the thumb clamps it against the
+    motion. (The edge grasp, fingers along the edge, balanced a sheet on two or three points and it
+    pivoted out in the reset settling.) Compute it with the plate high in the air."""
+    _, b, c = plate.meta["half_extents"]
+    m = s.scene.model
+    slot = HAND_ENTITY_SLOT[hand]
+    rest = s.entity_rest[slot]
+    shape = preshape(curl=uniform(rng, 0.0, 0.08), thumb_opposition=uniform(rng, 0.8, 1.0))
+    # plate axes in hand coordinates (hand: x fingers, y volar, z towards the little finger on the left
+    # hand): plate x = −hand z, plate y (towards the held edge) = −hand x, plate z = hand y (up)
+    r_plate = np.stack([[0.0, 0.0, -1.0], [-1.0, 0.0, 0.0], [0.0, 1.0, 0.0]], axis=1)
+    edge_x = uniform(rng, *_TRAY_EDGE_X)  # hand x of the held edge
+    across = uniform(rng, -0.01, 0.01)  # hand z of the plate's centre line
+    plane = 0.02  # hand y of the plate's lower face: a first guess, corrected from the measured gap
+    names = s.scene.hands[hand].link_names
+    bodies = [s.scene.link_body_ids[hand, names.index(f + k)] for f in FINGERS[:4] for k in FLEX_SUFFIX[f]]
+    fingers = np.flatnonzero(np.isin(m.geom_bodyid, bodies) & (m.geom_contype > 0))
+    for _ in range(3):
+        plate_in_hand = Pose.of([edge_x + b, plane + c, across], mat_to_quat(r_plate))
+        wrist = plate_in_hand.inverse()
+        data = s.posed_data(hand, rest.compose(wrist), shape)
+        gap = min(mujoco.mj_geomDistance(m, data, int(g), int(e), 0.1, _GEOM_FROMTO)
+                  for g in fingers for e in s.scene.entity_geoms(slot))  # fmt: skip
+        if abs(gap - _TRAY_GAP) < 1e-4:
+            break
+        plane += _TRAY_GAP - gap
+    g = s.grasp(hand, wrist, shape, standoff=True)
+    # the thumb onto the top face _TRAY_THUMB_IN from the edge, level with the plate's centre line
+    target = np.array([0.0, b - _TRAY_THUMB_IN])
+    thumb_shape = _thumb_onto_face(s, hand, g, lambda p: float(np.linalg.norm(p[:2] - target)))
+    s.grasp(hand, g.wrist_in_entity, thumb_shape, standoff=False)
+
+
+_TRAY_EDGE_X = (0.07, 0.085)  # m: hand x of the held edge, in the thumb's web (the fingers start at ~0.088)
+_TRAY_THUMB_IN = 0.015  # m: where the thumb presses on the top face, in from the held edge
+_TRAY_GAP = 0.0005  # m between the open fingers and the plate's lower face before they close

@@ -3,8 +3,9 @@
 Counterparts of OakInk2 ``e1fa6@0`` (scissors / paper) and ``9bb17@5`` (scissors / paper, second
 variant, held out). Both hands hold their entities from the first frame (the OakInk2 primitives start
 with scissors and paper already in hand): the thumb and the middle finger pass through the scissors'
-rings, the left hand holds the sheet by one edge: lying on the curled fingers with the thumb on top in
-``shear_paper``, pinched between the thumb and index pads in ``shear_paper_b`` (it hangs).
+rings, the left hand holds the sheet by one edge: lying on the palm-up fingers with the thumb on top in
+``shear_paper`` (:func:`~dexfuture.data.demos.tasks.helpers.tray_grasp`), pinched between the thumb
+and index pads in ``shear_paper_b`` (it hangs).
 
 Kinematic scissors cannot close, so cutting is modelled as the open blades straddling the sheet — one
 blade on each side of the paper plane, the paper edge entering the V a centimetre or two in front of
@@ -30,7 +31,7 @@ import numpy as np
 from dexfuture.data.demos.script import DemoScript, Pose
 from dexfuture.data.demos.tasks.base import TaskGenerator, register_generator
 from dexfuture.data.demos.tasks.common import LEFT, RIGHT, preshape, rot, standard_timeline, uniform
-from dexfuture.data.demos.tasks.helpers import above_table, edge_grasp, first_clear, pinch_grasp
+from dexfuture.data.demos.tasks.helpers import above_table, first_clear, pinch_grasp, tray_grasp
 from dexfuture.geometry.rotations import mat_to_quat, quat_mul, quat_rotate
 from dexfuture.sim.entities import EntitySpec, Primitive
 from dexfuture.sim.hands.mano import DOF_NAMES
@@ -195,8 +196,8 @@ def _generate_shear(scene, entities: list[EntitySpec], rng: np.random.Generator,
     s.place(0, (0.0, -0.3), (0.0, 0.0, 0.0, 1.0), z=TABLE_TOP_Z + 0.4)
     s.place(1, (0.1, 0.3), q_paper, z=TABLE_TOP_Z + 0.4)
     s.grasp(RIGHT, scissors_in_hand(scissors).inverse(), _grip_joints())
-    if variant == "a":  # lying on the curled fingers
-        edge_grasp(s, paper, rng)
+    if variant == "a":  # lying on the palm-up fingers, the thumb on top
+        tray_grasp(s, paper, rng)
     else:  # hanging: friction alone holds it, the pads must face each other
         pinch_grasp(s, paper, rng)
 
