@@ -22,6 +22,7 @@ its right, and the stroke is centred a little behind the object so the knife han
 
 from __future__ import annotations
 
+import mujoco
 import numpy as np
 
 from dexfuture.data.demos.script import DemoScript, Pose
@@ -39,7 +40,7 @@ from dexfuture.data.demos.tasks.common import (
 )  # fmt: skip
 from dexfuture.data.demos.tasks.helpers import above_table, footprint_gap, hand_extent, with_joints
 from dexfuture.data.demos.trajectory import smooth_window
-from dexfuture.geometry.rotations import mat_to_quat, quat_mul
+from dexfuture.geometry.rotations import mat_to_quat, quat_mul, quat_rotate
 from dexfuture.sim.entities import EntitySpec, Primitive
 from dexfuture.sim.hands.mano import PALM_RADIUS
 from dexfuture.sim.scene import TABLE_TOP_Z
@@ -50,7 +51,16 @@ GRIP_X = 0.10  # m, handle axis this far along the fingers from the wrist (just 
 GRIP_CLEARANCE = 0.002  # m, open-hand gap between the palm's volar surface (PALM_RADIUS) and the handle
 GRIP_Z = -0.01  # m, handle centre across the palm (index MCP at +0.026, pinky at −0.031)
 GRIP_THUMB = 0.95  # thumb opposition of the pre-shape (closes over the handle)
-APPLE_PALM_TILT = (0.8, 1.0)  # rad from horizontal: the left hand's claw on the apple (at 0.5–0.6 it rolls away)
+# Apple claw (left hand): fingers pointing right, curled so their tips point down; the middle fingertip
+# presses on the apple's top APPLE_PRESS_AT × its radius left of the apex (a near-vertical press that the
+# table balances), the palm tipped APPLE_TILT rad down towards the fingers, the knife APPLE_CUT_CLEARANCE
+# right of the hand (a claw guides the blade with its knuckles; 1.5 cm put the cut beyond the apple)
+APPLE_CLAW = {"1z": 0.3, "2": 1.0, "3": 0.6}  # MCP, PIP, DIP flexion (rad) of every finger
+APPLE_PRESS_AT = 0.15
+APPLE_TILT = (0.1, 0.2)
+APPLE_TOUCH = 0.0002  # m between the middle fingertip and the apple before the press
+APPLE_CUT_CLEARANCE = 0.01
+APPLE_BASE = 0.35  # radius of the apple's flat base, × its radius
 STEEL = (0.78, 0.80, 0.84, 1.0)
 
 
@@ -81,8 +91,12 @@ def _bread(rng: np.random.Generator) -> EntitySpec:
 
 def _apple(rng: np.random.Generator) -> EntitySpec:
     r = uniform(rng, 0.036, 0.044)
-    return EntitySpec("apple", "object", (Primitive("sphere", (r,), rgba=(0.75, 0.12, 0.10, 1.0), role="body"),),
-                      mass=0.18, friction=0.9, meta={"radius": r})  # fmt: skip
+    red = (0.75, 0.12, 0.10, 1.0)
+    # a flat base (a disc inside the sphere, flush with its lowest point): an apple stands on its bottom; a
+    # bare sphere pressed on its top by the fingertip and the knife squirted out sideways at 10 cm/s
+    base = Primitive("cylinder", (APPLE_BASE * r, 0.002), pos=(0.0, 0.0, -r + 0.002), rgba=red, role="base")
+    return EntitySpec("apple", "object", (Primitive("sphere", (r,), rgba=red, role="body"), base), mass=0.18,
+                      friction=0.9, meta={"radius": r})  # fmt: skip
 
 
 def _object_top(obj: EntitySpec) -> float:
@@ -109,23 +123,41 @@ def _left_grasp(s: DemoScript, obj: EntitySpec, obj_rest: Pose, rng: np.random.G
             thumb1y=uniform(rng, 0.0, 0.3),
         )
     else:
-        # apple: a claw from its upper left side, fingers curled over its left flank, thumb on the far side
-        r = obj.meta["radius"]
-        a = uniform(rng, *APPLE_PALM_TILT)  # palm tilt from horizontal
-        f = np.array([0.0, np.cos(a), -np.sin(a)])
-        v = np.array([0.0, -np.sin(a), -np.cos(a)])
-        touch = np.array([uniform(rng, 0.005, 0.015), r * np.sin(a), r * np.cos(a)])
-        wrist = Pose.of(obj_rest.pos + touch - 0.05 * f - 0.013 * v, hand_frame(f, v))
-        mcp = uniform(rng, 0.6, 0.8)
-        shape = with_joints(
-            preshape(curl=0.5, thumb_opposition=0.3),
-            index1z=mcp,
-            middle1z=mcp,
-            ring1z=mcp,
-            pinky1z=mcp,
-            thumb1x=uniform(rng, -0.5, -0.3),
-        )
+        _apple_claw(s, obj, obj_rest, rng)
+        return
     s.grasp(LEFT, obj_rest.inverse().compose(wrist), shape)
+
+
+def _apple_claw(s: DemoScript, apple: EntitySpec, apple_rest: Pose, rng: np.random.Generator) -> None:
+    """Left hand's claw on the apple: the middle fingertip on the top, pressing it onto the table.
+
+    A grasp from the side (fingers over the left flank, the earlier claw) pushed every contact towards
+    the knife and rolled the sphere away, and tipped far enough to reach the flank its fingers were in
+    the table. Here the hand is placed by its fingertip: the curled middle finger's tip is put
+    :data:`APPLE_TOUCH` off the apple at :data:`APPLE_PRESS_AT` × r left of the apex (the placement
+    corrected by the measured gap), and only the middle finger closes and presses; the others keep the
+    claw, clear of the apple."""
+    r = apple.meta["radius"]
+    tilt = uniform(rng, *APPLE_TILT)
+    fingers = np.array([0.0, -np.cos(tilt), -np.sin(tilt)])
+    q = hand_frame(fingers, [0.0, np.sin(tilt), -np.cos(tilt)])
+    claw = {f + k: v for f in ("index", "middle", "ring", "pinky") for k, v in APPLE_CLAW.items()}
+    shape = with_joints(preshape(curl=0.3, thumb_opposition=0.8), **claw)
+    m = s.scene.model
+    hand = s.scene.hands[LEFT]
+    posed = s.posed_data(LEFT, Pose.of([0.0, 0.0, 0.0]), shape)  # hand frame = world
+    tip = posed.body(hand.prefix + "middle_tip").xpos.copy()
+    geoms = np.flatnonzero((m.geom_bodyid == s.scene.link_body_ids[LEFT, hand.link_names.index("middle3")])
+                           & (m.geom_contype > 0))  # fmt: skip
+    direction = np.array([0.0, APPLE_PRESS_AT, 1.0]) / np.hypot(APPLE_PRESS_AT, 1.0)  # apple centre → press point
+    reach, fromto = r, np.zeros(6)
+    for _ in range(4):
+        wrist = Pose.of(apple_rest.pos + direction * reach - quat_rotate(q, tip), q)
+        data = s.posed_data(LEFT, wrist, shape)
+        gap = min(mujoco.mj_geomDistance(m, data, int(g), int(e), 0.1, fromto)
+                  for g in geoms for e in s.scene.entity_geoms(1))  # fmt: skip
+        reach += APPLE_TOUCH - gap
+    s.grasp(LEFT, apple_rest.inverse().compose(wrist), shape, standoff=False, fingers=("middle",))
 
 
 def generate_cut(scene, entities: list[EntitySpec], rng: np.random.Generator, *, task: str, seed: int):
@@ -162,7 +194,7 @@ def generate_cut(scene, entities: list[EntitySpec], rng: np.random.Generator, *,
         cut_offset_y = min(-hy + uniform(rng, 0.015, 0.025), hand_min_y - 0.02)
     else:
         r = obj.meta["radius"]
-        cut_offset_y = min(-uniform(rng, 0.4, 0.5) * r, hand_min_y - 0.015)
+        cut_offset_y = min(-uniform(rng, 0.4, 0.5) * r, hand_min_y - APPLE_CUT_CLEARANCE)
 
     n_strokes = int(rng.integers(2, 5))
     stroke_hz = uniform(rng, 0.9, 1.4)
@@ -171,8 +203,9 @@ def generate_cut(scene, entities: list[EntitySpec], rng: np.random.Generator, *,
     grasp_and_hold(s, LEFT, times)
 
     # Object: slides a few cm towards the knife during the approach (staying clear of the knife's resting
-    # footprint below its start pose), held still during the cut.
-    slide = np.array([0.0, -uniform(rng, 0.01, 0.04), 0.0])
+    # footprint below its start pose), held still during the cut. The apple stays where it lies: a
+    # fingertip on top cannot slide a sphere (it rolls under the finger and lagged 2.7 cm behind).
+    slide = np.array([0.0, -uniform(rng, 0.01, 0.04) if "half_extents" in obj.meta else 0.0, 0.0])
     while slide[1] < 0 and footprint_gap(knife, knife_rest, obj, Pose(obj_rest.pos + slide, obj_rest.quat)) < 0.015:
         slide[1] = min(0.0, slide[1] + 0.005)
     obj_cut = Pose(obj_rest.pos + slide, obj_rest.quat)
