@@ -148,3 +148,17 @@ def test_terms_are_per_env_and_decrease_with_the_error():
     np.testing.assert_allclose(terms["entity_pos"], w + w * np.exp(-k * np.array([0.0, 0.01, 0.05])))
     assert np.all(np.diff(terms["entity_pos"]) < 0)
     np.testing.assert_allclose(terms["wrist_pos"], 2 * DESIGN_TERMS["wrist_pos"][0])
+
+
+def test_action_energy_term_is_minus_beta_times_squared_norm():
+    """The paper's −β_E‖a‖² (per env, over all 56 action entries), present only when the action is passed."""
+    zero = {k: np.zeros((2,) + s) for k, s in ERROR_SHAPES.items()}
+    live, ref = _still_state(batch=(2,)), _still_state(Reference, batch=(2,))
+    action = np.zeros((2, 56))
+    action[0, 3] = 0.5
+    action[1, [0, 10, 40]] = [1.0, -0.5, 0.25]
+    terms = reward_terms(RewardConfig(action_l2=0.2), ref, live, zero, np.zeros((2, 2)), np.zeros((2, 2)), action)
+    np.testing.assert_allclose(terms["action_l2"], [-0.2 * 0.25, -0.2 * (1.0 + 0.25 + 0.0625)])
+    without = reward_terms(RewardConfig(action_l2=0.2), ref, live, zero, np.zeros((2, 2)), np.zeros((2, 2)))
+    assert "action_l2" not in without
+    assert RewardConfig().max_per_step == pytest.approx(25.2)  # a penalty: perfect tracking at a = 0 is unchanged

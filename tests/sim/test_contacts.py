@@ -13,7 +13,8 @@ from dexfuture.sim.physics import settle_reference_frame, squeezed_fingers
 MAX_DEPTH_M = 0.002  # deepest hand–entity penetration allowed after the reset's settling
 MAX_GRIP_N = 30.0  # summed normal force of a hand on its entity
 MAX_GRIP_RATIO = 30.0  # … and that force over the entity's weight
-MIN_LIFTED_RATIO = 1.0  # a hand holding its entity off the table presses at least its weight
+MIN_LIFTED_RATIO = 0.95  # a hand holding its entity off the table presses about its weight or more (a sheet
+# lying on the palm-up fingers, shear_paper, is carried by normal forces of 0.99 × its weight)
 
 
 def _settled(scene, frames, t: int) -> mujoco.MjData:

@@ -3,7 +3,9 @@
 Per hand, ``w · exp(−k · err)`` for the wrist position and rotation, each fingertip, the mean error of
 the level-1 and level-2 link groups, the hand's entity position and rotation, and the velocity terms
 (mean absolute error); plus low-power bonuses ``w · exp(−k · power)`` for fingers and wrist. The two
-hands' terms are summed. Every term is returned separately so it can be logged.
+hands' terms are summed. With the policy's action, the paper's energy regulariser ``−β_E ‖a‖²`` is a term
+too (``action_l2``; on a residual action it is also what keeps the fingers from squeezing far past the
+reference's grasp). Every term is returned separately so it can be logged.
 """
 
 from __future__ import annotations
@@ -41,6 +43,7 @@ class RewardConfig:
     entity_ang_vel: tuple[float, float] = (0.1, 1.0)
     finger_power: tuple[float, float] = (0.5, 10.0)
     wrist_power: tuple[float, float] = (0.5, 2.0)
+    action_l2: float = 0.1  # β_E of −β_E ‖a‖² over the whole (56,) action in [-1, 1] (trained policies: ‖a‖² ≈ 0.55)
 
     @property
     def max_per_step(self) -> float:
@@ -60,9 +63,12 @@ def reward_terms(
     errors: Mapping[str, np.ndarray],
     finger_power: np.ndarray,
     wrist_power: np.ndarray,
+    action: np.ndarray | None = None,
 ) -> dict[str, np.ndarray]:
     """Named reward terms, each ``(N,)``. ``errors`` from :func:`dexfuture.metrics.tracking_errors`;
-    ``finger_power`` / ``wrist_power`` ``(N, 2)`` in W (|τ·q̇| summed over a hand's joints / wrist)."""
+    ``finger_power`` / ``wrist_power`` ``(N, 2)`` in W (|τ·q̇| summed over a hand's joints / wrist);
+    ``action`` ``(N, A)`` the policy's action as the env applies it (clipped to [-1, 1]), for the
+    ``action_l2`` term (left out without it)."""
 
     def mae(name: str) -> np.ndarray:
         d = np.abs(np.asarray(getattr(reference, name)) - np.asarray(getattr(live, name)))
@@ -84,4 +90,7 @@ def reward_terms(
     w, k = (np.array(v, dtype=np.float64).reshape(-1, *(1,) * np.ndim(errs["wrist_pos"])) for v in zip(*cfgs))
     values = (w * np.exp(-k * np.stack([np.asarray(e, dtype=np.float64) for e in errs.values()]))).sum(axis=-1)
     terms = dict(zip(errs, values))
+    if action is not None:
+        a = np.asarray(action, dtype=np.float64)
+        terms["action_l2"] = -config.action_l2 * (a * a).sum(axis=-1)
     return terms

@@ -273,7 +273,8 @@ class TrackingEnv:
         wrist_power = np.abs(wrench[..., :3] * live.wrist_lin_vel).sum(-1) + np.abs(
             wrench[..., 3:] * live.wrist_ang_vel
         ).sum(-1)
-        terms = reward_terms(self.config.reward, ref, live, errors, self.state.finger_power(), wrist_power)
+        terms = reward_terms(self.config.reward, ref, live, errors, self.state.finger_power(), wrist_power,
+                             self.actions.prev_action)  # fmt: skip
         reward = sum(terms.values())
         failed = self.metrics.update(errors, tip_dist=(ref.tip_entity_dist, tip_dist)) | unstable
         lengths = self.episode_lengths()
