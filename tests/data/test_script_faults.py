@@ -1,4 +1,4 @@
-"""Pins for the four task-script faults of docs/policies.md ("Known limits"), each on a fixed seed.
+"""Pins for the task-script faults of docs/policies.md ("Known limits") and docs/suite.md, each on a fixed seed.
 
 Measured before the fix (seeds 5000–5007 of ``benchmarks/grasps.py``): the shear_paper sheet 24–52 mm
 off its reference after 8 floor steps; stir_bowl's release peaking at 8–11 rad/s with the left fingers
@@ -83,3 +83,19 @@ def test_pour_mug_stays_in_the_hook_grip(seed):
 
     row, _ = _floor("pour_mug", seed, observe)
     assert row["survived"] and drift["max"] < 0.008, (row["failed_at"], drift)
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_cut_apple_stays_under_the_fingertip_claw(seed):
+    """The apple stands on its flat base under the claw's fingertip while the knife saws its top: the PD
+    floor completes the cut with the apple at most 1.6–1.8 mm off its reference (measured). A bare sphere
+    squirted out sideways at ~10 cm/s under the fingertip and the knife; held by the side claw it rolled
+    2.5–4 cm away and the cut was never completed."""
+    off = []
+
+    def observe(t, scene, demo, frames, data):
+        off.append(float(np.linalg.norm(data.xpos[scene.entity_body_ids[1]] - frames["entity_pos"][t, 1])))
+
+    row, _ = _floor("cut_apple", seed, observe)
+    assert row["success"] and row["completed"], row
+    assert max(off) < 0.005, max(off)
