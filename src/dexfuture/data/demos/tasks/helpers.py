@@ -402,44 +402,44 @@ def _thumb_onto_face(s: DemoScript, hand: int, g, cost) -> np.ndarray:
     return best
 
 
-def tray_grasp(s: DemoScript, plate: EntitySpec, rng: np.random.Generator, hand: int = LEFT) -> None:
-    """``hand`` holds a horizontal thin plate by its +y edge the way a sheet is carried: palm up, the
-    fingers nearly straight under the plate pointing into it (towards −y), the palm just outside the
-    edge, the thumb closing onto the top face near the edge. The plate's weight rests on the fingers
-    along a span that reaches past its centre of mass, so it cannot tip about the edge, and the four
-    fingers side by side keep it from rolling about their axis; the thumb clamps it against the
-    motion. (The edge grasp, fingers along the edge, balanced a sheet on two or three points and it
-    pivoted out in the reset settling.) Compute it with the plate high in the air."""
+def tray_grasp(s: DemoScript, plate: EntitySpec, rng: np.random.Generator) -> None:
+    """The left hand carries a horizontal thin plate by its +y edge on its palm-up fingers: the fingers
+    nearly straight under the plate, pointing into it (towards −y), the edge over the palm's distal end.
+
+    The plate's weight rests on the fingers along a span that reaches past its centre of mass, so it
+    cannot tip about the edge, and the four fingers side by side keep it from rolling about their axis.
+    Friction on them holds it through the demo's slow motions. (The edge grasp, fingers along the edge,
+    balanced a sheet on two or three points, and it pivoted out during the reset settling.)
+
+    The thumb stays open above the edge. No thumb pre-shape of :func:`_thumb_onto_face`'s grid reaches
+    the top face here without its base crossing the edge: on seeds 0–23 none touched, and those that
+    came down onto the face had a proximal phalanx 3–7 mm inside the sheet, which threw it 8–11 cm at
+    the reset. Compute the grasp with the plate high in the air."""
     _, b, c = plate.meta["half_extents"]
     m = s.scene.model
-    slot = HAND_ENTITY_SLOT[hand]
+    slot = HAND_ENTITY_SLOT[LEFT]
     rest = s.entity_rest[slot]
     shape = preshape(curl=uniform(rng, 0.0, 0.08), thumb_opposition=uniform(rng, 0.8, 1.0))
-    # plate axes in hand coordinates (hand: x fingers, y volar, z towards the little finger on the left
-    # hand): plate x = −hand z, plate y (towards the held edge) = −hand x, plate z = hand y (up)
+    # plate axes in the left hand's coordinates (x fingers, y volar, z towards the little finger): plate
+    # x = −hand z, plate y (towards the held edge) = −hand x, plate z = hand y (up)
     r_plate = np.stack([[0.0, 0.0, -1.0], [-1.0, 0.0, 0.0], [0.0, 1.0, 0.0]], axis=1)
     edge_x = uniform(rng, *_TRAY_EDGE_X)  # hand x of the held edge
     across = uniform(rng, -0.01, 0.01)  # hand z of the plate's centre line
     plane = 0.02  # hand y of the plate's lower face: a first guess, corrected from the measured gap
-    names = s.scene.hands[hand].link_names
-    bodies = [s.scene.link_body_ids[hand, names.index(f + k)] for f in FINGERS[:4] for k in FLEX_SUFFIX[f]]
+    names = s.scene.hands[LEFT].link_names
+    bodies = [s.scene.link_body_ids[LEFT, names.index(f + k)] for f in FINGERS[:4] for k in FLEX_SUFFIX[f]]
     fingers = np.flatnonzero(np.isin(m.geom_bodyid, bodies) & (m.geom_contype > 0))
     for _ in range(3):
         plate_in_hand = Pose.of([edge_x + b, plane + c, across], mat_to_quat(r_plate))
         wrist = plate_in_hand.inverse()
-        data = s.posed_data(hand, rest.compose(wrist), shape)
+        data = s.posed_data(LEFT, rest.compose(wrist), shape)
         gap = min(mujoco.mj_geomDistance(m, data, int(g), int(e), 0.1, _GEOM_FROMTO)
                   for g in fingers for e in s.scene.entity_geoms(slot))  # fmt: skip
         if abs(gap - _TRAY_GAP) < 1e-4:
             break
         plane += _TRAY_GAP - gap
-    g = s.grasp(hand, wrist, shape, standoff=True)
-    # the thumb onto the top face _TRAY_THUMB_IN from the edge, level with the plate's centre line
-    target = np.array([0.0, b - _TRAY_THUMB_IN])
-    thumb_shape = _thumb_onto_face(s, hand, g, lambda p: float(np.linalg.norm(p[:2] - target)))
-    s.grasp(hand, g.wrist_in_entity, thumb_shape, standoff=False)
+    s.grasp(LEFT, wrist, shape, standoff=True)
 
 
-_TRAY_EDGE_X = (0.07, 0.085)  # m: hand x of the held edge, in the thumb's web (the fingers start at ~0.088)
-_TRAY_THUMB_IN = 0.015  # m: where the thumb presses on the top face, in from the held edge
+_TRAY_EDGE_X = (0.07, 0.085)  # m: hand x of the held edge, over the palm's distal end (the fingers start at ~0.088)
 _TRAY_GAP = 0.0005  # m between the open fingers and the plate's lower face before they close

@@ -3,7 +3,7 @@
 Counterparts of OakInk2 ``e1fa6@0`` (scissors / paper) and ``9bb17@5`` (scissors / paper, second
 variant, held out). Both hands hold their entities from the first frame (the OakInk2 primitives start
 with scissors and paper already in hand): the thumb and the middle finger pass through the scissors'
-rings, the left hand holds the sheet by one edge: lying on the palm-up fingers with the thumb on top in
+rings, the left hand holds the sheet by one edge: lying on the palm-up fingers in
 ``shear_paper`` (:func:`~dexfuture.data.demos.tasks.helpers.tray_grasp`), pinched between the thumb
 and index pads in ``shear_paper_b`` (it hangs).
 
@@ -196,7 +196,7 @@ def _generate_shear(scene, entities: list[EntitySpec], rng: np.random.Generator,
     s.place(0, (0.0, -0.3), (0.0, 0.0, 0.0, 1.0), z=TABLE_TOP_Z + 0.4)
     s.place(1, (0.1, 0.3), q_paper, z=TABLE_TOP_Z + 0.4)
     s.grasp(RIGHT, scissors_in_hand(scissors).inverse(), _grip_joints())
-    if variant == "a":  # lying on the palm-up fingers, the thumb on top
+    if variant == "a":  # lying on the palm-up fingers
         tray_grasp(s, paper, rng)
     else:  # hanging: friction alone holds it, the pads must face each other
         pinch_grasp(s, paper, rng)
