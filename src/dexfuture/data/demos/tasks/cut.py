@@ -131,8 +131,8 @@ def _left_grasp(s: DemoScript, obj: EntitySpec, obj_rest: Pose, rng: np.random.G
 def _apple_claw(s: DemoScript, apple: EntitySpec, apple_rest: Pose, rng: np.random.Generator) -> None:
     """Left hand's claw on the apple: the middle fingertip on the top, pressing it onto the table.
 
-    A grasp from the side (fingers over the left flank, the earlier claw) pushed every contact towards
-    the knife and rolled the sphere away, and tipped far enough to reach the flank its fingers were in
+    The earlier claw came from the side, fingers over the left flank: every contact pushed towards the
+    knife and rolled the apple away, and tipped far enough to reach the flank it put the fingers into
     the table. Here the hand is placed by its fingertip: the curled middle finger's tip is put
     :data:`APPLE_TOUCH` off the apple at :data:`APPLE_PRESS_AT` × r left of the apex (the placement
     corrected by the measured gap), and only the middle finger closes and presses; the others keep the
@@ -155,7 +155,7 @@ def _apple_claw(s: DemoScript, apple: EntitySpec, apple_rest: Pose, rng: np.rand
         wrist = Pose.of(apple_rest.pos + direction * reach - quat_rotate(q, tip), q)
         data = s.posed_data(LEFT, wrist, shape)
         gap = min(mujoco.mj_geomDistance(m, data, int(g), int(e), 0.1, fromto)
-                  for g in geoms for e in s.scene.entity_geoms(1))  # fmt: skip
+                  for g in geoms for e in s.scene.entity_geoms(1))  # fmt: skip  (slot 1: the object)
         reach += APPLE_TOUCH - gap
     s.grasp(LEFT, apple_rest.inverse().compose(wrist), shape, standoff=False, fingers=("middle",))
 
