@@ -170,8 +170,6 @@ class PressResult:
     net_force_n: float  # |sum of the planned forces| on the entity (N; without the table's push)
     weight_n: float = 0.0  # the gripped entities' weight (N)
     supported: bool = False  # the entity rests on the table, which takes part of the net force
-    contact_normals: np.ndarray | None = None  # (K, 3) unit normal of each contact, hand → entity (world)
-    contact_points: np.ndarray | None = None  # (K, 3) m, the contact points (world)
 
 
 def grip_force(mass_kg: float, lever_m: float = 0.0, gravity: float = 9.81) -> float:
@@ -229,13 +227,12 @@ def press_fingers(
             contacts.append((dist, 0.5 * (ft[:3] + ft[3:]), normal, int(body), k))
     q0 = np.asarray(joint_pos, float).copy()
     fingers = [i for i, c in enumerate(contacts) if c[4] != 0]
-    p = np.array([c[1] for c in contacts]).reshape(-1, 3)
-    n = np.array([c[2] for c in contacts]).reshape(-1, 3)
-    links = np.array([c[4] for c in contacts], int)
     mass = float(sum(m.body_subtreemass[scene.entity_body_ids[s]] for s in entity_slots))
     weight = mass * 9.81
     if not fingers:
-        return PressResult(q0, np.zeros(len(contacts)), links, 0.0, weight, supported, n, p)
+        return PressResult(q0, np.zeros(len(contacts)), np.array([c[4] for c in contacts], int), 0.0, weight, supported)
+    p = np.array([c[1] for c in contacts])
+    n = np.array([c[2] for c in contacts])
     if force_n is None:
         force_n = grip_force(mass, float(np.linalg.norm(p[fingers].mean(0) - centre)))
     balance = np.concatenate([n.T, np.cross(p - centre, n).T / _TORQUE_LEVER], axis=0)  # (6, K)
@@ -270,4 +267,4 @@ def press_fingers(
             offset += along[i] * gap / (along[i] @ along[i])  # close the gap first (least-norm joint motion)
     pressed = np.clip(q0 + np.clip(offset, -MAX_PRESS, MAX_PRESS), h.dof_lower, h.dof_upper)
     net = float(np.linalg.norm(n.T @ contact_forces))
-    return PressResult(pressed, contact_forces, links, net, weight, supported, n, p)
+    return PressResult(pressed, contact_forces, np.array([c[4] for c in contacts], int), net, weight, supported)

@@ -22,7 +22,6 @@ its right, and the stroke is centred a little behind the object so the knife han
 
 from __future__ import annotations
 
-import mujoco
 import numpy as np
 
 from dexfuture.data.demos.script import DemoScript, Pose
@@ -38,7 +37,14 @@ from dexfuture.data.demos.tasks.common import (
     standard_timeline,
     uniform,
 )  # fmt: skip
-from dexfuture.data.demos.tasks.helpers import above_table, footprint_gap, hand_extent, with_joints
+from dexfuture.data.demos.tasks.helpers import (
+    above_table,
+    footprint_gap,
+    hand_extent,
+    hand_link_geoms,
+    solve_gap,
+    with_joints,
+)
 from dexfuture.data.demos.trajectory import smooth_window
 from dexfuture.geometry.rotations import mat_to_quat, quat_mul, quat_rotate
 from dexfuture.sim.entities import EntitySpec, Primitive
@@ -143,20 +149,15 @@ def _apple_claw(s: DemoScript, apple: EntitySpec, apple_rest: Pose, rng: np.rand
     q = hand_frame(fingers, [0.0, np.sin(tilt), -np.cos(tilt)])
     claw = {f + k: v for f in ("index", "middle", "ring", "pinky") for k, v in APPLE_CLAW.items()}
     shape = with_joints(preshape(curl=0.3, thumb_opposition=0.8), **claw)
-    m = s.scene.model
-    hand = s.scene.hands[LEFT]
     posed = s.posed_data(LEFT, Pose.of([0.0, 0.0, 0.0]), shape)  # hand frame = world
-    tip = posed.body(hand.prefix + "middle_tip").xpos.copy()
-    geoms = np.flatnonzero((m.geom_bodyid == s.scene.link_body_ids[LEFT, hand.link_names.index("middle3")])
-                           & (m.geom_contype > 0))  # fmt: skip
+    tip = posed.body(s.scene.hands[LEFT].prefix + "middle_tip").xpos.copy()
     direction = np.array([0.0, APPLE_PRESS_AT, 1.0]) / np.hypot(APPLE_PRESS_AT, 1.0)  # apple centre → press point
-    reach, fromto = r, np.zeros(6)
-    for _ in range(4):
-        wrist = Pose.of(apple_rest.pos + direction * reach - quat_rotate(q, tip), q)
-        data = s.posed_data(LEFT, wrist, shape)
-        gap = min(mujoco.mj_geomDistance(m, data, int(g), int(e), 0.1, fromto)
-                  for g in geoms for e in s.scene.entity_geoms(1))  # fmt: skip  (slot 1: the object)
-        reach += APPLE_TOUCH - gap
+
+    def wrist_at(reach: float) -> Pose:  # the middle fingertip ``reach`` from the apple's centre
+        return Pose.of(apple_rest.pos + direction * reach - quat_rotate(q, tip), q)
+
+    reach = solve_gap(s, LEFT, shape, hand_link_geoms(s, LEFT, ["middle3"]), wrist_at, r, APPLE_TOUCH, iterations=4)
+    wrist = wrist_at(reach)
     s.grasp(LEFT, apple_rest.inverse().compose(wrist), shape, standoff=False, fingers=("middle",))
 
 

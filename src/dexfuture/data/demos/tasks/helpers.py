@@ -342,45 +342,24 @@ def _distal_contacts(s: DemoScript, hand: int, g, joints=None, fingers=("index",
 
 
 def _opposed_thumb(s: DemoScript, hand: int, g) -> np.ndarray:
-    """The pre-shape (22,) of edge grasp ``g`` whose thumb closes onto the free face
-    (:func:`_thumb_onto_face`), level with the touching fingertips behind it (along the edge) and
-    :data:`_EDGE_LEVER` nearer the edge than they are; ``g``'s pre-shape if no fingertip touches.
-    (The thumb reaches the face only a few cm from the fingertips, towards the wrist: the closest it
-    gets wins.)"""
+    """The pre-shape (22,) of edge grasp ``g`` with the thumb CMC/MCP abduction angles (from
+    :data:`_THUMB_GRID`) whose closing brings the thumb's distal phalanx onto the free face, level
+    with the touching fingertips behind it (along the edge) and :data:`_EDGE_LEVER` nearer the edge
+    than they are. Candidates are skipped whose open thumb already penetrates the plate, whose thumb
+    ends off it, on its rim (within :data:`_RIM_CLEAR` of the edge: its press would push the plate out
+    of the hand) or on the fingers' face, or whose proximal phalanx closes into the plate (the thumb's
+    base across the edge); ``g``'s pre-shape is kept if none is left. (The thumb reaches the face only
+    a few cm from the fingertips, towards the wrist: the closest it gets wins.)"""
+    scene = s.scene
+    slot = HAND_ENTITY_SLOT[hand]
     tips = [p for _, d, p in _distal_contacts(s, hand, g) if d < _PAD_TOUCH]
     if not tips:
         return g.open_joints
     target = np.mean(tips, axis=0)  # plate frame: x along the edge, y towards the edge, fingers at z = −c
-
-    def cost(point: np.ndarray) -> float:
-        lever = point[1] - target[1]  # > 0: the thumb nearer the edge than the fingertips
-        return abs(point[0] - target[0]) + 2.0 * max(0.0, _EDGE_LEVER - lever)
-
-    return _thumb_onto_face(s, hand, g, cost)
-
-
-def _thumb_clearance(s: DemoScript, hand: int, data: mujoco.MjData) -> float:
-    """Smallest signed distance (m) between any thumb phalanx of ``hand`` and its entity, posed in ``data``."""
-    m = s.scene.model
-    names = s.scene.hands[hand].link_names
-    bodies = [s.scene.link_body_ids[hand, k] for k, n in enumerate(names) if n.startswith("thumb")]
-    geoms = np.flatnonzero(np.isin(m.geom_bodyid, bodies) & (m.geom_contype > 0))
-    return min(mujoco.mj_geomDistance(m, data, int(g), int(e), 0.05, _GEOM_FROMTO)
-               for g in geoms for e in s.scene.entity_geoms(HAND_ENTITY_SLOT[hand]))  # fmt: skip
-
-
-def _thumb_onto_face(s: DemoScript, hand: int, g, cost) -> np.ndarray:
-    """The pre-shape (22,) of grasp ``g`` of a thin plate (half extents in ``meta``, held by its +y
-    edge, the fingers on its −z face) with the thumb CMC/MCP abduction angles (from
-    :data:`_THUMB_GRID`) whose closing brings the thumb's distal phalanx onto the free +z face at the
-    plate point (plate frame, m) of least ``cost(point)``. Candidates whose open thumb already
-    penetrates the plate, or whose thumb ends on its rim or off it, are skipped; ``g``'s pre-shape is
-    kept if none is left."""
-    scene = s.scene
-    slot = HAND_ENTITY_SLOT[hand]
     b_half, c_half = s.entities[slot].meta["half_extents"][1:]
     wrist = s.entity_rest[slot].compose(g.wrist_in_entity)
     thumb = np.char.startswith(np.array(DOF_NAMES), "j_thumb")
+    thumb_geoms = hand_link_geoms(s, hand, [n for n in s.scene.hands[hand].link_names if n.startswith("thumb")])
     best, best_cost = g.open_joints, np.inf
     for a in _THUMB_GRID["thumb1x"]:
         for b in _THUMB_GRID["thumb1y"]:
@@ -388,18 +367,50 @@ def _thumb_onto_face(s: DemoScript, hand: int, g, cost) -> np.ndarray:
                 open_q = with_joints(g.open_joints, thumb1x=a, thumb1y=b, thumb2y=c)
                 start = np.where(thumb, open_q, g.closed_joints)
                 data = s.posed_data(hand, wrist, start)
-                if _thumb_clearance(s, hand, data) < 0.0:
+                if entity_gap(s, hand, data, thumb_geoms) < 0.0:
                     continue
                 closed = close_fingers(scene, data, hand, start, entity_slots=(slot,), fingers=("thumb",)).joint_pos
                 _, d, point = _distal_contacts(s, hand, g, closed, ("thumb",))[0]
                 if d >= _PAD_TOUCH or point[2] < 0.5 * c_half or point[1] > b_half - _RIM_CLEAR:
                     continue  # not touching, or on the rim or the fingers' face instead of the free one
-                if _thumb_clearance(s, hand, s.posed_data(hand, wrist, closed)) < -_PAD_TOUCH:
+                if entity_gap(s, hand, s.posed_data(hand, wrist, closed), thumb_geoms) < -_PAD_TOUCH:
                     continue  # a proximal phalanx closed into the plate (the thumb's base across its edge)
-                c_point = cost(point)
-                if c_point < best_cost:
-                    best, best_cost = open_q, c_point
+                lever = point[1] - target[1]  # > 0: the thumb nearer the edge than the fingertips
+                cost = abs(point[0] - target[0]) + 2.0 * max(0.0, _EDGE_LEVER - lever)
+                if cost < best_cost:
+                    best, best_cost = open_q, cost
     return best
+
+
+def hand_link_geoms(s: DemoScript, hand: int, links) -> np.ndarray:
+    """Indices of the colliding geoms of ``hand``'s links named in ``links`` (``LINK_NAMES`` names)."""
+    m = s.scene.model
+    names = s.scene.hands[hand].link_names
+    bodies = [s.scene.link_body_ids[hand, names.index(n)] for n in links]
+    return np.flatnonzero(np.isin(m.geom_bodyid, bodies) & (m.geom_contype > 0))
+
+
+def entity_gap(s: DemoScript, hand: int, data: mujoco.MjData, geoms) -> float:
+    """Smallest signed distance (m, < 0 inside) between the hand geoms ``geoms`` and the hand's entity,
+    as posed in ``data`` (distances beyond 0.1 m read as 0.1)."""
+    m = s.scene.model
+    return min(mujoco.mj_geomDistance(m, data, int(g), int(e), 0.1, _GEOM_FROMTO)
+               for g in geoms for e in s.scene.entity_geoms(HAND_ENTITY_SLOT[hand]))  # fmt: skip
+
+
+def solve_gap(s: DemoScript, hand: int, joints: np.ndarray, geoms, wrist_at, start: float, gap: float, *,
+              iterations: int, tolerance: float | None = None) -> float:  # fmt: skip
+    """The parameter ``x`` of a wrist placement ``wrist_at(x)`` (world pose) at which ``geoms`` (fingers
+    at ``joints``) are ``gap`` m from the hand's entity: ``x`` starts at ``start`` and moves by the
+    measured gap's error, ``iterations`` times or until within ``tolerance``; the last ``x`` measured
+    is returned. Along the surface normal one step is nearly exact."""
+    x = start
+    for _ in range(iterations):
+        error = gap - entity_gap(s, hand, s.posed_data(hand, wrist_at(x), joints), geoms)
+        if (tolerance is not None and abs(error) < tolerance) or _ == iterations - 1:
+            break
+        x += error
+    return x
 
 
 def tray_grasp(s: DemoScript, plate: EntitySpec, rng: np.random.Generator) -> None:
@@ -416,7 +427,6 @@ def tray_grasp(s: DemoScript, plate: EntitySpec, rng: np.random.Generator) -> No
     came down onto the face had a proximal phalanx 3–7 mm inside the sheet, which threw it 8–11 cm at
     the reset. Compute the grasp with the plate high in the air."""
     _, b, c = plate.meta["half_extents"]
-    m = s.scene.model
     slot = HAND_ENTITY_SLOT[LEFT]
     rest = s.entity_rest[slot]
     shape = preshape(curl=uniform(rng, 0.0, 0.08), thumb_opposition=uniform(rng, 0.8, 1.0))
@@ -425,19 +435,15 @@ def tray_grasp(s: DemoScript, plate: EntitySpec, rng: np.random.Generator) -> No
     r_plate = np.stack([[0.0, 0.0, -1.0], [-1.0, 0.0, 0.0], [0.0, 1.0, 0.0]], axis=1)
     edge_x = uniform(rng, *_TRAY_EDGE_X)  # hand x of the held edge
     across = uniform(rng, -0.01, 0.01)  # hand z of the plate's centre line
-    plane = 0.02  # hand y of the plate's lower face: a first guess, corrected from the measured gap
-    names = s.scene.hands[LEFT].link_names
-    bodies = [s.scene.link_body_ids[LEFT, names.index(f + k)] for f in FINGERS[:4] for k in FLEX_SUFFIX[f]]
-    fingers = np.flatnonzero(np.isin(m.geom_bodyid, bodies) & (m.geom_contype > 0))
-    for _ in range(3):
-        plate_in_hand = Pose.of([edge_x + b, plane + c, across], mat_to_quat(r_plate))
-        wrist = plate_in_hand.inverse()
-        data = s.posed_data(LEFT, rest.compose(wrist), shape)
-        gap = min(mujoco.mj_geomDistance(m, data, int(g), int(e), 0.1, _GEOM_FROMTO)
-                  for g in fingers for e in s.scene.entity_geoms(slot))  # fmt: skip
-        if abs(gap - _TRAY_GAP) < 1e-4:
-            break
-        plane += _TRAY_GAP - gap
+    fingers = hand_link_geoms(s, LEFT, [f + k for f in FINGERS[:4] for k in FLEX_SUFFIX[f]])
+
+    def wrist_in_plate(plane: float) -> Pose:  # plane: hand y of the plate's lower face
+        return Pose.of([edge_x + b, plane + c, across], mat_to_quat(r_plate)).inverse()
+
+    # 0.02: a first guess of the plane, corrected from the measured gap
+    plane = solve_gap(s, LEFT, shape, fingers, lambda y: rest.compose(wrist_in_plate(y)), 0.02, _TRAY_GAP,
+                      iterations=3, tolerance=1e-4)  # fmt: skip
+    wrist = wrist_in_plate(plane)
     s.grasp(LEFT, wrist, shape, standoff=True)
 
 
