@@ -422,7 +422,7 @@ def tray_grasp(s: DemoScript, plate: EntitySpec, rng: np.random.Generator) -> No
     Friction on them holds it through the demo's slow motions. (The edge grasp, fingers along the edge,
     balanced a sheet on two or three points, and it pivoted out during the reset settling.)
 
-    The thumb stays open above the edge. No thumb pre-shape of :func:`_thumb_onto_face`'s grid reaches
+    The thumb stays open above the edge. No thumb pre-shape of :func:`_opposed_thumb`'s grid reaches
     the top face here without its base crossing the edge: on seeds 0–23 none touched, and those that
     came down onto the face had a proximal phalanx 3–7 mm inside the sheet, which threw it 8–11 cm at
     the reset. Compute the grasp with the plate high in the air."""
