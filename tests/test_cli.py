@@ -166,21 +166,24 @@ FLAGS = {
     ("train", "policy"): ["--data", "--target", "--arch", "--tasks", "--out", "--iterations", "--num-envs",
                           "--horizon", "--minibatch", "--seed", "--checkpoint-every", "--no-resume", "--wrist-action",
                           "--action-base", "--thresholds", "--first-frame-start", "--task-sampling", "--epochs",
-                          "--lr", "--kl-target", "--max-log-std", "--init-log-std", "--torch-threads",
+                          "--lr", "--kl-target", "--max-log-std", "--init-log-std", "--critic", "--torch-threads",
                           "--precision", "--retain-memory"],  # the last two added with bf16 training
+    ("train", "average"): ["--run", "--first", "--last", "--out"],
     ("eval", "policy"): ["--ckpt", "--data", "--target", "--tasks", "--split", "--episodes", "--out", "--no-video",
                          "--min-episodes-per-task", "--allow-train-seeds"],  # the last two: evaluation protocol
     ("eval", "compare"): ["--data", "--policies", "--split", "--episodes", "--out", "--markdown", "--no-video",
                           "--min-episodes-per-task", "--allow-train-seeds"],  # the last two: evaluation protocol
     ("run",): ["--out", "--per-task", "--image-size", "--eval-per-task"],
 }  # fmt: skip
-REQUIRED = {"--out": {("demos", "generate"), ("demos", "video"), ("demos", "sheet"), ("train", "policy")},
+REQUIRED = {"--out": {("demos", "generate"), ("demos", "video"), ("demos", "sheet"), ("train", "policy"),
+                    ("train", "average")},
             "--data": {k for k in FLAGS if "--data" in FLAGS[k]}, "--ckpt": {("eval", "policy")},
-            "--policies": {("eval", "compare")}}  # fmt: skip
+            "--policies": {("eval", "compare")}, "--run": {("train", "average")}, "--first": {("train", "average")},
+            "--last": {("train", "average")}}  # fmt: skip
 CHOICES = {"--split": ["train", "heldout", "all"], "--target": ["demo", "none"], "--arch": ["linktf", "mlp"],
            "--wrist-action": ["pose", "force"], "--action-base": ["target", "current"],
            "--thresholds": ["train", "test"], "--task-sampling": ["uniform", "failure"],
-           "--precision": ["fp32", "bf16"]}  # fmt: skip
+           "--precision": ["fp32", "bf16"], "--critic": ["mlp", "token"]}  # fmt: skip
 
 
 def _leaf_parsers(parser, path=()):

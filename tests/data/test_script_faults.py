@@ -29,8 +29,9 @@ def _floor(task: str, seed: int, observe):
 
 @pytest.mark.parametrize("seed", [0, 2, 3, 5, 7])
 def test_shear_paper_sheet_stays_in_the_tray_grip(seed):
-    """The sheet lies on the palm-up fingers, clamped by the thumb near the edge (``tray_grasp``): after
-    the reset settling and 8 floor steps it is 0.0–1.1 mm off its reference on these seeds (seeds 0–23:
+    """The sheet lies on the palm-up fingers, nearly straight and reaching past its centre of mass, with no
+    thumb clamp (``tray_grasp``): after the reset settling and 8 floor steps it is 0.0–1.1 mm off its
+    reference on these seeds (seeds 0–23:
     at most 2.3 mm). With the edge grasp it pivoted out of the grip during the settling on seeds 2, 3,
     5 and 7 (7–38 mm, then 37–63 mm by step 8)."""
     off = {}

@@ -169,6 +169,29 @@ def test_weights_not_matching_the_arch(saved):
         load_checkpoint(path)
 
 
+def test_linktf_critic_of_version1_folders_and_bad_critic(tmp_path):
+    """A config.json of schema version 1 predates ``PolicyConfig.critic``: its per-link transformer had the
+    value head on the trunk ("token"), and it loads as such (outputs unchanged); an unknown critic is one line."""
+    torch.manual_seed(0)
+    policy = make_policy(PolicyConfig(arch="linktf", critic="token", num_layers=1, ff_dim=32, value_hidden=(16,)))
+    path = save_policy(tmp_path / "p", policy, env_config=None, target="demo")
+    assert json.loads((path / "config.json").read_text())["critic"] == "token"
+
+    def as_version1(c):
+        del c["critic"]
+        c["schema_version"] = 1
+
+    _edit_json(path / "config.json", as_version1)
+    loaded = load_checkpoint(path).policy
+    assert loaded.config.critic == "token"
+    obs = {k: torch.randn(3, d) for k, d in OBS_DIMS.items()}
+    with torch.no_grad():
+        assert all(torch.equal(a, b) for a, b in zip(policy(obs), loaded(obs)))
+    _edit_json(path / "config.json", lambda c: c.update(schema_version=2, critic="gru"))
+    with pytest.raises(ValueError, match=r"config.json: PolicyConfig.critic 'gru': expected one of mlp, token$"):
+        load_checkpoint(path)
+
+
 def test_layout_version_mismatch(saved):
     _, path = saved
     _edit_json(path / "tracking.json", lambda t: t["layout_versions"].update(observation=0))

@@ -19,6 +19,7 @@ import torch
 import torch.nn.functional as F
 from safetensors.torch import load_file
 
+from dexfuture.models.checkpoint import load_checkpoint
 from dexfuture.models.policy import PolicyConfig, make_policy
 from dexfuture.spec.layout import OBS_DIMS, PRIVILEGED
 from dexfuture.train.ppo.algorithm import PPO, PPOHyperParams
@@ -91,7 +92,11 @@ def _ref_linktf(policy, obs):
         x = _ref_block(blk, x)
     h = _layer_norm(policy.out_norm, x)[:, 0]
     mean = _linear(policy.mean_head, h)
-    value = _ref_elu_mlp(policy.value_head, torch.cat([h, obs["privileged"], obs["proprio"]], -1)).squeeze(-1)
+    if policy.config.critic == "token":
+        value = _ref_elu_mlp(policy.value_head, torch.cat([h, obs["privileged"], obs["proprio"]], -1)).squeeze(-1)
+    else:
+        value = _ref_elu_mlp(policy.critic, torch.cat([obs["proprio"], obs["target"], obs["privileged"]], -1))
+        value = value.squeeze(-1)
     return mean, policy.log_std, value
 
 
@@ -113,9 +118,9 @@ def _obs(batch: int, seed: int) -> dict[str, torch.Tensor]:
     return {k: torch.randn(batch, d, generator=g) * 2 + 0.5 for k, d in OBS_DIMS.items()}
 
 
-def _random_policy(arch: str):
+def _random_policy(arch: str, critic: str = "mlp"):
     torch.manual_seed(0)
-    policy = make_policy(PolicyConfig(arch=arch))
+    policy = make_policy(PolicyConfig(arch=arch, critic=critic))
     policy.update_normalizers(_obs(64, seed=7))  # non-trivial normaliser stats
     with torch.no_grad():  # heads away from their near-zero init, so errors in them would show
         policy.mean_head.weight.normal_(0, 0.1)
@@ -125,17 +130,21 @@ def _random_policy(arch: str):
 
 def _bundled_policy(name: str):
     path = BUNDLED / name / "model.safetensors"
-    arch = "mlp" if name.startswith("mlp") else "linktf"
-    policy = make_policy(PolicyConfig(arch=arch))
+    policy = make_policy(load_checkpoint(BUNDLED / name).policy.config)
     policy.load_state_dict(load_file(str(path)), strict=True)  # keys and shapes unchanged
     return policy
 
 
-POLICIES = [("linktf", None), ("mlp", None), ("linktf", "linktf_demo"), ("linktf", "linktf_none"), ("mlp", "mlp_demo")]
+# (arch, bundled policy name or None for a random one; "linktf-token": the per-link transformer with its value
+# head on the trunk, PolicyConfig.critic = "token")
+POLICIES = [("linktf", None), ("linktf-token", None), ("mlp", None), ("linktf", "linktf_demo"),
+            ("linktf", "linktf_none"), ("mlp", "mlp_demo")]  # fmt: skip
 
 
 def _make(arch, bundled):
-    return _random_policy(arch) if bundled is None else _bundled_policy(bundled)
+    if bundled is not None:
+        return _bundled_policy(bundled)
+    return _random_policy("linktf", critic="token") if arch == "linktf-token" else _random_policy(arch)
 
 
 def test_reference_layout_pins():
@@ -153,7 +162,7 @@ def test_fp32_forward_bit_identical_to_reference(arch, bundled):
         obs = _obs(batch, seed=batch)
         with torch.no_grad():
             got = policy(obs)
-            want = REFERENCE[arch](policy, obs)
+            want = REFERENCE[policy.config.arch](policy, obs)
             acted = policy.act(obs, deterministic=True)
             dist, value = policy.distribution(obs)
         for g, w in zip(got, want):
@@ -165,7 +174,7 @@ def test_fp32_forward_bit_identical_to_reference(arch, bundled):
 @pytest.mark.parametrize("name", ["linktf_demo", "linktf_none", "mlp_demo"])
 def test_bundled_state_dict_unchanged(name):
     state = load_file(str(BUNDLED / name / "model.safetensors"))
-    policy = make_policy(PolicyConfig(arch="mlp" if name.startswith("mlp") else "linktf"))
+    policy = make_policy(load_checkpoint(BUNDLED / name).policy.config)
     own = policy.state_dict()
     assert sorted(own) == sorted(state)
     assert all(own[k].shape == state[k].shape and own[k].dtype == state[k].dtype for k in state)

@@ -25,6 +25,7 @@ from dexfuture.cli.commands import (
     resolve_policy_dir,
     run_main_job,
     sheet,
+    train_average,
     train_policy,
     video,
 )
@@ -38,6 +39,7 @@ from dexfuture.cli.configs import (
     RunCommand,
     SheetCommand,
     TasksCommand,
+    TrainAverageCommand,
     TrainPolicyCommand,
     VideoCommand,
 )
@@ -46,9 +48,10 @@ from dexfuture.cli.parser import build_parser as _build_parser
 
 __all__ = [
     "COMMANDS", "CheckCommand", "Command", "EvalCompareCommand", "EvalPolicyCommand", "FloorCommand",
-    "GenerateCommand", "RunCommand", "SheetCommand", "TasksCommand", "TrainPolicyCommand", "UsageError",
+    "GenerateCommand", "RunCommand", "SheetCommand", "TasksCommand", "TrainAverageCommand", "TrainPolicyCommand",
+    "UsageError",
     "VideoCommand", "_policy_label", "build_parser", "check", "eval_compare", "eval_policy", "floor", "generate",
-    "list_tasks", "main", "resolve_policy_dir", "run_main_job", "sheet", "train_policy", "video",
+    "list_tasks", "main", "resolve_policy_dir", "run_main_job", "sheet", "train_average", "train_policy", "video",
 ]  # fmt: skip
 
 log = logging.getLogger("dexfuture")

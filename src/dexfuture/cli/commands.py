@@ -22,6 +22,7 @@ from dexfuture.cli.configs import (
     RunCommand,
     SheetCommand,
     TasksCommand,
+    TrainAverageCommand,
     TrainPolicyCommand,
     VideoCommand,
 )
@@ -162,7 +163,7 @@ def train_policy(cfg: TrainPolicyCommand) -> list[dict]:
         env={"wrist_action": cfg.wrist_action, "action_base": cfg.action_base, "thresholds": cfg.thresholds,
              "first_frame_start": cfg.first_frame_start, "task_sampling": cfg.task_sampling},
         torch_threads=cfg.torch_threads, retain_memory=cfg.retain_memory,
-        policy={} if cfg.init_log_std is None else {"init_log_std": cfg.init_log_std},
+        policy={"critic": cfg.critic, **({} if cfg.init_log_std is None else {"init_log_std": cfg.init_log_std})},
     )  # fmt: skip
     rows = PPORunner(train, resume=not cfg.no_resume).train()
     if rows:
@@ -213,6 +214,15 @@ def _train_seed_notes(checkpoints: dict, ds, indices: list[int], allow: bool) ->
 
     trained = {f"policy {spec}": ckpt.train_seeds for spec, ckpt in checkpoints.items()}
     return check_train_seeds(trained, demo_seeds(ds.episodes, indices), allow=allow)
+
+
+def train_average(cfg: TrainAverageCommand) -> Path:
+    from dexfuture.train.averaging import run_checkpoints, save_run_average
+
+    paths = run_checkpoints(cfg.run, cfg.first, cfg.last)
+    out = save_run_average(cfg.run, cfg.first, cfg.last, cfg.out)
+    print(f"{out}: mean weights of {len(paths)} checkpoints ({', '.join(p.parent.name for p in paths)})")
+    return out
 
 
 def eval_policy(cfg: EvalPolicyCommand) -> list[dict]:
@@ -342,6 +352,7 @@ COMMANDS: dict[tuple[str, ...], tuple[type[Command], Callable]] = {
     ("demos", "check"): (CheckCommand, check),
     ("floor",): (FloorCommand, floor),
     ("train", "policy"): (TrainPolicyCommand, train_policy),
+    ("train", "average"): (TrainAverageCommand, train_average),
     ("eval", "policy"): (EvalPolicyCommand, eval_policy),
     ("eval", "compare"): (EvalCompareCommand, eval_compare),
     ("run",): (RunCommand, run_main_job),

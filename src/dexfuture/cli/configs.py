@@ -182,10 +182,28 @@ class TrainPolicyCommand(Command):
     init_log_std: float | None = arg(
         None, help="initial log std of the Gaussian policy, in action units (default: PolicyConfig's, -2)"
     )
+    critic: Literal["mlp", "token"] = arg(
+        "mlp", help="per-link transformer's critic: its own MLP over the observation, or a value head on the "
+        "policy token's output (DESIGN §7; shares the trunk)")
     torch_threads: int = arg(0, help="0 = torch default", at_least=0)
     precision: Literal["fp32", "bf16"] = arg(
         "fp32", help="compute precision of the policy's forward/backward in rollouts and updates (bf16: AMX CPUs)")
     retain_memory: bool = arg(False, help="keep freed heap memory for reuse (faster torch steps, more resident memory)")
+
+
+@dataclass(frozen=True, kw_only=True)
+class TrainAverageCommand(Command):
+    """one policy from the mean weights of a run's checkpoints (tail averaging)"""
+
+    run: Path = arg(help="training run folder (its checkpoints/iter_N)")
+    first: int = arg(help="first iteration averaged", at_least=1)
+    last: int = arg(help="last iteration averaged", at_least=1)
+    out: Path = arg(help="policy folder to write (replaced atomically)")
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        if self.last < self.first:
+            raise ValueError(f"--last ({self.last}) must be ≥ --first ({self.first})")
 
 
 @dataclass(frozen=True, kw_only=True)

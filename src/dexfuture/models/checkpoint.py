@@ -44,7 +44,12 @@ CONFIG_FILE = "config.json"
 WEIGHTS_FILE = "model.safetensors"
 TRACKING_FILE = "tracking.json"
 POLICY_FILES = (CONFIG_FILE, WEIGHTS_FILE, TRACKING_FILE)
-POLICY_SCHEMA_VERSION = 1  # config.json: the PolicyConfig fields
+POLICY_SCHEMA_VERSION = 2  # config.json: the PolicyConfig fields; 2 added `critic`
+#: config.json versions still read → what the fields they predate meant in them (from the file's own fields)
+POLICY_SCHEMA_COMPAT = {
+    # before version 2 the per-link transformer's value head sat on its trunk; the MLP's critic was its own MLP
+    1: lambda data: {"critic": "token" if data.get("arch", "linktf") == "linktf" else "mlp"},
+}
 #: tracking.json format: 1 = target + EnvConfig *overrides* only (before this module); 2 = fully resolved
 FORMAT_VERSION = 2
 #: tracking.json's own keys; every other key is training progress (``PolicyCheckpoint.meta``)
@@ -289,8 +294,11 @@ def _check_versions(path: Path, tracking: dict) -> None:
 def _read_policy_config(path: Path) -> PolicyConfig:
     data = _read_json(path)
     version = data.pop("schema_version", None)
-    if version != POLICY_SCHEMA_VERSION:
-        raise ValueError(f"{path}: schema_version {version} is not supported (expected {POLICY_SCHEMA_VERSION})")
+    if version != POLICY_SCHEMA_VERSION and version not in POLICY_SCHEMA_COMPAT:
+        readable = ", ".join(str(v) for v in sorted({POLICY_SCHEMA_VERSION, *POLICY_SCHEMA_COMPAT}))
+        raise ValueError(f"{path}: schema_version {version} is not supported (expected one of {readable})")
+    if version in POLICY_SCHEMA_COMPAT:
+        data = {**POLICY_SCHEMA_COMPAT[version](data), **data}
     try:
         config, missing = config_from_json(PolicyConfig, data, where="policy config")
     except ValueError as e:
@@ -303,7 +311,7 @@ def _read_policy_config(path: Path) -> PolicyConfig:
 def _make(config_path: Path) -> ActorCritic:
     try:
         return make_policy(_read_policy_config(config_path))
-    except KeyError as e:  # unknown arch
+    except (KeyError, ValueError) as e:  # unknown arch, or a value the arch refuses
         raise ValueError(f"{config_path}: {e.args[0]}") from None
 
 

@@ -1,1 +1,1 @@
-"""Small reusable layers (attention blocks)."""
+"""Small reusable layers (attention blocks, ELU MLPs)."""

@@ -31,6 +31,11 @@ class PolicyConfig:
     num_layers: int = 4
     num_heads: int = 8
     ff_dim: int = 512
+    # per-link transformer's critic: "mlp" = its own ELU MLP over proprio + target + privileged (value_hidden),
+    # the transformer trunk serving the actor alone, as the MLP baseline's critic; "token" = DESIGN §7's value
+    # head on the policy token's output + privileged + proprio, sharing the trunk (the value loss, weighted
+    # value_coef = 4, then shapes the actor's features and moves its mean). The MLP baseline's is always "mlp"
+    critic: str = "mlp"
     # MLP baseline
     mlp_hidden: tuple = (256, 512, 128, 64)
     value_hidden: tuple = (256, 128)

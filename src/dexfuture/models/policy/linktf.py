@@ -4,7 +4,9 @@
 (wrist and entity target terms, entity→link distances, reference tip distances) and 27 link tokens
 (Δ position, reference velocity, Δ velocity of each non-wrist link); a tool and an object token
 (BPS + mass). Pre-norm transformer encoder (d 64, 4 layers, 8 heads, FF 512); the policy token's
-output gives the Gaussian mean, and the value head reads it together with the privileged features.
+output gives the Gaussian mean. The critic (``PolicyConfig.critic``) is either its own MLP over the whole
+observation (``"mlp"``, the default) or a value head on the policy token's output and the privileged
+features (``"token"``, DESIGN §7, sharing the trunk).
 """
 
 from __future__ import annotations
@@ -14,6 +16,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from dexfuture.models.layers.blocks import PreNormBlock
+from dexfuture.models.layers.mlp import elu_mlp
 from dexfuture.models.policy.base import ActorCritic, PolicyConfig, register_arch
 from dexfuture.spec.layout import PRIVILEGED, PRIVILEGED_DIM, PROPRIO_DIM
 from dexfuture.spec.target_layout import target_slice
@@ -44,10 +47,12 @@ def _indices(hand: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
 
 @register_arch("linktf")
 class LinkTransformerPolicy(ActorCritic):
-    fp32_params = ("mean_head.", "value_head.")  # small heads: kept fp32 by low-precision forwards
+    CRITICS = ("mlp", "token")
 
     def __init__(self, config: PolicyConfig):
         super().__init__(config)
+        if config.critic not in self.CRITICS:
+            raise ValueError(f"PolicyConfig.critic {config.critic!r}: expected one of {', '.join(self.CRITICS)}")
         d = config.d_model
         idx = [_indices(h) for h in range(2)]
         self.register_buffer("cur_idx", torch.stack([i[0] for i in idx]), persistent=False)  # (2, 79)
@@ -66,11 +71,26 @@ class LinkTransformerPolicy(ActorCritic):
         self.mean_head = nn.Linear(d, config.action_dim)
         nn.init.orthogonal_(self.mean_head.weight, gain=0.01)
         nn.init.zeros_(self.mean_head.bias)
-        layers, width = [], d + PRIVILEGED_DIM + PROPRIO_DIM
-        for h in config.value_hidden:
-            layers += [nn.Linear(width, h), nn.ELU()]
-            width = h
-        self.value_head = nn.Sequential(*layers, nn.Linear(width, 1))
+        if config.critic == "token":
+            self.value_head = elu_mlp([d + PRIVILEGED_DIM + PROPRIO_DIM, *config.value_hidden], out=1)
+            # small heads: kept fp32 by low-precision forwards
+            self.fp32_params = ("mean_head.", "value_head.")
+        else:
+            dims = config.obs_dims
+            self.critic = elu_mlp([dims["proprio"] + dims["target"] + dims["privileged"], *config.value_hidden], out=1)
+            # the hidden critic layers run in bf16 like the MLP baseline's; its output layer stays fp32
+            self.fp32_params = ("mean_head.", f"critic.{len(self.critic) - 1}.")
+
+    def _critic_value(self, obs: dict[str, torch.Tensor], h: torch.Tensor) -> torch.Tensor:
+        """Value (B,) from the normalised obs and the policy token's output ``h``, in ``h``'s dtype for the
+        token head; the separate critic runs its hidden layers in their parameters' dtype, its output fp32."""
+        if self.config.critic == "token":
+            head_in = torch.cat([h, obs["privileged"].to(h.dtype), obs["proprio"].to(h.dtype)], -1)
+            return self.value_head(head_in)[..., 0]
+        dtype = self.critic[0].weight.dtype
+        x = torch.cat([obs["proprio"], obs["target"], obs["privileged"]], -1).to(dtype)
+        hidden = self.critic[:-1](x)
+        return self.critic[-1](hidden.to(self.critic[-1].weight.dtype))[..., 0]
 
     @property
     def num_tokens(self) -> int:
@@ -97,9 +117,7 @@ class LinkTransformerPolicy(ActorCritic):
         for block in self.blocks:
             x = block(x)
         h = self.out_norm(x)[:, 0]
-        mean = self.mean_head(h)
-        value = self.value_head(torch.cat([h, obs["privileged"], obs["proprio"]], -1)).squeeze(-1)
-        return mean, value
+        return self.mean_head(h), self._critic_value(obs, h)
 
     # -- low-precision layout (ActorCritic.forward(..., precision="bf16")) -----------------------------
     def tokens_fast(self, obs: dict[str, torch.Tensor]) -> torch.Tensor:
@@ -129,6 +147,4 @@ class LinkTransformerPolicy(ActorCritic):
         for i, block in enumerate(self.blocks):
             x = block.forward_fast(x, key_bias, num_queries=1 if i == len(self.blocks) - 1 else None)
         h = self.out_norm(x[:, 0]).to(self.mean_head.weight.dtype)
-        mean = self.mean_head(h)
-        head_in = torch.cat([h, obs["privileged"].to(h.dtype), obs["proprio"].to(h.dtype)], -1)
-        return mean, self.value_head(head_in).squeeze(-1)
+        return self.mean_head(h), self._critic_value(obs, h)

@@ -5,30 +5,24 @@ from __future__ import annotations
 import torch
 from torch import nn
 
+from dexfuture.models.layers.mlp import elu_mlp
 from dexfuture.models.policy.base import ActorCritic, PolicyConfig, register_arch
-
-
-def _mlp(sizes: list[int], out: int | None = None) -> nn.Sequential:
-    layers: list[nn.Module] = []
-    for a, b in zip(sizes[:-1], sizes[1:]):
-        layers += [nn.Linear(a, b), nn.ELU()]
-    if out is not None:
-        layers.append(nn.Linear(sizes[-1], out))
-    return nn.Sequential(*layers)
 
 
 @register_arch("mlp")
 class MLPPolicy(ActorCritic):
     def __init__(self, config: PolicyConfig):
         super().__init__(config)
+        if config.critic != "mlp":
+            raise ValueError(f"PolicyConfig.critic {config.critic!r}: the MLP policy's critic is an MLP ('mlp')")
         dims = config.obs_dims
-        self.proprio_enc = _mlp([dims["proprio"], 256])
-        self.target_enc = _mlp([dims["target"], 512, 256])
-        self.actor = _mlp([512, *config.mlp_hidden])
+        self.proprio_enc = elu_mlp([dims["proprio"], 256])
+        self.target_enc = elu_mlp([dims["target"], 512, 256])
+        self.actor = elu_mlp([512, *config.mlp_hidden])
         self.mean_head = nn.Linear(config.mlp_hidden[-1], config.action_dim)
         nn.init.orthogonal_(self.mean_head.weight, gain=0.01)
         nn.init.zeros_(self.mean_head.bias)
-        self.critic = _mlp([dims["proprio"] + dims["target"] + dims["privileged"], *config.value_hidden], out=1)
+        self.critic = elu_mlp([dims["proprio"] + dims["target"] + dims["privileged"], *config.value_hidden], out=1)
 
     def trunk(self, obs: dict[str, torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor]:
         fused = torch.cat([self.proprio_enc(obs["proprio"]), self.target_enc(obs["target"])], -1)
