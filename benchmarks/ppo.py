@@ -4,6 +4,9 @@
     python benchmarks/ppo.py --data /tmp/ppo_demos [--envs 32] [--horizon 32] [--epochs 5] [--minibatch 1024]
         [--iterations 3] [--archs linktf,mlp] [--no-cpu-recipe] [--allocator default|retain|both]
 
+``--archs`` entries are ``ARCH`` or ``ARCH:CRITIC`` (``PolicyConfig.critic``, e.g. ``linktf:token`` for the
+per-link transformer with its value head on the trunk; default: PolicyConfig's).
+
 Per policy arch and per compute precision (``PPOHyperParams.precision``):
 
 - policy forward latency (inference, no grad) at batch 1, the env count, and 1024; fwd+bwd at the
@@ -75,13 +78,19 @@ def _forward_backward(policy, obs: dict, row: str) -> None:
     (mean.square().mean() + value.square().mean() + log_std.sum()).backward()
 
 
+def _policy_config(spec: str) -> PolicyConfig:
+    """``"ARCH"`` or ``"ARCH:CRITIC"`` → its PolicyConfig."""
+    arch, _, critic = spec.partition(":")
+    return PolicyConfig(arch=arch, **({"critic": critic} if critic else {}))
+
+
 def latency_table(archs: list[str], batches: list[int], train_batches: list[int]) -> None:
     """Forward (no grad) and fwd+bwd milliseconds, best of a few, precisions interleaved."""
     cols = [f"fwd@{b}" for b in batches] + [f"fwd+bwd@{b}" for b in train_batches]
-    print(f"{'arch':7s} {'precision':9s}" + "".join(f"{c:>14s}" for c in cols))
+    print(f"{'arch':12s} {'precision':9s}" + "".join(f"{c:>14s}" for c in cols))
     for arch in archs:
         torch.manual_seed(0)
-        policy = make_policy(PolicyConfig(arch=arch))
+        policy = make_policy(_policy_config(arch))
         obs = {b: {k: torch.randn(b, d) for k, d in OBS_DIMS.items()} for b in {*batches, *train_batches}}
         res: dict[str, dict[str, float]] = {p: {} for p in LATENCY_ROWS}
         for _ in range(2):  # interleaved passes; the best of each kept
@@ -95,7 +104,7 @@ def latency_table(archs: list[str], batches: list[int], train_batches: list[int]
         for prec in LATENCY_ROWS:
             cells = "".join(f"{res[prec][c]:14.1f}" for c in cols)
             ratio = "" if prec == "fp32" else "  ×" + " ×".join(f"{res['fp32'][c] / res[prec][c]:.2f}" for c in cols)
-            print(f"{arch:7s} {prec:9s}{cells}{ratio}")
+            print(f"{arch:12s} {prec:9s}{cells}{ratio}")
 
 
 @dataclass
@@ -106,11 +115,13 @@ class Recipe:
 
 
 def ppo_run(args, arch: str, precision: str, recipe: Recipe) -> dict:
-    out = tempfile.mkdtemp(prefix=f"bench_ppo_{arch}_")
+    config = _policy_config(arch)
+    out = tempfile.mkdtemp(prefix=f"bench_ppo_{config.arch}_")
     try:
         hp = PPOHyperParams(minibatch=recipe.minibatch, epochs=recipe.epochs, precision=precision)
-        cfg = TrainConfig(data=args.data, out=out, arch=arch, num_envs=args.envs, horizon=args.horizon,
-                          iterations=args.iterations, checkpoint_every=10**6, split="all", ppo=hp)  # fmt: skip
+        cfg = TrainConfig(data=args.data, out=out, arch=config.arch, num_envs=args.envs, horizon=args.horizon,
+                          iterations=args.iterations, checkpoint_every=10**6, split="all", ppo=hp,
+                          policy={"critic": config.critic})  # fmt: skip
         runner = PPORunner(cfg, resume=False)
         update_s: list[float] = []
         update = runner.ppo.update
@@ -138,7 +149,7 @@ def ppo_table(args, archs: list[str], recipes: list[Recipe]) -> None:
     for recipe in recipes:
         print(f"\n{recipe.label}: {args.envs} envs × horizon {args.horizon}, {recipe.epochs} epochs, "
               f"minibatch {recipe.minibatch}; {args.iterations} iterations (first left out)")  # fmt: skip
-        head = f"{'arch':7s} {'precision':21s} {'env steps/s':>12s} {'×fp32':>6s} {'rollout steps/s':>16s}"
+        head = f"{'arch':12s} {'precision':21s} {'env steps/s':>12s} {'×fp32':>6s} {'rollout steps/s':>16s}"
         print(head + f" {'s/iter':>7s} {'rollout s':>10s} {'update s':>9s} {'other s':>8s}")
         for arch in archs:
             base = None
@@ -146,7 +157,7 @@ def ppo_table(args, archs: list[str], recipes: list[Recipe]) -> None:
                 r = ppo_run(args, arch, precision, recipe)
                 base = base or r["steps_per_s"]
                 name = precision
-                print(f"{arch:7s} {name:21s} {r['steps_per_s']:12,.0f} {r['steps_per_s'] / base:6.2f} "
+                print(f"{arch:12s} {name:21s} {r['steps_per_s']:12,.0f} {r['steps_per_s'] / base:6.2f} "
                       f"{r['rollout_steps_per_s']:16,.0f} {r['iter_s']:7.2f} {r['rollout_s']:10.2f} "
                       f"{r['update_s']:9.2f} {r['other_s']:8.2f}", flush=True)  # fmt: skip
 
