@@ -217,10 +217,10 @@ def _train_seed_notes(checkpoints: dict, ds, indices: list[int], allow: bool) ->
 
 
 def train_average(cfg: TrainAverageCommand) -> Path:
-    from dexfuture.train.averaging import run_checkpoints, save_run_average
+    from dexfuture.train.averaging import run_checkpoints, save_average
 
     paths = run_checkpoints(cfg.run, cfg.first, cfg.last)
-    out = save_run_average(cfg.run, cfg.first, cfg.last, cfg.out)
+    out = save_average(paths, cfg.out)
     print(f"{out}: mean weights of {len(paths)} checkpoints ({', '.join(p.parent.name for p in paths)})")
     return out
 

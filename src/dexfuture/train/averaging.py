@@ -67,8 +67,8 @@ def average_checkpoints(paths: Sequence[str | Path]) -> PolicyCheckpoint:
     return dataclasses.replace(last, meta=meta)
 
 
-def save_run_average(run: str | Path, first: int, last: int, out: str | Path) -> Path:
-    """Average ``run``'s checkpoints with iterations in ``[first, last]`` into the policy folder ``out``
+def save_average(paths: Sequence[str | Path], out: str | Path) -> Path:
+    """Average the checkpoints ``paths`` (:func:`average_checkpoints`) into the policy folder ``out``
     (written atomically)."""
-    avg = average_checkpoints(run_checkpoints(run, first, last))
+    avg = average_checkpoints(paths)
     return save_policy(out, avg.policy, env_config=avg.env_config, target=avg.target, ppo=avg.ppo, meta=avg.meta)
