@@ -18,7 +18,6 @@ import functools
 import json
 import logging
 import shutil
-import subprocess
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -36,6 +35,7 @@ from dexfuture.models.checkpoint import TRAIN_SEEDS_KEY, load_checkpoint, train_
 from dexfuture.models.policy import PolicyConfig, make_policy
 from dexfuture.sim.env import EnvConfig, TrackingEnv, load_episodes
 from dexfuture.spec.vec_env import VecEnv
+from dexfuture.train.logging import RunLogger, git_commit
 from dexfuture.train.memory import retain_freed_memory
 from dexfuture.train.ppo.algorithm import PPO, PPOHyperParams
 from dexfuture.train.ppo.gae import compute_gae
@@ -64,39 +64,8 @@ class TrainConfig:
     retain_memory: bool = False  # keep freed heap memory for reuse (dexfuture.train.memory; faster, more RSS)
 
 
-def _git_commit() -> str:
-    try:
-        return subprocess.check_output(["git", "rev-parse", "HEAD"], stderr=subprocess.DEVNULL, text=True).strip()
-    except (OSError, subprocess.CalledProcessError):
-        return "unknown"
-
-
 def _to_torch(obs: dict[str, np.ndarray]) -> dict[str, torch.Tensor]:
     return {k: torch.from_numpy(np.ascontiguousarray(v)) for k, v in obs.items()}
-
-
-class _Logger:
-    def __init__(self, run: Path):
-        self.jsonl = open(run / "metrics.jsonl", "a")
-        try:
-            from torch.utils.tensorboard import SummaryWriter
-
-            self.tb = SummaryWriter(str(run / "tb"))
-        except ImportError:  # tensorboard is optional
-            self.tb = None
-
-    def log(self, step: int, row: dict) -> None:
-        self.jsonl.write(json.dumps(row) + "\n")
-        self.jsonl.flush()
-        if self.tb is not None:
-            for k, v in row.items():
-                if isinstance(v, (int, float)) and k != "iteration":
-                    self.tb.add_scalar(k, v, step)
-
-    def close(self) -> None:
-        self.jsonl.close()
-        if self.tb is not None:
-            self.tb.close()
 
 
 def make_env(config: TrainConfig) -> TrackingEnv:
@@ -136,14 +105,14 @@ class PPORunner:
             self._load(self.run / latest.read_text().strip())
             # the config may differ from config.json (new data, new options): keep a record of each resume
             with open(self.run / "resumes.jsonl", "a") as f:
-                row = {"iteration": self.iteration, "git_commit": _git_commit(), "config": asdict(config)}
+                row = {"iteration": self.iteration, "git_commit": git_commit(), "config": asdict(config)}
                 f.write(json.dumps(row, default=list) + "\n")
         else:
             self.run.mkdir(parents=True, exist_ok=True)
             if resume:  # nothing to resume from: drop what an attempt killed before its first checkpoint left
                 self._drop_abandoned_writes()
             cfg = asdict(config)
-            cfg["git_commit"] = _git_commit()
+            cfg["git_commit"] = git_commit()
             write_text_atomic(self.run / "config.json", json.dumps(cfg, indent=1, default=list))
             self.obs = self.env.reset()
 
@@ -153,7 +122,7 @@ class PPORunner:
         source, the fully resolved env config and the PPO hyper-parameters)."""
         c = self.config
         meta = {"arch": c.arch, "iteration": self.iteration, "env_steps": self.env_steps, "seed": c.seed,
-                "data": c.data, "split": c.split, "tasks": list(c.tasks), "git_commit": _git_commit()}  # fmt: skip
+                "data": c.data, "split": c.split, "tasks": list(c.tasks), "git_commit": git_commit()}  # fmt: skip
         seeds = self.trained_seeds()
         if seeds is not None:
             meta[TRAIN_SEEDS_KEY] = seeds
@@ -284,7 +253,7 @@ class PPORunner:
 
     def train(self, iterations: int | None = None, progress: bool = True) -> list[dict]:
         total = iterations if iterations is not None else self.config.iterations
-        logger = _Logger(self.run)
+        logger = RunLogger(self.run)
         rows = []
         bar = tqdm(total=total, initial=self.iteration, desc="ppo", unit="it", disable=not progress)
         try:

@@ -1,0 +1,115 @@
+"""Horizon-conditioned target transformer (paper appendix; DESIGN §8).
+
+Future queries ``Y⁰_{j,i} = X_{t,i} + E_slot(i) + E_frame(j)`` (the latest frame's tokens, one copy per
+output horizon slot j) are updated by blocks of AdaLN self-attention (among the 58 tokens of one horizon),
+AdaLN cross-attention to the memory (all K + 1 observed frames × 58 tokens) and an AdaLN feed-forward
+network. The numeric horizon ``c_h = MLP(γ(h))`` sets each sub-layer's scale, shift and gate; the gates
+start at zero (AdaLN-Zero), so an untrained block is the identity. No diffusion: one forward pass
+regresses every horizon.
+
+Beside the paper: the memory tokens get a learned embedding of their frame age and slot, without which
+flattening over time would lose which frame a token came from.
+"""
+
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from dexfuture.models.predictor.config import NUM_TOKENS, PredictorConfig
+from dexfuture.models.predictor.embeddings import HorizonEmbedding
+
+
+def _attention(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, heads: int, mask: torch.Tensor | None):
+    """q (B, Nq, D), k/v (B, Nk, D), optional boolean key mask (B, Nk) (True = attend) → (B, Nq, D)."""
+    b, nq, d = q.shape
+    nk = k.shape[1]
+    qh = q.reshape(b, nq, heads, d // heads).transpose(1, 2)
+    kh = k.reshape(b, nk, heads, d // heads).transpose(1, 2)
+    vh = v.reshape(b, nk, heads, d // heads).transpose(1, 2)
+    attn_mask = None if mask is None else mask[:, None, None, :]
+    out = F.scaled_dot_product_attention(qh, kh, vh, attn_mask=attn_mask)
+    return out.transpose(1, 2).reshape(b, nq, d)
+
+
+class HorizonBlock(nn.Module):
+    """One AdaLN-Zero block: gated self-attention, cross-attention to memory, FFN."""
+
+    def __init__(self, dim: int, heads: int, ff_ratio: float):
+        super().__init__()
+        self.heads = heads
+        self.norm_sa = nn.LayerNorm(dim, elementwise_affine=False)
+        self.norm_ca = nn.LayerNorm(dim, elementwise_affine=False)
+        self.norm_ff = nn.LayerNorm(dim, elementwise_affine=False)
+        self.norm_memory = nn.LayerNorm(dim)
+        self.qkv = nn.Linear(dim, 3 * dim)
+        self.sa_out = nn.Linear(dim, dim)
+        self.ca_q = nn.Linear(dim, dim)
+        self.ca_kv = nn.Linear(dim, 2 * dim)
+        self.ca_out = nn.Linear(dim, dim)
+        hidden = int(dim * ff_ratio)
+        self.ff = nn.Sequential(nn.Linear(dim, hidden), nn.GELU(), nn.Linear(hidden, dim))
+        # horizon condition → (shift, scale, gate) × (sa, ca, ff); zero-initialised: gates start at 0
+        self.modulation = nn.Sequential(nn.SiLU(), nn.Linear(dim, 9 * dim))
+        nn.init.zeros_(self.modulation[-1].weight)
+        nn.init.zeros_(self.modulation[-1].bias)
+
+    def forward(
+        self, y: torch.Tensor, memory: torch.Tensor, cond: torch.Tensor, memory_mask: torch.Tensor | None = None
+    ) -> torch.Tensor:
+        """y (B, M, N, D) future tokens, memory (B, L, D), cond (M, D) or (B, M, D) → (B, M, N, D)."""
+        b, m, n, d = y.shape
+        mod = self.modulation(cond)
+        if mod.dim() == 2:
+            mod = mod[None].expand(b, m, 9 * d)
+        mod = mod[:, :, None, :]  # broadcast over the tokens of a horizon
+        sh_sa, sc_sa, g_sa, sh_ca, sc_ca, g_ca, sh_ff, sc_ff, g_ff = mod.chunk(9, dim=-1)
+
+        h = self.norm_sa(y) * (1 + sc_sa) + sh_sa
+        q, k, v = self.qkv(h.reshape(b * m, n, d)).chunk(3, dim=-1)
+        y = y + g_sa * self.sa_out(_attention(q, k, v, self.heads, None)).reshape(b, m, n, d)
+
+        h = self.norm_ca(y) * (1 + sc_ca) + sh_ca
+        mem = self.norm_memory(memory)
+        k, v = self.ca_kv(mem).chunk(2, dim=-1)
+        out = _attention(self.ca_q(h.reshape(b, m * n, d)), k, v, self.heads, memory_mask)
+        y = y + g_ca * self.ca_out(out).reshape(b, m, n, d)
+
+        h = self.norm_ff(y) * (1 + sc_ff) + sh_ff
+        return y + g_ff * self.ff(h)
+
+
+class HorizonTransformer(nn.Module):
+    def __init__(self, config: PredictorConfig):
+        super().__init__()
+        c = config
+        self.config = c
+        dim = c.hidden_dim
+        self.input = nn.Linear(c.token_dim, dim)  # W_in
+        self.slot = nn.Parameter(torch.zeros(NUM_TOKENS, dim))  # E_slot
+        self.frame = nn.Parameter(torch.zeros(len(c.horizons), dim))  # E_frame (output slot j)
+        self.memory_age = nn.Parameter(torch.zeros(c.num_frames, dim))  # frame age of memory tokens
+        for p in (self.slot, self.frame, self.memory_age):
+            nn.init.normal_(p, std=0.02)
+        self.horizon = HorizonEmbedding(dim, max_steps=max(32.0, float(max(c.horizons))))
+        self.blocks = nn.ModuleList([HorizonBlock(dim, c.num_heads, c.ff_ratio) for _ in range(c.num_layers)])
+        self.output = nn.Linear(dim, c.token_dim)  # W_out
+        self.register_buffer("horizon_steps", torch.tensor(c.horizons, dtype=torch.float32), persistent=False)
+
+    def forward(self, tokens: torch.Tensor, frame_valid: torch.Tensor | None = None) -> torch.Tensor:
+        """tokens Z (B, T, 58, d) oldest first, the last frame = now; frame_valid (B, T) bool (False = a
+        frame before the episode start, left out of the memory) → Ẑ (B, M, 58, d), one per horizon."""
+        b, t, n, _ = tokens.shape
+        x = self.input(tokens)  # (B, T, N, D)
+        memory = (x + self.slot + self.memory_age[-t:, None, :]).reshape(b, t * n, -1)
+        mask = None
+        if frame_valid is not None:
+            valid = frame_valid.bool().clone()
+            valid[:, -1] = True  # the current frame always exists
+            mask = valid[:, :, None].expand(b, t, n).reshape(b, t * n)
+        y = x[:, -1][:, None] + self.slot + self.frame[:, None, :]  # (B, M, N, D)
+        cond = self.horizon(self.horizon_steps)
+        for block in self.blocks:
+            y = block(y, memory, cond, mask)
+        return self.output(y)

@@ -1,0 +1,300 @@
+"""Supervised training of the future-state predictor on demonstration windows (paper Algorithm 1).
+
+    run/
+      config.json            the PredictorTrainConfig + git commit
+      metrics.jsonl          one line per logged step (every loss term, lr, samples/s, validation loss)
+      tb/                    the same as TensorBoard scalars
+      checkpoints/step_N/    predictor/ (a predictor folder, loads alone) + training_state.pt
+      latest                 relative path of the newest complete checkpoint
+      resumes.jsonl          one line per resume
+
+Batches are drawn from a generator seeded by (seed, step), the optimiser and learning-rate schedule are
+saved with each checkpoint, so a run resumed from step N is bit-identical to one that never stopped.
+Under ``torchrun`` (``WORLD_SIZE`` > 1) each rank takes its slice of the same global batch and the
+gradients are averaged by DDP (gloo on CPU, nccl on GPUs): the update equals a single process's on the
+combined batch. Only rank 0 writes.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import math
+import os
+import shutil
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+import torch.distributed as dist
+from tqdm import tqdm
+
+from dexfuture.atomic import atomic_dir, write_text_atomic
+from dexfuture.data.io import DemoDataset
+from dexfuture.models.encoders import make_encoder
+from dexfuture.models.encoders.cache import ensure_features
+from dexfuture.models.predictor.batch import model_inputs, model_targets
+from dexfuture.models.predictor.checkpoint import load_predictor, save_predictor
+from dexfuture.models.predictor.config import HORIZON_SCHEDULES, PredictorConfig
+from dexfuture.models.predictor.loss import predictor_loss
+from dexfuture.models.predictor.model import FuturePredictor
+from dexfuture.train.logging import RunLogger, git_commit
+from dexfuture.train.predictor.data import PredictorWindows, change_scales
+
+log = logging.getLogger(__name__)
+
+
+@dataclass
+class PredictorTrainConfig:
+    data: str = ""
+    out: str = ""
+    tasks: tuple = ()  # training tasks (empty = every task of the dataset)
+    split: str = "train"  # demos trained on; the dataset's "heldout" split of the same tasks is the monitor set
+    encoder: str = "efficientnet_lite0"
+    encoder_weights: str | None = None  # local weights (DINOv2); the embedded default needs none
+    cache_dir: str | None = None  # feature cache (default: <data>/features)
+    use_vision: bool = True
+    horizons: str = "h16"  # a schedule of HORIZON_SCHEDULES
+    history: int = 8
+    model: dict = field(default_factory=dict)  # PredictorConfig overrides (hidden_dim, num_layers, ...)
+    steps: int = 2000
+    batch_size: int = 32  # global (split across torchrun ranks)
+    lr: float = 3e-4
+    weight_decay: float = 0.05
+    warmup_steps: int = 100
+    min_lr_ratio: float = 0.1
+    grad_clip: float = 1.0
+    precision: str = "bf16"  # bf16 autocast (AMX on this CPU) | fp32
+    seed: int = 0
+    checkpoint_every: int = 500
+    log_every: int = 10
+    val_every: int = 250
+    val_batches: int = 4
+    torch_threads: int = 0
+
+
+def _dist_info() -> tuple[int, int]:
+    if dist.is_available() and dist.is_initialized():
+        return dist.get_rank(), dist.get_world_size()
+    return 0, 1
+
+
+def init_distributed() -> tuple[int, int]:
+    """Join the ``torchrun`` process group when launched by it (gloo on CPU, nccl on CUDA)."""
+    world = int(os.environ.get("WORLD_SIZE", "1"))
+    if world > 1 and not dist.is_initialized():
+        dist.init_process_group("nccl" if torch.cuda.is_available() else "gloo")
+    return _dist_info()
+
+
+def lr_at(step: int, cfg: PredictorTrainConfig) -> float:
+    """Linear warm-up, then cosine decay to ``min_lr_ratio · lr`` at ``steps``."""
+    if step < cfg.warmup_steps:
+        return cfg.lr * (step + 1) / cfg.warmup_steps
+    span = max(1, cfg.steps - cfg.warmup_steps)
+    progress = min(1.0, (step - cfg.warmup_steps) / span)
+    return cfg.lr * (cfg.min_lr_ratio + (1 - cfg.min_lr_ratio) * 0.5 * (1 + math.cos(math.pi * progress)))
+
+
+class PredictorTrainer:
+    def __init__(self, config: PredictorTrainConfig, *, resume: bool = True):
+        self.config = c = config
+        if c.torch_threads:
+            torch.set_num_threads(c.torch_threads)
+        if c.horizons not in HORIZON_SCHEDULES:
+            raise ValueError(f"--horizons: expected one of {sorted(HORIZON_SCHEDULES)}, got {c.horizons!r}")
+        if c.precision not in ("bf16", "fp32"):
+            raise ValueError(f"--precision: expected bf16 or fp32, got {c.precision!r}")
+        self.rank, self.world = _dist_info()
+        if c.batch_size % self.world:
+            raise ValueError(f"--batch-size {c.batch_size} is not divisible by the {self.world} torchrun ranks")
+        self.run = Path(c.out)
+        self.dataset = DemoDataset(c.data)
+        tasks = list(c.tasks) or None
+        unknown = sorted(set(tasks or ()) - set(self.dataset.task_names))
+        if unknown:
+            raise ValueError(f"{c.data}: tasks {unknown} not in the dataset (it has {self.dataset.task_names})")
+        self.train_episodes = self.dataset.episode_indices(None if c.split == "all" else c.split, tasks)
+        self.val_episodes = [] if c.split == "all" else self.dataset.episode_indices("heldout", tasks)
+        store = None
+        encoder_sha = None
+        if c.use_vision:
+            encoder = make_encoder(c.encoder, weights=c.encoder_weights)
+            if self.rank == 0:  # one rank encodes; the others open the finished cache
+                store = ensure_features(self.dataset, encoder, cache_dir=c.cache_dir, progress=True)
+            if self.world > 1:
+                dist.barrier()
+            if self.rank != 0:
+                store = ensure_features(self.dataset, encoder, cache_dir=c.cache_dir, progress=False)
+            encoder_sha = encoder.weights_sha256
+            del encoder
+        self.encoder_sha = encoder_sha
+        horizons = HORIZON_SCHEDULES[c.horizons]
+        info = self.dataset.info
+        overrides = dict(c.model)
+        model_cfg = PredictorConfig(
+            encoder=c.encoder, use_vision=c.use_vision, history=c.history, horizons=horizons,
+            entity_slots=int(info["entity_slots"]), num_anchors=int(info["num_anchors"]),
+            image_size=tuple(self.dataset.image_size or (224, 224)),
+            **({"feature_dim": store.feature_dim, "feature_grid": tuple(store.grid)} if store is not None else {}),
+            **_normalisation_from_stats(self.dataset.stats), **overrides,
+        )  # fmt: skip
+        self.windows = PredictorWindows(self.dataset, store, episodes=self.train_episodes, history=c.history,
+                                        horizons=horizons)  # fmt: skip
+        self.val_windows = (
+            PredictorWindows(self.dataset, store, episodes=self.val_episodes, history=c.history, horizons=horizons)
+            if self.val_episodes else None
+        )  # fmt: skip
+        torch.manual_seed(c.seed)
+        self.model = FuturePredictor(model_cfg)
+        self.step = 0
+        latest = self.run / "latest"
+        if resume and latest.exists():
+            self._load(self.run / latest.read_text().strip())
+            if self.rank == 0:
+                with open(self.run / "resumes.jsonl", "a") as f:
+                    f.write(json.dumps({"step": self.step, "git_commit": git_commit(), "config": asdict(c)},
+                                       default=list) + "\n")  # fmt: skip
+        else:
+            scales = change_scales(self.windows, entity_of_hand=model_cfg.entity_of_hand, seed=c.seed)
+            self.model.heads.set_scales({k: torch.from_numpy(v) for k, v in scales.items()})
+            self.optimizer = self._make_optimizer()
+            if self.rank == 0:
+                self.run.mkdir(parents=True, exist_ok=True)
+                for leftover in self.run.glob("checkpoints/.step_*.tmp"):
+                    shutil.rmtree(leftover, ignore_errors=True)
+                record = {**asdict(c), "git_commit": git_commit()}
+                write_text_atomic(self.run / "config.json", json.dumps(record, indent=1, default=list))
+        self.ddp = (
+            torch.nn.parallel.DistributedDataParallel(self.model) if self.world > 1 else None
+        )  # fmt: skip
+
+    # -- pieces ---------------------------------------------------------------------------------------
+    def _make_optimizer(self) -> torch.optim.Optimizer:
+        decay, no_decay = [], []
+        for name, p in self.model.named_parameters():
+            (no_decay if p.dim() < 2 or "norm" in name or name.endswith(("slot", "frame", "memory_age", "patch_pos"))
+             else decay).append(p)  # fmt: skip
+        groups = [{"params": decay, "weight_decay": self.config.weight_decay},
+                  {"params": no_decay, "weight_decay": 0.0}]  # fmt: skip
+        return torch.optim.AdamW(groups, lr=self.config.lr, betas=(0.9, 0.95))
+
+    def meta(self) -> dict:
+        c = self.config
+        seeds: dict[str, list[int]] = {}
+        for e in self.train_episodes:
+            ep = self.dataset.episodes[e]
+            seeds.setdefault(ep["task"], []).append(int(ep.get("seed", -1)))
+        return {
+            "step": self.step, "samples": self.step * c.batch_size, "encoder": c.encoder,
+            "encoder_weights_sha256": self.encoder_sha, "data": c.data, "split": c.split,
+            "tasks": sorted(seeds), "train_seeds": {k: sorted(v) for k, v in seeds.items()},
+            "seed": c.seed, "git_commit": git_commit(), "horizons": c.horizons,
+        }  # fmt: skip
+
+    def save(self) -> Path:
+        ckpt = self.run / "checkpoints" / f"step_{self.step:06d}"
+        state = {"step": self.step, "optimizer": self.optimizer.state_dict(), "torch_rng": torch.get_rng_state()}
+        with atomic_dir(ckpt) as tmp:
+            save_predictor(self.model, tmp / "predictor", meta=self.meta())
+            torch.save(state, tmp / "training_state.pt")
+        write_text_atomic(self.run / "latest", str(ckpt.relative_to(self.run)))
+        return ckpt
+
+    def _load(self, ckpt: Path) -> None:
+        state_path = ckpt / "training_state.pt"
+        if not state_path.is_file():
+            raise FileNotFoundError(f"{state_path}: missing (checkpoint incomplete?)")
+        model, meta = load_predictor(ckpt / "predictor")
+        if meta.get("encoder_weights_sha256") != self.encoder_sha:
+            raise ValueError(f"{ckpt}: trained on features of encoder weights {meta.get('encoder_weights_sha256')}, "
+                             f"this run's are {self.encoder_sha}")  # fmt: skip
+        self.model = model.train()
+        self.optimizer = self._make_optimizer()
+        state = torch.load(state_path, weights_only=False)
+        self.optimizer.load_state_dict(state["optimizer"])
+        torch.set_rng_state(state["torch_rng"])
+        self.step = int(state["step"])
+        log.info("resumed from %s (step %d)", ckpt, self.step)
+
+    def _loss(self, batch: dict[str, torch.Tensor]) -> tuple[torch.Tensor, dict[str, float]]:
+        module = self.ddp if self.ddp is not None else self.model
+        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=self.config.precision == "bf16"):
+            out = module(model_inputs(batch))
+        targets = model_targets(batch, self.model.config.entity_of_hand)
+        return predictor_loss(out, targets, self.model.heads, self.model.config)
+
+    def train_step(self) -> dict[str, float]:
+        c = self.config
+        ids = self.windows.sample(c.batch_size, seed=c.seed, step=self.step)
+        per_rank = c.batch_size // self.world
+        ids = ids[self.rank * per_rank : (self.rank + 1) * per_rank]
+        self.model.train()
+        for group in self.optimizer.param_groups:
+            group["lr"] = lr_at(self.step, c)
+        loss, logs = self._loss(self.windows.batch(ids))
+        self.optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        grad_norm = torch.nn.utils.clip_grad_norm_(self.model.parameters(), c.grad_clip)
+        self.optimizer.step()
+        self.step += 1
+        return {**logs, "grad_norm": float(grad_norm), "lr": self.optimizer.param_groups[0]["lr"]}
+
+    @torch.no_grad()
+    def validate(self) -> dict[str, float]:
+        """Mean loss terms on ``val_batches`` fixed batches of the held-out demos of the training tasks."""
+        if self.val_windows is None:
+            return {}
+        self.model.eval()
+        rows = []
+        for j in range(self.config.val_batches):
+            ids = self.val_windows.sample(self.config.batch_size, seed=10_000 + self.config.seed, step=j)
+            with torch.autocast("cpu", dtype=torch.bfloat16, enabled=self.config.precision == "bf16"):
+                out = self.model(model_inputs(self.val_windows.batch(ids)))
+            _, logs = predictor_loss(out, model_targets(self.val_windows.batch(ids), self.model.config.entity_of_hand),
+                                     self.model.heads, self.model.config)  # fmt: skip
+            rows.append(logs)
+        return {f"val/{k}": float(np.mean([r[k] for r in rows])) for k in rows[0]}
+
+    def train(self, *, progress: bool = True) -> list[dict]:
+        c = self.config
+        rows: list[dict] = []
+        logger = RunLogger(self.run, step_key="step") if self.rank == 0 else None
+        bar = tqdm(total=c.steps, initial=self.step, desc="predictor", unit="step",
+                   disable=not progress or self.rank != 0)  # fmt: skip
+        t0, n0 = time.perf_counter(), self.step
+        try:
+            while self.step < c.steps:
+                logs = self.train_step()
+                bar.update(1)
+                if self.step % c.log_every == 0 or self.step == c.steps:
+                    dt = time.perf_counter() - t0
+                    row = {"step": self.step, **logs, "samples_per_s": (self.step - n0) * c.batch_size / max(dt, 1e-9)}
+                    if self.step % c.val_every == 0 or self.step == c.steps:
+                        row.update(self.validate())
+                    t0, n0 = time.perf_counter(), self.step
+                    bar.set_postfix(loss=f"{logs['loss/total']:.3f}", sps=f"{row['samples_per_s']:.1f}")
+                    rows.append(row)
+                    if logger is not None:
+                        logger.log(self.step, row)
+                if self.rank == 0 and (self.step % c.checkpoint_every == 0 or self.step == c.steps):
+                    self.save()
+        finally:
+            bar.close()
+            if logger is not None:
+                logger.close()
+        return rows
+
+
+def _normalisation_from_stats(stats: dict) -> dict:
+    """Input normalisation of the positions/velocities from the dataset's ``stats.json``."""
+    try:
+        mean = np.asarray(stats["link_pos"]["mean"], dtype=np.float64).reshape(-1, 3)
+        std = np.asarray(stats["link_pos"]["std"], dtype=np.float64).reshape(-1, 3)
+        vel = np.asarray(stats["link_vel"]["std"], dtype=np.float64)
+    except (KeyError, TypeError, ValueError):
+        return {}
+    return {"pos_center": tuple(float(v) for v in mean.mean(axis=0)), "pos_scale": float(max(std.max(), 1e-3) * 2),
+            "vel_scale": float(max(vel.max(), 1e-3) * 2)}  # fmt: skip

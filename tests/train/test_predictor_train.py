@@ -1,0 +1,115 @@
+"""End-to-end tests of predictor training: it learns, checkpoints resume exactly, torchrun ranks agree."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+
+from dexfuture.models.predictor.checkpoint import load_predictor
+from dexfuture.train.predictor.trainer import PredictorTrainConfig, PredictorTrainer
+from tests.train.predictor_fixtures import TINY_MODEL, write_tiny_dataset
+
+
+@pytest.fixture(scope="module")
+def tiny_data(tmp_path_factory) -> Path:
+    return write_tiny_dataset(tmp_path_factory.mktemp("pred") / "ds")
+
+
+def config(data: Path, out: Path, **kw) -> PredictorTrainConfig:
+    base = dict(data=str(data), out=str(out), encoder="tiny_test", history=2, horizons="h8", model=dict(TINY_MODEL),
+                steps=6, batch_size=8, lr=1e-3, warmup_steps=2, precision="fp32", checkpoint_every=3, log_every=1,
+                val_every=3, val_batches=1, seed=3)  # fmt: skip
+    return PredictorTrainConfig(**{**base, **kw})
+
+
+def params(model) -> dict[str, torch.Tensor]:
+    return {k: v.detach().clone() for k, v in model.state_dict().items()}
+
+
+def test_resume_is_exact(tiny_data, tmp_path):
+    straight = PredictorTrainer(config(tiny_data, tmp_path / "a"))
+    rows = straight.train(progress=False)
+    assert [r["step"] for r in rows] == [1, 2, 3, 4, 5, 6]
+    assert "val/loss/total" in rows[2] and rows[0]["samples_per_s"] > 0
+
+    first = PredictorTrainer(config(tiny_data, tmp_path / "b", steps=3))
+    first.train(progress=False)
+    resumed = PredictorTrainer(config(tiny_data, tmp_path / "b", steps=6))
+    assert resumed.step == 3
+    resumed.train(progress=False)
+    a, b = params(straight.model), params(resumed.model)
+    for k in a:
+        assert torch.equal(a[k], b[k]), k
+    # the checkpoint folder loads alone and records what it trained on
+    latest = (tmp_path / "b" / "latest").read_text().strip()
+    model, meta = load_predictor(tmp_path / "b" / latest / "predictor")
+    assert meta["step"] == 6 and meta["encoder"] == "tiny_test" and meta["tasks"] == ["cut_bread", "pour_mug"]
+    assert 2 not in meta["train_seeds"]["cut_bread"]  # episode 2 is the held-out split
+    assert len((tmp_path / "b" / "resumes.jsonl").read_text().splitlines()) == 1
+    # the feature cache was filled once, in the dataset folder
+    assert len(list((tiny_data / "features").iterdir())) == 1
+
+
+def test_training_reduces_the_loss(tiny_data, tmp_path):
+    trainer = PredictorTrainer(config(tiny_data, tmp_path / "r", steps=40, checkpoint_every=40, val_every=40,
+                                      log_every=5, lr=3e-3, min_lr_ratio=1.0))  # fmt: skip
+    fixed = trainer.windows.batch(trainer.windows.sample(32, seed=99, step=0))  # training windows
+
+    def fit() -> float:
+        with torch.no_grad():
+            return float(trainer._loss(fixed)[0])
+
+    before = fit()
+    trainer.train(progress=False)
+    assert fit() < 0.8 * before, (before, fit())
+
+
+def test_no_vision_ablation_trains_without_features(tiny_data, tmp_path):
+    trainer = PredictorTrainer(config(tiny_data, tmp_path / "nv", use_vision=False, steps=2))
+    trainer.train(progress=False)
+    assert not any("patch" in k for k in trainer.model.state_dict())
+
+
+def test_bad_options_are_one_line(tiny_data, tmp_path):
+    with pytest.raises(ValueError, match="--horizons"):
+        PredictorTrainer(config(tiny_data, tmp_path / "x", horizons="h99"))
+    with pytest.raises(ValueError, match="not in the dataset"):
+        PredictorTrainer(config(tiny_data, tmp_path / "x", tasks=("stir_bowl",)))
+
+
+WORKER = """
+import json, sys, torch
+sys.path.insert(0, {root!r})
+from tests.train.predictor_fixtures import TINY_MODEL
+from dexfuture.train.predictor.trainer import PredictorTrainConfig, PredictorTrainer, init_distributed
+rank, world = init_distributed()
+cfg = PredictorTrainConfig(**json.loads({cfg!r}))
+trainer = PredictorTrainer(cfg, resume=False)
+trainer.train(progress=False)
+if rank == 0:
+    torch.save({{k: v.detach().clone() for k, v in trainer.model.state_dict().items()}}, {dest!r})
+"""
+
+
+def test_torchrun_two_ranks_equal_one_process(tiny_data, tmp_path):
+    """2 gloo processes with half the batch each = 1 process on the combined batch."""
+    root = str(Path(__file__).resolve().parents[2])
+    cfg = config(tiny_data, tmp_path / "ddp", steps=3, checkpoint_every=100, val_every=100)
+    cfg_json = json.dumps({**cfg.__dict__, "tasks": list(cfg.tasks)})
+    script = tmp_path / "worker.py"
+    script.write_text(WORKER.format(root=root, cfg=cfg_json, dest=str(tmp_path / "ddp.pt")))
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", "2", str(script)]
+    proc = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=300)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    ddp = torch.load(tmp_path / "ddp.pt")
+    single = PredictorTrainer(config(tiny_data, tmp_path / "single", steps=3, checkpoint_every=100, val_every=100))
+    single.train(progress=False)
+    for k, v in params(single.model).items():
+        assert torch.allclose(v, ddp[k], atol=1e-5, rtol=1e-4), k
