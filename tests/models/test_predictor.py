@@ -300,3 +300,28 @@ def test_broken_checkpoints_give_one_line(tmp_path):
     assert "model.safetensors" in str(info.value) and "\n" not in str(info.value)
     with pytest.raises(PredictorCheckpointError, match="missing"):
         load_predictor(tmp_path / "nothing")
+
+
+def test_window_attention_equals_the_direct_form():
+    """The dense-matmul window attention = gathering each window's keys/values W_kv(V_i + ρ(offset))."""
+    c = small_config(feature_grid=(7, 9), image_size=(56, 72))
+    tok = FuturePredictor(c).tokenizer.eval()
+    g = torch.Generator().manual_seed(5)
+    b, t, links, d = 2, 3, 56, c.token_dim
+    q = torch.randn(b, t, links, d, generator=g)
+    patches = torch.randn(b, t, 63, d, generator=g)
+    uv = torch.rand(b, t, links, 2, generator=g) * torch.tensor([80.0, 64.0]) - 4.0  # some beyond the border
+    flat, offset = window_indices(uv, grid=c.feature_grid, image_size=c.image_size, window=c.window)
+    fast = tok.window_attention(q, patches, flat, offset)
+    # direct form
+    from dexfuture.models.predictor.embeddings import fourier_features
+
+    kv = tok.link_attn_kv(patches)
+    kv = torch.stack([kv[i, j][flat[i, j]] for i in range(b) for j in range(t)]).reshape(b, t, links, 25, 2 * d)
+    kv = kv + tok.offset_proj(fourier_features(offset / c.window, c.fourier_bands))
+    k, v = kv.chunk(2, dim=-1)
+    h, dh = c.tokenizer_heads, d // c.tokenizer_heads
+    qh = q.reshape(b, t, links, 1, h, dh)
+    w = ((qh * k.reshape(b, t, links, 25, h, dh)).sum(-1) * dh**-0.5).softmax(dim=3)[..., None]
+    direct = (w * v.reshape(b, t, links, 25, h, dh)).sum(3).reshape(b, t, links, d)
+    assert torch.allclose(fast, direct, atol=1e-5), (fast - direct).abs().max()

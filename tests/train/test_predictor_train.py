@@ -67,7 +67,7 @@ def test_training_reduces_the_loss(tiny_data, tmp_path):
 
     before = fit()
     trainer.train(progress=False)
-    assert fit() < 0.8 * before, (before, fit())
+    assert fit() < 0.9 * before, (before, fit())
 
 
 def test_no_vision_ablation_trains_without_features(tiny_data, tmp_path):

@@ -19,6 +19,7 @@ from dexfuture.cli.commands import (
     check,
     eval_compare,
     eval_policy,
+    eval_predictor,
     floor,
     generate,
     list_tasks,
@@ -27,6 +28,7 @@ from dexfuture.cli.commands import (
     sheet,
     train_average,
     train_policy,
+    train_predictor,
     video,
 )
 from dexfuture.cli.configs import (
@@ -34,6 +36,7 @@ from dexfuture.cli.configs import (
     Command,
     EvalCompareCommand,
     EvalPolicyCommand,
+    EvalPredictorCommand,
     FloorCommand,
     GenerateCommand,
     RunCommand,
@@ -41,6 +44,7 @@ from dexfuture.cli.configs import (
     TasksCommand,
     TrainAverageCommand,
     TrainPolicyCommand,
+    TrainPredictorCommand,
     VideoCommand,
 )
 from dexfuture.cli.parser import UsageError, parse_command
@@ -48,10 +52,12 @@ from dexfuture.cli.parser import build_parser as _build_parser
 
 __all__ = [
     "COMMANDS", "CheckCommand", "Command", "EvalCompareCommand", "EvalPolicyCommand", "FloorCommand",
-    "GenerateCommand", "RunCommand", "SheetCommand", "TasksCommand", "TrainAverageCommand", "TrainPolicyCommand",
+    "EvalPredictorCommand", "GenerateCommand", "RunCommand", "SheetCommand", "TasksCommand", "TrainAverageCommand",
+    "TrainPolicyCommand", "TrainPredictorCommand",
     "UsageError",
     "VideoCommand", "_policy_label", "build_parser", "check", "eval_compare", "eval_policy", "floor", "generate",
-    "list_tasks", "main", "resolve_policy_dir", "run_main_job", "sheet", "train_average", "train_policy", "video",
+    "eval_predictor", "list_tasks", "main", "resolve_policy_dir", "run_main_job", "sheet", "train_average",
+    "train_policy", "train_predictor", "video",
 ]  # fmt: skip
 
 log = logging.getLogger("dexfuture")

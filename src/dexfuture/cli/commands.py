@@ -17,6 +17,7 @@ from dexfuture.cli.configs import (
     Command,
     EvalCompareCommand,
     EvalPolicyCommand,
+    EvalPredictorCommand,
     FloorCommand,
     GenerateCommand,
     RunCommand,
@@ -24,6 +25,7 @@ from dexfuture.cli.configs import (
     TasksCommand,
     TrainAverageCommand,
     TrainPolicyCommand,
+    TrainPredictorCommand,
     VideoCommand,
 )
 
@@ -173,6 +175,154 @@ def train_policy(cfg: TrainPolicyCommand) -> list[dict]:
     latest = (Path(cfg.out) / "latest").read_text().strip()
     print(f"checkpoints in {cfg.out}/checkpoints (latest: {latest})")
     return rows
+
+
+def train_predictor(cfg: TrainPredictorCommand) -> list[dict]:
+    """Supervised training of the future-state predictor (resumes from ``cfg.out`` unless ``no_resume``)."""
+    from dexfuture.data.demos.generate import resolve_tasks
+    from dexfuture.train.predictor.trainer import PredictorTrainConfig, PredictorTrainer, init_distributed
+
+    rank, _ = init_distributed()
+    train = PredictorTrainConfig(
+        data=str(cfg.data), out=str(cfg.out), tasks=tuple(resolve_tasks(cfg.tasks)) if cfg.tasks != "all" else (),
+        split=cfg.split, encoder=cfg.encoder, encoder_weights=None if cfg.encoder_weights is None
+        else str(cfg.encoder_weights), use_vision=not cfg.no_vision, horizons=cfg.horizons, history=cfg.history,
+        steps=cfg.steps, batch_size=cfg.batch_size, lr=cfg.lr, seed=cfg.seed, checkpoint_every=cfg.checkpoint_every,
+        precision=cfg.precision, torch_threads=cfg.torch_threads,
+        model={"hidden_dim": cfg.hidden_dim, "num_layers": cfg.num_layers},
+    )  # fmt: skip
+    rows = PredictorTrainer(train, resume=not cfg.no_resume).train()
+    if rank == 0 and rows:
+        last = rows[-1]
+        print(f"step {last['step']}: loss {last['loss/total']:.4f}, {last['samples_per_s']:.1f} windows/s")
+        print(f"checkpoints in {cfg.out}/checkpoints (latest: {(Path(cfg.out) / 'latest').read_text().strip()})")
+    return rows
+
+
+def resolve_predictor_dir(path: str | os.PathLike) -> Path:
+    """A predictor folder, a checkpoint folder (its ``predictor/``) or a run folder (its latest checkpoint)."""
+    p = Path(path)
+    if (p / "latest").is_file():
+        p = p / (p / "latest").read_text().strip()
+    if (p / "predictor").is_dir():
+        p = p / "predictor"
+    if not (p / "config.json").is_file():
+        raise FileNotFoundError(f"{path}: not a predictor, checkpoint or run folder (no config.json)")
+    return p
+
+
+def eval_predictor(cfg: EvalPredictorCommand) -> dict:
+    """Table 2 (per task: 3-D error, UV error, PCK@5/@10, with episode-bootstrap intervals) of the predictors
+    and the baselines on the test demos, unseen tasks and seen tasks apart, plus one figure per task."""
+    import numpy as np
+
+    from dexfuture.data.demos.generate import resolve_tasks
+    from dexfuture.eval.predictor.baselines import ConstantVelocity, NearestNeighbour, Stationary
+    from dexfuture.eval.predictor.figure import contact_sheet, draw_forecast, save_png
+    from dexfuture.eval.predictor.learned import LearnedForecaster, TaskRouter
+    from dexfuture.eval.predictor.runner import evaluate_forecasters
+    from dexfuture.eval.predictor.tables import write_predictor_tables
+    from dexfuture.models.encoders import ensure_features, make_encoder
+    from dexfuture.models.predictor.checkpoint import load_predictor
+
+    ds = _open_dataset(cfg.data)
+    tasks = resolve_tasks(cfg.tasks) if cfg.tasks != "all" else list(ds.task_names)
+    episodes = ds.episode_indices(None, tasks)
+    if not episodes:
+        raise ValueError(f"{cfg.data}: no episodes of tasks {tasks}")
+    stores: dict[tuple, object] = {}
+
+    def load(spec: str, role: str):
+        model, meta = load_predictor(resolve_predictor_dir(spec))
+        trained = {(t, int(s)) for t, seeds in meta.get("train_seeds", {}).items() for s in seeds}
+        overlap = sorted({(ds.episodes[e]["task"], int(ds.episodes[e].get("seed", -1))) for e in episodes} & trained)
+        if overlap and not cfg.allow_train_seeds:
+            raise ValueError(f"{spec}: trained on {len(overlap)} of the evaluated demos (e.g. {overlap[0]}); "
+                             "evaluate on other seeds (or pass --allow-train-seeds)")  # fmt: skip
+        store = None
+        if model.config.use_vision:
+            key = (meta["encoder"], meta.get("encoder_weights_sha256"))
+            if key not in stores:
+                encoder = make_encoder(meta["encoder"])
+                if encoder.weights_sha256 != meta.get("encoder_weights_sha256"):
+                    raise ValueError(f"{spec}: trained on features of encoder weights "
+                                     f"{meta.get('encoder_weights_sha256')}, {meta['encoder']} here has "
+                                     f"{encoder.weights_sha256}")  # fmt: skip
+                stores[key] = ensure_features(ds, encoder)
+            store = stores[key]
+        return LearnedForecaster(f"{role} {spec}", model, ds, store), meta
+
+    folds = [load(p, "predictor") for p in cfg.predictors]
+    ablations = [load(p, "no-vision") for p in cfg.ablations]
+    config0 = folds[0][0].model.config
+    for f, _ in folds + ablations:
+        if (f.model.config.history, f.model.config.horizons) != (config0.history, config0.horizons):
+            raise ValueError(f"{f.name}: history/horizons differ from {folds[0][0].name}'s; evaluate them apart")
+
+    def route(members, seen: bool) -> dict[str, object]:
+        out = {}
+        for task in tasks:
+            for forecaster, meta in members:
+                if (task in meta.get("tasks", [])) == seen:
+                    out[task] = forecaster
+                    break
+        return out
+
+    neighbours = []
+    for _, meta in folds:
+        train_ds = _open_dataset(cfg.train_data or meta["data"])
+        nn_episodes = train_ds.episode_indices(meta.get("split") if meta.get("split") != "all" else None,
+                                               meta.get("tasks"))  # fmt: skip
+        nn = NearestNeighbour()
+        nn.fit(train_ds, nn_episodes, history=config0.history, horizons=config0.horizons)
+        neighbours.append((nn, meta))
+    reports = {}
+    for label, seen in (("unseen tasks", False), ("seen tasks, held-out demos", True)):
+        routed = route(folds, seen)
+        if not routed:
+            continue
+        named = {"DexFuture": TaskRouter("DexFuture", routed, ds)}
+        if ablations:
+            routed_ablation = route(ablations, seen)
+            if set(routed_ablation) == set(routed):
+                named["no visual features"] = TaskRouter("no visual features", routed_ablation, ds)
+        named["nearest neighbour"] = TaskRouter("nearest neighbour", route(neighbours, seen), ds)
+        named["constant velocity"] = ConstantVelocity()
+        named["stationary"] = Stationary()
+        eval_eps = [e for e in episodes if ds.episodes[e]["task"] in routed]
+        reports[label] = evaluate_forecasters(ds, named, episodes=eval_eps, history=config0.history,
+                                              horizons=config0.horizons, stride=cfg.stride)  # fmt: skip
+    notes = [f"test demos: {cfg.data} ({len(episodes)} episodes), windows every {cfg.stride} frames",
+             "predictors: " + ", ".join(f"{p} (trained on {', '.join(m['tasks'])})" for p, (_, m)
+                                        in zip(cfg.predictors, folds))]  # fmt: skip
+    out = Path(cfg.out)
+    written = write_predictor_tables(reports, out, notes=notes)
+    # one figure per task: the middle window of its first test episode, predicted by a predictor that never saw it
+    unseen = route(folds, False) or route(folds, True)
+    images, titles = [], []
+    for task in tasks:
+        if task not in unseen:
+            continue
+        e = ds.episode_indices(None, [task])[0]
+        t = ds.episodes[e]["length"] // 2
+        fields = list(dict.fromkeys([*unseen[task].fields, "link_uv", "rgb"]))
+        window = ds.window(e, t, history=config0.history, horizons=config0.horizons, fields=fields)
+        batch = {k: v[None] for k, v in window.items() if not k.startswith("future/")}
+        batch.update(episode=np.asarray([e]), t=np.asarray([t]), horizons=np.asarray(config0.horizons))
+        pred = unseen[task].predict(batch)
+        img = draw_forecast(window["hist/rgb"][-1], window["future/link_uv"].reshape(len(config0.horizons), -1, 2),
+                            pred["link_uv"][0].reshape(len(config0.horizons), -1, 2), title=task,
+                            horizons=config0.horizons, crop_margin_px=12)  # fmt: skip
+        save_png(img, out / f"forecast_{task}.png")
+        images.append(img)
+        titles.append(task)
+    if images:
+        save_png(contact_sheet(images, titles, cols=4), out / "forecast_sheet.png")
+    for path in written:
+        if path.name.endswith("table2.md"):
+            print(path.read_text())
+    print(f"tables and figures in {out}")
+    return reports
 
 
 def resolve_policy_dir(path: str) -> Path:
@@ -353,7 +503,9 @@ COMMANDS: dict[tuple[str, ...], tuple[type[Command], Callable]] = {
     ("floor",): (FloorCommand, floor),
     ("train", "policy"): (TrainPolicyCommand, train_policy),
     ("train", "average"): (TrainAverageCommand, train_average),
+    ("train", "predictor"): (TrainPredictorCommand, train_predictor),
     ("eval", "policy"): (EvalPolicyCommand, eval_policy),
     ("eval", "compare"): (EvalCompareCommand, eval_compare),
+    ("eval", "predictor"): (EvalPredictorCommand, eval_predictor),
     ("run",): (RunCommand, run_main_job),
 }

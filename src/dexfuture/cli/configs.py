@@ -207,6 +207,55 @@ class TrainAverageCommand(Command):
 
 
 @dataclass(frozen=True, kw_only=True)
+class TrainPredictorCommand(Command):
+    """the future-state predictor on demo windows (resumes from --out if a checkpoint exists)"""
+
+    data: Path = arg(help="dataset of demos with RGB (the feature cache goes to <data>/features)")
+    out: Path = arg(help="run folder")
+    tasks: str = arg("all", help=_TASKS_HELP)
+    split: Split = arg("train", help="demos trained on (the held-out split of the same tasks is logged as val)")
+    encoder: str = arg("efficientnet_lite0", help="frozen image encoder (efficientnet_lite0, dinov2_vits14/b14/l14)")
+    encoder_weights: Path | None = arg(None, help="local weights of the encoder (DINOv2 needs them; no downloads)")
+    no_vision: bool = arg(False, help="ablation: the same model without visual features")
+    horizons: Literal["h8", "h16", "h24"] = arg("h16", help="horizon schedule: h8 = 0..8, h16 = 0,2..16, h24 = 0,3..24")
+    history: int = arg(8, help="K: past frames besides the current one", at_least=0)
+    steps: int = arg(2000, help="train until this step (a resumed run continues up to it)", at_least=1)
+    batch_size: int = arg(32, help="windows per step (split across torchrun ranks)", at_least=1)
+    lr: float = arg(3e-4, help="peak learning rate (warm-up, then cosine)", above=0.0)
+    seed: int = arg(0, help="seeds the init and the window sampling", at_least=0)
+    checkpoint_every: int = arg(500, help="steps between checkpoints", at_least=1)
+    precision: Literal["bf16", "fp32"] = arg("bf16", help="autocast precision (bf16: AMX CPUs)")
+    hidden_dim: int = arg(384, help="transformer width (paper: 384)", at_least=8)
+    num_layers: int = arg(4, help="horizon-conditioned blocks", at_least=1)
+    torch_threads: int = arg(0, help="0 = torch default", at_least=0)
+    no_resume: bool = arg(False, help="start fresh even if --out has a checkpoint")
+
+
+@dataclass(frozen=True, kw_only=True)
+class EvalPredictorCommand(Command):
+    """Table 2: 3-D / UV error and PCK of predictors and baselines per task and horizon"""
+
+    data: Path = arg(help="test demos with RGB (seeds no predictor trained on)")
+    predictors: tuple[str, ...] = arg(
+        help="comma-separated predictor folders (run folders use latest); several = folds of tasks: each task "
+        "is reported by the one that did not train on it (unseen) and by the one that did (seen)",
+        parse=comma_list)
+    ablations: tuple[str, ...] = arg(
+        (), help="comma-separated predictors trained without visual features, same folds", parse=comma_list)
+    train_data: Path | None = arg(
+        None, help="demos the nearest-neighbour baseline retrieves from (default: the predictors' training data)")
+    tasks: str = arg("all", help=_TASKS_HELP)
+    stride: int = arg(4, help="frames between evaluated windows", at_least=1)
+    out: Path = arg(help="folder for the tables (markdown + CSV) and the figures")
+    allow_train_seeds: bool = _allow_train_seeds()
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        if not self.predictors:
+            raise ValueError("--predictors: give at least one predictor folder")
+
+
+@dataclass(frozen=True, kw_only=True)
 class EvalPolicyCommand(Command):
     """SR, E_t, E_r, E_j, E_ft per task on held-out demos"""
 

@@ -139,22 +139,43 @@ class StructuredTokenizer(nn.Module):
         if patches is None:
             return q
         flat, offset = window_indices(uv, grid=c.feature_grid, image_size=c.image_size, window=c.window)
+        return q + self.link_attn_out(self.window_attention(self.link_attn_q(q), patches, flat, offset))
+
+    def window_attention(
+        self, q: torch.Tensor, patches: torch.Tensor, flat: torch.Tensor, offset: torch.Tensor
+    ) -> torch.Tensor:
+        """Multi-head attention of each link query to its window's keys/values ``W_kv (V_i + ρ(offset))``.
+
+        q (B, T, L, d); patches V (B, T, P, d); flat (B, T, L, n) window cells; offset (B, T, L, n, 2).
+        Computed without gathering a (B, T, L, n, d) key tensor: with ρ linear in γ(offset),
+        ``q·k = q·(W_k V_i) + (W_ρk^T q)·γ`` — the first term is one dense (L × P) score matmul per frame from
+        which the window's n cells are read, the second is small — and the output
+        ``Σ_i w_i (W_v V_i + W_ρv γ_i)`` is a dense weight matrix (zero outside the window) times W_v V plus
+        W_ρv Σ_i w_i γ_i. Same function as the direct form, a fraction of the memory traffic."""
+        c = self.config
         b, t, n_links, n_win = flat.shape
-        d = patches.shape[-1]
-        # keys/values W_kv (V_i + ρ(offset)) = W_kv V_i + W_kv ρ(offset): project the h·w patches once per
-        # frame, then gather, instead of projecting every (link, window cell) pair (25× fewer rows)
-        kv_patch = self.link_attn_kv(patches)  # (B, T, P, 2d)
-        base = (torch.arange(b * t, device=flat.device) * patches.shape[2]).reshape(b, t, 1, 1)
-        kv = kv_patch.reshape(-1, 2 * d)[flat + base]  # (B, T, 56, n, 2d)
-        kv = kv + self.offset_proj(fourier_features(offset / c.window, c.fourier_bands))
-        k, v = kv.chunk(2, dim=-1)
-        heads = c.tokenizer_heads
-        qh = self.link_attn_q(q).reshape(b * t * n_links, 1, heads, d // heads).transpose(1, 2)
-        kh = k.reshape(b * t * n_links, n_win, heads, d // heads).transpose(1, 2)
-        vh = v.reshape(b * t * n_links, n_win, heads, d // heads).transpose(1, 2)
-        att = F.scaled_dot_product_attention(qh, kh, vh)  # (B·T·56, heads, 1, d/heads)
-        att = self.link_attn_out(att.transpose(1, 2).reshape(b, t, n_links, d))
-        return q + att
+        d, heads = q.shape[-1], c.tokenizer_heads
+        dh = d // heads
+        num_patches = patches.shape[2]
+        k_patch, v_patch = self.link_attn_kv(patches).chunk(2, dim=-1)  # (B, T, P, d) each
+        k_patch = k_patch.reshape(b, t, num_patches, heads, dh).transpose(2, 3)  # (B, T, H, P, dh)
+        v_patch = v_patch.reshape(b, t, num_patches, heads, dh).transpose(2, 3)
+        qh = q.reshape(b, t, n_links, heads, dh).transpose(2, 3)  # (B, T, H, L, dh)
+        gamma = fourier_features(offset / c.window, c.fourier_bands).to(qh.dtype)  # (B, T, L, n, G)
+        w_rho_k, w_rho_v = self.offset_proj.weight.to(qh.dtype).chunk(2, dim=0)  # (d, G) each
+        g = gamma.shape[-1]
+        scores_all = torch.matmul(qh, k_patch.transpose(-1, -2))  # (B, T, H, L, P)
+        idx = flat[:, :, None].expand(b, t, heads, n_links, n_win)
+        scores = torch.gather(scores_all, 4, idx)  # (B, T, H, L, n)
+        q_rho = torch.einsum("bthld,hdg->bthlg", qh, w_rho_k.reshape(heads, dh, g))
+        scores = (scores + torch.einsum("bthlg,btlng->bthln", q_rho, gamma)) * (dh**-0.5)
+        weights = scores.softmax(dim=-1)  # (B, T, H, L, n)
+        dense = torch.zeros_like(scores_all).scatter(4, idx, weights)  # (B, T, H, L, P)
+        out = torch.matmul(dense, v_patch)  # (B, T, H, L, dh)
+        gamma_mean = torch.einsum("bthln,btlng->bthlg", weights, gamma)
+        out = out + torch.einsum("bthlg,hdg->bthld", gamma_mean, w_rho_v.reshape(heads, dh, g))
+        return out.transpose(2, 3).reshape(b, t, n_links, d)
+
 
     # -- entities -----------------------------------------------------------------------------------
     def entity_tokens(self, inputs: dict[str, torch.Tensor], patches: torch.Tensor | None) -> torch.Tensor:

@@ -14,7 +14,6 @@ flattening over time would lose which frame a token came from.
 from __future__ import annotations
 
 import torch
-import torch.nn.functional as F
 from torch import nn
 
 from dexfuture.models.predictor.config import NUM_TOKENS, PredictorConfig
@@ -22,14 +21,21 @@ from dexfuture.models.predictor.embeddings import HorizonEmbedding
 
 
 def _attention(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, heads: int, mask: torch.Tensor | None):
-    """q (B, Nq, D), k/v (B, Nk, D), optional boolean key mask (B, Nk) (True = attend) → (B, Nq, D)."""
+    """q (B, Nq, D), k/v (B, Nk, D), optional boolean key mask (B, Nk) (True = attend) → (B, Nq, D).
+
+    Written as two batched matmuls around a softmax instead of ``F.scaled_dot_product_attention``: on this
+    CPU build SDPA's flash kernel was ~6× slower in the backward pass at these sizes (58- and 522-token
+    sequences, 8 heads of 48) — the same finding as ``dexfuture.models.layers.blocks``."""
     b, nq, d = q.shape
     nk = k.shape[1]
-    qh = q.reshape(b, nq, heads, d // heads).transpose(1, 2)
-    kh = k.reshape(b, nk, heads, d // heads).transpose(1, 2)
-    vh = v.reshape(b, nk, heads, d // heads).transpose(1, 2)
-    attn_mask = None if mask is None else mask[:, None, None, :]
-    out = F.scaled_dot_product_attention(qh, kh, vh, attn_mask=attn_mask)
+    dh = d // heads
+    qh = q.reshape(b, nq, heads, dh).transpose(1, 2)  # (B, H, Nq, dh)
+    kh = k.reshape(b, nk, heads, dh).permute(0, 2, 3, 1)  # (B, H, dh, Nk)
+    vh = v.reshape(b, nk, heads, dh).transpose(1, 2)  # (B, H, Nk, dh)
+    scores = torch.matmul(qh, kh) * (dh**-0.5)
+    if mask is not None:
+        scores = scores.masked_fill(~mask[:, None, None, :], float("-inf"))
+    out = torch.matmul(scores.softmax(dim=-1), vh)
     return out.transpose(1, 2).reshape(b, nq, d)
 
 

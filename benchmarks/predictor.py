@@ -1,0 +1,119 @@
+"""Speed of the future-state predictor on this machine: encoder ms/frame (fp32, bf16), predictor forward ms
+at batch 1 with and without the encoder (one receding-horizon refresh), and training windows/s.
+
+    python benchmarks/predictor.py [--batch 32] [--repeats 5] [--hidden 384] [--layers 4]
+
+It uses random inputs of the real shapes (9 frames, 2 × 28 links, 4 entity slots of 16
+anchors, 224 px frames). Numbers are medians over --repeats after one warm-up; run nothing else beside it.
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import time
+
+import torch
+
+from dexfuture.models.encoders import make_encoder
+from dexfuture.models.predictor.config import PredictorConfig
+from dexfuture.models.predictor.loss import predictor_loss
+from dexfuture.models.predictor.model import FuturePredictor
+
+
+def _median_ms(fn, repeats: int) -> float:
+    fn()
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        fn()
+        times.append((time.perf_counter() - t0) * 1e3)
+    return statistics.median(times)
+
+
+def random_inputs(c: PredictorConfig, b: int) -> dict[str, torch.Tensor]:
+    t, e, a = c.num_frames, c.entity_slots, c.num_anchors
+    uv = torch.tensor([c.image_size[1], c.image_size[0]], dtype=torch.float32)
+    q = torch.nn.functional.normalize
+    return {
+        "features": torch.randn(b, t, c.feature_dim, *c.feature_grid),
+        "link_pos": torch.randn(b, t, 2, 28, 3) * 0.1 + torch.tensor(c.pos_center),
+        "link_vel": torch.randn(b, t, 2, 28, 3) * 0.1, "link_uv": torch.rand(b, t, 2, 28, 2) * uv,
+        "wrist_quat": q(torch.randn(b, t, 2, 4), dim=-1), "wrist_ang_vel": torch.randn(b, t, 2, 3),
+        "joint_pos": torch.randn(b, t, 2, 22), "tip_entity_dist": torch.rand(b, t, 2, 5) * 0.03,
+        "entity_pos": torch.randn(b, t, e, 3) * 0.1, "entity_quat": q(torch.randn(b, t, e, 4), dim=-1),
+        "entity_lin_vel": torch.randn(b, t, e, 3), "entity_ang_vel": torch.randn(b, t, e, 3),
+        "entity_uv": torch.rand(b, t, e, 2) * uv, "anchor_pos": torch.randn(b, t, e, a, 3) * 0.1,
+        "anchor_uv": torch.rand(b, t, e, a, 2) * uv, "entity_valid": torch.tensor([[1, 1, 0, 0]] * b).bool(),
+        "entity_type": torch.tensor([[0, 1, 0, 0]] * b), "entity_bps": torch.rand(b, e, 128),
+        "frame_valid": torch.ones(b, t, dtype=torch.bool),
+    }  # fmt: skip
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--batch", type=int, default=32)
+    ap.add_argument("--repeats", type=int, default=5)
+    ap.add_argument("--layers", type=int, default=4)
+    ap.add_argument("--hidden", type=int, default=384)
+    args = ap.parse_args()
+    torch.manual_seed(0)
+    print(f"torch {torch.__version__}, {torch.get_num_threads()} threads")
+
+    rgb1 = torch.randint(0, 256, (1, 224, 224, 3), dtype=torch.uint8)
+    rgb8 = torch.randint(0, 256, (8, 224, 224, 3), dtype=torch.uint8)
+    encoders = {}
+    for precision in ("fp32", "bf16"):
+        enc = make_encoder("efficientnet_lite0", precision=precision)
+        encoders[precision] = enc
+        ms1 = _median_ms(lambda enc=enc: enc(rgb1), args.repeats)
+        ms8 = _median_ms(lambda enc=enc: enc(rgb8), args.repeats) / 8
+        print(f"encoder efficientnet_lite0 {precision}: {ms1:.1f} ms/frame at batch 1, {ms8:.1f} ms/frame at batch 8")
+
+    c = PredictorConfig(hidden_dim=args.hidden, num_layers=args.layers)
+    model = FuturePredictor(c).eval()
+    print(f"predictor: {sum(p.numel() for p in model.parameters()) / 1e6:.1f} M parameters, hidden {c.hidden_dim}, "
+          f"{c.num_layers} blocks, {c.num_frames} frames × 58 tokens, {len(c.horizons)} horizons")  # fmt: skip
+    inp1 = random_inputs(c, 1)
+
+    def forward(inputs):
+        with torch.no_grad(), torch.autocast("cpu", dtype=torch.bfloat16):
+            return model(inputs)
+
+    fwd = _median_ms(lambda: forward(inp1), args.repeats)
+    enc = encoders["bf16"]
+
+    def refresh():  # a receding-horizon refresh: encode the newest frame (the other 8 are cached), predict
+        feats = enc(rgb1)
+        inputs = dict(inp1)
+        inputs["features"] = torch.cat([inp1["features"][:, 1:], feats[:, None]], dim=1)
+        return forward(inputs)
+
+    full = _median_ms(refresh, args.repeats)
+    print(f"predictor forward, batch 1, bf16: {fwd:.1f} ms without the encoder, {full:.1f} ms with one new frame "
+          f"encoded ({1e3 / full:.1f} refreshes/s)")  # fmt: skip
+
+    model.train()
+    opt = torch.optim.AdamW(model.parameters(), lr=1e-4)
+    inp = random_inputs(c, args.batch)
+    with torch.no_grad():
+        pred = model(inp)["pred"]
+    targets = {k: v + 0.01 * torch.randn_like(v) for k, v in pred.items()}
+    targets["wrist_pos"], targets["wrist_lin_vel"] = targets["link_pos"][..., 0, :], targets["link_vel"][..., 0, :]
+    targets["future_mask"] = torch.ones(args.batch, len(c.horizons), dtype=torch.bool)
+
+    def step():
+        with torch.autocast("cpu", dtype=torch.bfloat16):
+            out = model(inp)
+        loss, _ = predictor_loss(out, targets, model.heads, c)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+
+    ms = _median_ms(step, args.repeats)
+    print(f"training step, batch {args.batch}, bf16 autocast: {ms:.0f} ms = {args.batch / ms * 1e3:.1f} windows/s "
+          "(model only, random inputs)")  # fmt: skip
+
+
+if __name__ == "__main__":
+    main()
