@@ -169,6 +169,13 @@ FLAGS = {
                           "--lr", "--kl-target", "--max-log-std", "--init-log-std", "--critic", "--torch-threads",
                           "--precision", "--retain-memory"],  # the last two added with bf16 training
     ("train", "average"): ["--run", "--first", "--last", "--out"],
+    ("train", "predictor"): ["--data", "--out", "--tasks", "--split", "--encoder", "--encoder-weights", "--no-vision",
+                             "--horizons", "--history", "--steps", "--batch-size", "--lr", "--warmup-steps", "--seed",
+                             "--checkpoint-every", "--precision", "--hidden-dim", "--num-layers", "--torch-threads",
+                             "--no-resume"],
+    ("train", "export-predictor"): ["--predictor", "--out"],
+    ("eval", "predictor"): ["--data", "--predictors", "--ablations", "--train-data", "--tasks", "--stride", "--out",
+                            "--allow-train-seeds"],
     ("eval", "policy"): ["--ckpt", "--data", "--target", "--tasks", "--split", "--episodes", "--out", "--no-video",
                          "--min-episodes-per-task", "--allow-train-seeds"],  # the last two: evaluation protocol
     ("eval", "compare"): ["--data", "--policies", "--split", "--episodes", "--out", "--markdown", "--no-video",
@@ -176,14 +183,17 @@ FLAGS = {
     ("run",): ["--out", "--per-task", "--image-size", "--eval-per-task"],
 }  # fmt: skip
 REQUIRED = {"--out": {("demos", "generate"), ("demos", "video"), ("demos", "sheet"), ("train", "policy"),
-                    ("train", "average")},
+                    ("train", "average"), ("train", "predictor"), ("train", "export-predictor"),
+                    ("eval", "predictor")},
+            "--predictors": {("eval", "predictor")}, "--predictor": {("train", "export-predictor")},
             "--data": {k for k in FLAGS if "--data" in FLAGS[k]}, "--ckpt": {("eval", "policy")},
             "--policies": {("eval", "compare")}, "--run": {("train", "average")}, "--first": {("train", "average")},
             "--last": {("train", "average")}}  # fmt: skip
 CHOICES = {"--split": ["train", "heldout", "all"], "--target": ["demo", "none"], "--arch": ["linktf", "mlp"],
            "--wrist-action": ["pose", "force"], "--action-base": ["target", "current"],
            "--thresholds": ["train", "test"], "--task-sampling": ["uniform", "failure"],
-           "--precision": ["fp32", "bf16"], "--critic": ["mlp", "token"]}  # fmt: skip
+           "--precision": ["fp32", "bf16"], "--critic": ["mlp", "token"],
+           "--horizons": ["h8", "h16", "h24"]}  # fmt: skip
 
 
 def _leaf_parsers(parser, path=()):

@@ -81,11 +81,11 @@ def _episode(rng: np.random.Generator, length: int, task: str, split: str, seed:
     return frames, episode_fields, {"task": task, "split": split, "seed": seed, "entities": entities}
 
 
-def write_tiny_dataset(path: Path, *, lengths=(40, 36, 44, 30, 38)) -> Path:
-    rng = np.random.default_rng(0)
+def write_tiny_dataset(path: Path, *, lengths=(40, 36, 44, 30, 38), first_seed: int = 0) -> Path:
+    rng = np.random.default_rng(first_seed)
     opts = dict(entity_slots=E, num_anchors=A, image_size=IMAGE, task_names=TASKS, chunk_frames=16)
     with DatasetWriter(path, **opts) as w:
         for i, length in enumerate(lengths):
             split = "heldout" if i == 2 else "train"
-            w.add_episode(*_episode(rng, length, TASKS[i % 2], split, seed=i))
+            w.add_episode(*_episode(rng, length, TASKS[i % 2], split, seed=first_seed + i))
     return path

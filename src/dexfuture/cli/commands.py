@@ -18,6 +18,7 @@ from dexfuture.cli.configs import (
     EvalCompareCommand,
     EvalPolicyCommand,
     EvalPredictorCommand,
+    ExportPredictorCommand,
     FloorCommand,
     GenerateCommand,
     RunCommand,
@@ -187,7 +188,8 @@ def train_predictor(cfg: TrainPredictorCommand) -> list[dict]:
         data=str(cfg.data), out=str(cfg.out), tasks=tuple(resolve_tasks(cfg.tasks)) if cfg.tasks != "all" else (),
         split=cfg.split, encoder=cfg.encoder, encoder_weights=None if cfg.encoder_weights is None
         else str(cfg.encoder_weights), use_vision=not cfg.no_vision, horizons=cfg.horizons, history=cfg.history,
-        steps=cfg.steps, batch_size=cfg.batch_size, lr=cfg.lr, seed=cfg.seed, checkpoint_every=cfg.checkpoint_every,
+        steps=cfg.steps, batch_size=cfg.batch_size, lr=cfg.lr, warmup_steps=cfg.warmup_steps, seed=cfg.seed,
+        checkpoint_every=cfg.checkpoint_every,
         precision=cfg.precision, torch_threads=cfg.torch_threads,
         model={"hidden_dim": cfg.hidden_dim, "num_layers": cfg.num_layers},
     )  # fmt: skip
@@ -209,6 +211,15 @@ def resolve_predictor_dir(path: str | os.PathLike) -> Path:
     if not (p / "config.json").is_file():
         raise FileNotFoundError(f"{path}: not a predictor, checkpoint or run folder (no config.json)")
     return p
+
+
+def export_predictor(cfg: ExportPredictorCommand) -> Path:
+    from dexfuture.models.predictor.checkpoint import export_predictor as export
+
+    src = resolve_predictor_dir(cfg.predictor)
+    out = export(src, cfg.out)
+    print(f"{out}: {src} with bf16 weights ({(out / 'model.safetensors').stat().st_size / 1e6:.1f} MB)")
+    return out
 
 
 def eval_predictor(cfg: EvalPredictorCommand) -> dict:
@@ -504,6 +515,7 @@ COMMANDS: dict[tuple[str, ...], tuple[type[Command], Callable]] = {
     ("train", "policy"): (TrainPolicyCommand, train_policy),
     ("train", "average"): (TrainAverageCommand, train_average),
     ("train", "predictor"): (TrainPredictorCommand, train_predictor),
+    ("train", "export-predictor"): (ExportPredictorCommand, export_predictor),
     ("eval", "policy"): (EvalPolicyCommand, eval_policy),
     ("eval", "compare"): (EvalCompareCommand, eval_compare),
     ("eval", "predictor"): (EvalPredictorCommand, eval_predictor),

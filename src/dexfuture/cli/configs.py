@@ -222,13 +222,22 @@ class TrainPredictorCommand(Command):
     steps: int = arg(2000, help="train until this step (a resumed run continues up to it)", at_least=1)
     batch_size: int = arg(32, help="windows per step (split across torchrun ranks)", at_least=1)
     lr: float = arg(3e-4, help="peak learning rate (warm-up, then cosine)", above=0.0)
+    warmup_steps: int = arg(100, help="steps of linear learning-rate warm-up", at_least=1)
     seed: int = arg(0, help="seeds the init and the window sampling", at_least=0)
     checkpoint_every: int = arg(500, help="steps between checkpoints", at_least=1)
-    precision: Literal["bf16", "fp32"] = arg("bf16", help="autocast precision (bf16: AMX CPUs)")
+    precision: Literal["fp32", "bf16"] = arg("bf16", help="autocast precision (bf16: AMX CPUs)")
     hidden_dim: int = arg(384, help="transformer width (paper: 384)", at_least=8)
     num_layers: int = arg(4, help="horizon-conditioned blocks", at_least=1)
     torch_threads: int = arg(0, help="0 = torch default", at_least=0)
     no_resume: bool = arg(False, help="start fresh even if --out has a checkpoint")
+
+
+@dataclass(frozen=True, kw_only=True)
+class ExportPredictorCommand(Command):
+    """a predictor folder with bf16 weights (half the size; for shipping)"""
+
+    predictor: Path = arg(help="predictor, checkpoint or run folder (uses latest)")
+    out: Path = arg(help="predictor folder to write (replaced atomically)")
 
 
 @dataclass(frozen=True, kw_only=True)

@@ -17,6 +17,7 @@ import json
 from pathlib import Path
 from typing import Any
 
+import torch
 from safetensors import SafetensorError
 from safetensors.torch import load_file, save_file
 
@@ -41,14 +42,24 @@ def _sha256(path: Path) -> str:
     return h.hexdigest()
 
 
-def save_predictor(model: FuturePredictor, path: str | Path, *, meta: dict[str, Any] | None = None) -> Path:
-    """Write ``model`` (weights + scale buffers + config) and ``meta`` into the folder ``path`` atomically."""
+def save_predictor(
+    model: FuturePredictor, path: str | Path, *, meta: dict[str, Any] | None = None, weights_dtype: str = "fp32"
+) -> Path:
+    """Write ``model`` (weights + scale buffers + config) and ``meta`` into the folder ``path`` atomically.
+
+    ``weights_dtype="bf16"`` stores the floating-point tensors in bfloat16 (half the size: the shipped
+    predictors; they are read back as float32 and run in bf16 autocast anyway). Training checkpoints stay
+    fp32 so a resume is exact."""
+    if weights_dtype not in ("fp32", "bf16"):
+        raise ValueError(f"weights_dtype: expected fp32 or bf16, got {weights_dtype!r}")
     path = Path(path)
     with atomic_dir(path) as tmp:
         config = {"format": PREDICTOR_FORMAT, "schema_version": PREDICTOR_SCHEMA_VERSION,
                   "config": model.config.to_dict()}  # fmt: skip
         (tmp / CONFIG_FILE).write_text(json.dumps(config, indent=2, sort_keys=True) + "\n")
         state = {k: v.detach().contiguous().cpu() for k, v in model.state_dict().items()}
+        if weights_dtype == "bf16":
+            state = {k: v.to(torch.bfloat16) if v.is_floating_point() else v for k, v in state.items()}
         save_file(state, str(tmp / WEIGHTS_FILE))
         record = dict(meta or {})
         record["weights_sha256"] = _sha256(tmp / WEIGHTS_FILE)
@@ -86,6 +97,7 @@ def load_predictor(path: str | Path) -> tuple[FuturePredictor, dict[str, Any]]:
     except SafetensorError as err:
         raise PredictorCheckpointError(f"{path / WEIGHTS_FILE}: unreadable ({err})") from None
     model = FuturePredictor(config)
+    state = {k: v.float() if v.is_floating_point() else v for k, v in state.items()}
     result = model.load_state_dict(state, strict=False)
     if result.missing_keys or result.unexpected_keys:
         bad = (result.missing_keys or result.unexpected_keys)[0]
@@ -93,3 +105,11 @@ def load_predictor(path: str | Path) -> tuple[FuturePredictor, dict[str, Any]]:
         raise PredictorCheckpointError(f"{path / WEIGHTS_FILE}: {what} tensor {bad!r} for this config")
     model.eval()
     return model, meta
+
+
+def export_predictor(src: str | Path, dst: str | Path, *, weights_dtype: str = "bf16") -> Path:
+    """Copy the predictor folder ``src`` to ``dst`` with its weights stored in ``weights_dtype``."""
+    model, meta = load_predictor(src)
+    meta = {k: v for k, v in meta.items() if k != "weights_sha256"}
+    meta["exported_from"] = str(src)
+    return save_predictor(model, dst, meta=meta, weights_dtype=weights_dtype)
