@@ -176,6 +176,7 @@ FLAGS = {
     ("train", "export-predictor"): ["--predictor", "--out"],
     ("eval", "predictor"): ["--data", "--predictors", "--ablations", "--train-data", "--tasks", "--stride", "--out",
                             "--allow-train-seeds"],
+    ("eval", "predictor-horizons"): ["--data", "--predictors", "--stride", "--out", "--allow-train-seeds"],
     ("eval", "policy"): ["--ckpt", "--data", "--target", "--tasks", "--split", "--episodes", "--out", "--no-video",
                          "--min-episodes-per-task", "--allow-train-seeds"],  # the last two: evaluation protocol
     ("eval", "compare"): ["--data", "--policies", "--split", "--episodes", "--out", "--markdown", "--no-video",
@@ -184,8 +185,9 @@ FLAGS = {
 }  # fmt: skip
 REQUIRED = {"--out": {("demos", "generate"), ("demos", "video"), ("demos", "sheet"), ("train", "policy"),
                     ("train", "average"), ("train", "predictor"), ("train", "export-predictor"),
-                    ("eval", "predictor")},
-            "--predictors": {("eval", "predictor")}, "--predictor": {("train", "export-predictor")},
+                    ("eval", "predictor"), ("eval", "predictor-horizons")},
+            "--predictors": {("eval", "predictor"), ("eval", "predictor-horizons")},
+            "--predictor": {("train", "export-predictor")},
             "--data": {k for k in FLAGS if "--data" in FLAGS[k]}, "--ckpt": {("eval", "policy")},
             "--policies": {("eval", "compare")}, "--run": {("train", "average")}, "--first": {("train", "average")},
             "--last": {("train", "average")}}  # fmt: skip

@@ -22,10 +22,12 @@ def trained(tmp_path_factory):
     train = write_tiny_dataset(root / "train")
     test = write_tiny_dataset(root / "test", lengths=(34, 30, 32, 36), first_seed=100)
     runs = {}
-    for name, tasks, vision in (("a", ("cut_bread",), True), ("b", ("pour_mug",), True),
-                                ("a_nv", ("cut_bread",), False), ("b_nv", ("pour_mug",), False)):  # fmt: skip
+    for name, tasks, vision, horizons in (
+        ("a", ("cut_bread",), True, "h8"), ("b", ("pour_mug",), True, "h8"), ("a_nv", ("cut_bread",), False, "h8"),
+        ("b_nv", ("pour_mug",), False, "h8"), ("a_h16", ("cut_bread",), True, "h16"),
+    ):  # fmt: skip
         cfg = PredictorTrainConfig(data=str(train), out=str(root / name), tasks=tasks, encoder="tiny_test",
-                                   use_vision=vision, history=2, horizons="h8", model=dict(TINY_MODEL), steps=2,
+                                   use_vision=vision, history=2, horizons=horizons, model=dict(TINY_MODEL), steps=2,
                                    batch_size=4, precision="fp32", checkpoint_every=2, val_every=2,
                                    val_batches=1)  # fmt: skip
         PredictorTrainer(cfg).train(progress=False)
@@ -87,3 +89,18 @@ def test_export_halves_the_weights_and_keeps_the_predictions(trained, tmp_path):
     assert meta["exported_from"] == str(src)
     for (k, a), b in zip(full.state_dict().items(), small.state_dict().values()):
         assert torch.allclose(a.float(), b.float(), rtol=1e-2, atol=1e-2), k
+
+
+def test_eval_horizons_writes_table3(trained):
+    from dexfuture.cli.commands import EvalHorizonsCommand, eval_horizons
+
+    root, _, test, runs = trained
+    out = root / "t3"
+    schedules = eval_horizons(EvalHorizonsCommand(data=test, predictors=(f"h8={runs['a']}", f"h16={runs['a_h16']}"),
+                                                  out=out))  # fmt: skip
+    assert set(schedules) == {"h8", "h16"} and schedules["h16"].horizons == tuple(range(0, 17, 2))
+    assert schedules["h8"].tasks == ["pour_mug"]  # the task the fold never trained on
+    text = (out / "horizons_table3.md").read_text()
+    assert "h8" in text and "h16" in text and "common horizons" in text
+    with pytest.raises(ValueError, match="different tasks"):
+        eval_horizons(EvalHorizonsCommand(data=test, predictors=(f"h8={runs['a']}", f"h8b={runs['b']}"), out=out))

@@ -16,6 +16,7 @@ from dexfuture.cli.configs import (
     CheckCommand,
     Command,
     EvalCompareCommand,
+    EvalHorizonsCommand,
     EvalPolicyCommand,
     EvalPredictorCommand,
     ExportPredictorCommand,
@@ -222,6 +223,76 @@ def export_predictor(cfg: ExportPredictorCommand) -> Path:
     return out
 
 
+def _load_forecaster(spec: str, role: str, ds, episodes: list[int], stores: dict, *, allow: bool):
+    """(LearnedForecaster, meta) of the predictor ``spec`` on dataset ``ds``: refuses a predictor that trained
+    on any of ``episodes`` (unless ``allow``) or whose encoder weights differ from the ones here; the feature
+    cache of ``ds`` is made once per encoder (``stores``)."""
+    from dexfuture.eval.predictor.learned import LearnedForecaster
+    from dexfuture.models.encoders import ensure_features, make_encoder
+    from dexfuture.models.predictor.checkpoint import load_predictor
+
+    model, meta = load_predictor(resolve_predictor_dir(spec))
+    trained = {(t, int(s)) for t, seeds in meta.get("train_seeds", {}).items() for s in seeds}
+    overlap = sorted({(ds.episodes[e]["task"], int(ds.episodes[e].get("seed", -1))) for e in episodes} & trained)
+    if overlap and not allow:
+        raise ValueError(f"{spec}: trained on {len(overlap)} of the evaluated demos (e.g. {overlap[0]}); "
+                         "evaluate on other seeds (or pass --allow-train-seeds)")  # fmt: skip
+    store = None
+    if model.config.use_vision:
+        key = (meta["encoder"], meta.get("encoder_weights_sha256"))
+        if key not in stores:
+            encoder = make_encoder(meta["encoder"])
+            if encoder.weights_sha256 != meta.get("encoder_weights_sha256"):
+                raise ValueError(f"{spec}: trained on features of encoder weights "
+                                 f"{meta.get('encoder_weights_sha256')}, {meta['encoder']} here has "
+                                 f"{encoder.weights_sha256}")  # fmt: skip
+            stores[key] = ensure_features(ds, encoder)
+        store = stores[key]
+    return LearnedForecaster(f"{role} {spec}", model, ds, store), meta
+
+
+def eval_horizons(cfg: EvalHorizonsCommand) -> dict:
+    """Table 3: each schedule's predictor and the constant-velocity baseline over that schedule's horizons, on
+    the tasks none of the predictors trained on."""
+    from dexfuture.eval.predictor.baselines import ConstantVelocity
+    from dexfuture.eval.predictor.runner import evaluate_forecasters
+    from dexfuture.eval.predictor.tables import write_predictor_tables
+
+    ds = _open_dataset(cfg.data)
+    specs = {}
+    for item in cfg.predictors:
+        name, sep, path = item.partition("=")
+        if not sep or not name or not path:
+            raise ValueError(f"--predictors: expected SCHEDULE=FOLDER, got {item!r}")
+        specs[name] = path
+    stores: dict = {}
+    episodes = list(range(ds.num_episodes))
+    loaded = {name: _load_forecaster(p, name, ds, episodes, stores, allow=cfg.allow_train_seeds)
+              for name, p in specs.items()}  # fmt: skip
+    trained = {tuple(sorted(meta.get("tasks", []))) for _, meta in loaded.values()}
+    if len(trained) != 1:
+        raise ValueError(f"--predictors: trained on different tasks {sorted(trained)}; Table 3 compares one fold")
+    (fold_tasks,) = trained
+    unseen = [t for t in ds.task_names if t not in fold_tasks]
+    if not unseen:
+        raise ValueError(f"{cfg.data}: every task was trained on; Table 3 reports unseen tasks")
+    eval_eps = ds.episode_indices(None, unseen)
+    schedules = {}
+    for name, (forecaster, _) in loaded.items():
+        c = forecaster.model.config
+        schedules[name] = evaluate_forecasters(ds, {"DexFuture": forecaster, "constant velocity": ConstantVelocity()},
+                                               episodes=eval_eps, history=c.history, horizons=c.horizons,
+                                               stride=cfg.stride)  # fmt: skip
+    notes = [f"test demos: {cfg.data}, unseen tasks {', '.join(unseen)}; windows every {cfg.stride} frames",
+             "predictors: " + ", ".join(f"{k} = {v}" for k, v in specs.items())]  # fmt: skip
+    written = write_predictor_tables({"unseen tasks": schedules[next(iter(schedules))]}, cfg.out,
+                                     schedules=schedules, prefix="horizons", notes=notes)  # fmt: skip
+    for path in written:
+        if "table3" in path.name and path.suffix == ".md":
+            print(path.read_text())
+    return schedules
+
+
 def eval_predictor(cfg: EvalPredictorCommand) -> dict:
     """Table 2 (per task: 3-D error, UV error, PCK@5/@10, with episode-bootstrap intervals) of the predictors
     and the baselines on the test demos, unseen tasks and seen tasks apart, plus one figure per task."""
@@ -230,11 +301,9 @@ def eval_predictor(cfg: EvalPredictorCommand) -> dict:
     from dexfuture.data.demos.generate import resolve_tasks
     from dexfuture.eval.predictor.baselines import ConstantVelocity, NearestNeighbour, Stationary
     from dexfuture.eval.predictor.figure import contact_sheet, draw_forecast, save_png
-    from dexfuture.eval.predictor.learned import LearnedForecaster, TaskRouter
+    from dexfuture.eval.predictor.learned import TaskRouter
     from dexfuture.eval.predictor.runner import evaluate_forecasters
     from dexfuture.eval.predictor.tables import write_predictor_tables
-    from dexfuture.models.encoders import ensure_features, make_encoder
-    from dexfuture.models.predictor.checkpoint import load_predictor
 
     ds = _open_dataset(cfg.data)
     tasks = resolve_tasks(cfg.tasks) if cfg.tasks != "all" else list(ds.task_names)
@@ -244,24 +313,7 @@ def eval_predictor(cfg: EvalPredictorCommand) -> dict:
     stores: dict[tuple, object] = {}
 
     def load(spec: str, role: str):
-        model, meta = load_predictor(resolve_predictor_dir(spec))
-        trained = {(t, int(s)) for t, seeds in meta.get("train_seeds", {}).items() for s in seeds}
-        overlap = sorted({(ds.episodes[e]["task"], int(ds.episodes[e].get("seed", -1))) for e in episodes} & trained)
-        if overlap and not cfg.allow_train_seeds:
-            raise ValueError(f"{spec}: trained on {len(overlap)} of the evaluated demos (e.g. {overlap[0]}); "
-                             "evaluate on other seeds (or pass --allow-train-seeds)")  # fmt: skip
-        store = None
-        if model.config.use_vision:
-            key = (meta["encoder"], meta.get("encoder_weights_sha256"))
-            if key not in stores:
-                encoder = make_encoder(meta["encoder"])
-                if encoder.weights_sha256 != meta.get("encoder_weights_sha256"):
-                    raise ValueError(f"{spec}: trained on features of encoder weights "
-                                     f"{meta.get('encoder_weights_sha256')}, {meta['encoder']} here has "
-                                     f"{encoder.weights_sha256}")  # fmt: skip
-                stores[key] = ensure_features(ds, encoder)
-            store = stores[key]
-        return LearnedForecaster(f"{role} {spec}", model, ds, store), meta
+        return _load_forecaster(spec, role, ds, episodes, stores, allow=cfg.allow_train_seeds)
 
     folds = [load(p, "predictor") for p in cfg.predictors]
     ablations = [load(p, "no-vision") for p in cfg.ablations]
@@ -519,5 +571,6 @@ COMMANDS: dict[tuple[str, ...], tuple[type[Command], Callable]] = {
     ("eval", "policy"): (EvalPolicyCommand, eval_policy),
     ("eval", "compare"): (EvalCompareCommand, eval_compare),
     ("eval", "predictor"): (EvalPredictorCommand, eval_predictor),
+    ("eval", "predictor-horizons"): (EvalHorizonsCommand, eval_horizons),
     ("run",): (RunCommand, run_main_job),
 }

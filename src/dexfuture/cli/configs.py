@@ -233,6 +233,19 @@ class TrainPredictorCommand(Command):
 
 
 @dataclass(frozen=True, kw_only=True)
+class EvalHorizonsCommand(Command):
+    """Table 3: predictors of one fold trained with different horizon schedules, on the tasks they never saw"""
+
+    data: Path = arg(help="test demos with RGB (seeds no predictor trained on)")
+    predictors: tuple[str, ...] = arg(
+        help="comma-separated SCHEDULE=FOLDER (e.g. h8=runs/a_h8,h16=runs/a,h24=runs/a_h24), same training tasks",
+        parse=comma_list)
+    stride: int = arg(4, help="frames between evaluated windows", at_least=1)
+    out: Path = arg(help="folder for the tables (markdown + CSV)")
+    allow_train_seeds: bool = _allow_train_seeds()
+
+
+@dataclass(frozen=True, kw_only=True)
 class ExportPredictorCommand(Command):
     """a predictor folder with bf16 weights (half the size; for shipping)"""
 
