@@ -1,4 +1,5 @@
-"""Atomic file and folder writes: a reader sees the old content or the new one, never half of either.
+"""Atomic file and folder writes (a reader sees the old content or the new one, never half of either), and
+the sha256 of a file, with which written files are recorded and checked.
 
 Every writer in the package goes through these: the content is written to a temporary name next to
 the destination (same file system), flushed to disk, then renamed over it with ``os.replace``. A crash
@@ -8,6 +9,7 @@ or SIGKILL at any moment leaves at most a ``.tmp`` leftover, never a truncated d
 from __future__ import annotations
 
 import contextlib
+import hashlib
 import os
 import shutil
 import tempfile
@@ -74,3 +76,12 @@ def atomic_dir(directory: str | os.PathLike) -> Iterator[Path]:
     finally:
         if tmp.exists():
             shutil.rmtree(tmp, ignore_errors=True)
+
+
+def file_sha256(path: str | os.PathLike) -> str:
+    """sha256 hex of a file's bytes (read in 1 MiB blocks)."""
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()

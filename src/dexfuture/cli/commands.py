@@ -203,7 +203,12 @@ def train_predictor(cfg: TrainPredictorCommand) -> list[dict]:
 
 
 def resolve_predictor_dir(path: str | os.PathLike) -> Path:
-    """A predictor folder, a checkpoint folder (its ``predictor/``) or a run folder (its latest checkpoint)."""
+    """``bundled:NAME``, a predictor folder, a checkpoint folder (its ``predictor/``) or a run folder (its latest
+    checkpoint)."""
+    if str(path).startswith("bundled:"):
+        from dexfuture.assets import bundled_predictor
+
+        return bundled_predictor(str(path).split(":", 1)[1])
     p = Path(path)
     if (p / "latest").is_file():
         p = p / (p / "latest").read_text().strip()

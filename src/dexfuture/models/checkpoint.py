@@ -19,7 +19,6 @@ from __future__ import annotations
 
 import dataclasses
 import difflib
-import hashlib
 import json
 import logging
 import types
@@ -32,7 +31,7 @@ from typing import Any
 from safetensors import SafetensorError
 from safetensors.torch import load_file, save_file
 
-from dexfuture.atomic import atomic_dir, write_text_atomic
+from dexfuture.atomic import atomic_dir, file_sha256, write_text_atomic
 from dexfuture.models.policy.base import ActorCritic, PolicyConfig, make_policy
 from dexfuture.sim.env import EnvConfig
 from dexfuture.spec.layout import LAYOUT_VERSIONS
@@ -217,14 +216,6 @@ def _read_json(path: Path) -> dict:
     return data
 
 
-def _sha256(path: Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for chunk in iter(lambda: f.read(1 << 20), b""):
-            h.update(chunk)
-    return h.hexdigest()
-
-
 def _dumps(data: dict) -> str:
     return json.dumps(data, indent=1)
 
@@ -253,7 +244,7 @@ def write_policy(
     save_file({k: v.detach().contiguous() for k, v in policy.state_dict().items()}, str(weights))
     tracking = {"format_version": FORMAT_VERSION, "layout_versions": dict(LAYOUT_VERSIONS), "target": target,
                 "no_reference_target": NO_REFERENCE_TARGET, "env": env, "ppo": config_to_json(ppo, where="ppo"),
-                **config_to_json(meta or {}, where="meta"), "weights_sha256": _sha256(weights)}  # fmt: skip
+                **config_to_json(meta or {}, where="meta"), "weights_sha256": file_sha256(weights)}  # fmt: skip
     (folder / TRACKING_FILE).write_text(_dumps(tracking))
     return folder
 
@@ -322,7 +313,7 @@ def _load_weights(path: Path, policy: ActorCritic, expected_sha256: str | None) 
         state = load_file(str(path))
     except (SafetensorError, OSError) as e:
         raise ValueError(f"{path}: not a readable safetensors file ({e}; truncated or corrupt file)") from None
-    if expected_sha256 is not None and _sha256(path) != expected_sha256:
+    if expected_sha256 is not None and file_sha256(path) != expected_sha256:
         raise ValueError(f"{path}: sha256 differs from the one in {TRACKING_FILE} (corrupt or replaced weights)")
     want = policy.state_dict()
     missing, unexpected = sorted(set(want) - set(state)), sorted(set(state) - set(want))
@@ -412,6 +403,6 @@ def upgrade_format1(directory: str | Path, *, resolved: dict | None = None, note
         meta["note"] = note
     tracking = {"format_version": FORMAT_VERSION, "layout_versions": dict(LAYOUT_VERSIONS), "target": old["target"],
                 "env": _checked_json(env, where="env config"), "ppo": old.get("ppo"), **meta,
-                "weights_sha256": _sha256(directory / WEIGHTS_FILE)}  # fmt: skip
+                "weights_sha256": file_sha256(directory / WEIGHTS_FILE)}  # fmt: skip
     write_text_atomic(path, _dumps(tracking))
     return tracking

@@ -1,11 +1,14 @@
-"""Run logging shared by the trainers: one JSONL row per logged step (+ TensorBoard scalars) and the git
-commit every run folder records."""
+"""The run folder every trainer writes: one JSONL row per logged step (+ TensorBoard scalars), the git commit
+it records, and checkpoints ``checkpoints/<name>/`` with a ``latest`` pointer that always names a complete one."""
 
 from __future__ import annotations
 
 import json
 import subprocess
+from collections.abc import Callable
 from pathlib import Path
+
+from dexfuture.atomic import atomic_dir, write_text_atomic
 
 
 def git_commit() -> str:
@@ -40,3 +43,21 @@ class RunLogger:
         self.jsonl.close()
         if self.tb is not None:
             self.tb.close()
+
+
+def commit_checkpoint(run: Path, name: str, fill: Callable[[Path], None]) -> Path:
+    """Write ``run/checkpoints/<name>`` as one atomic folder (``fill(tmp)`` writes its files), then point
+    ``run/latest`` at it atomically: a kill at any moment leaves ``latest`` naming a complete checkpoint."""
+    ckpt = run / "checkpoints" / name
+    with atomic_dir(ckpt) as tmp:
+        fill(tmp)
+    write_text_atomic(run / "latest", str(ckpt.relative_to(run)))
+    return ckpt
+
+
+def training_state_path(ckpt: Path) -> Path:
+    """``ckpt/training_state.pt``, or a one-line FileNotFoundError when the checkpoint lacks it."""
+    path = ckpt / "training_state.pt"
+    if not path.is_file():
+        raise FileNotFoundError(f"{path}: missing (checkpoint incomplete?)")
+    return path

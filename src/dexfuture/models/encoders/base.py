@@ -24,6 +24,8 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from dexfuture.atomic import file_sha256  # noqa: F401  (re-exported for the encoders)
+
 #: compute precision of an encoder's forward pass
 PRECISIONS: dict[str, torch.dtype] = {"fp32": torch.float32, "bf16": torch.bfloat16}
 #: the per-channel statistics both shipped backbones were trained with (RGB, on [0, 1] pixels)
@@ -131,15 +133,6 @@ class FrozenEncoder(nn.Module, abc.ABC):
 
 
 # ------------------------------------------------------------------------------------------- hashing
-
-
-def file_sha256(path: str | os.PathLike) -> str:
-    """sha256 hex of a file's bytes (read in 1 MiB blocks)."""
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()
 
 
 def state_dict_sha256(module: nn.Module) -> str:

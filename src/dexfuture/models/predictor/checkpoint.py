@@ -12,7 +12,6 @@ another encoder's (or other weights') cache is refused.
 
 from __future__ import annotations
 
-import hashlib
 import json
 from pathlib import Path
 from typing import Any
@@ -21,7 +20,7 @@ import torch
 from safetensors import SafetensorError
 from safetensors.torch import load_file, save_file
 
-from dexfuture.atomic import atomic_dir
+from dexfuture.atomic import atomic_dir, file_sha256
 from dexfuture.models.predictor.config import PredictorConfig
 from dexfuture.models.predictor.model import FuturePredictor
 
@@ -32,14 +31,6 @@ PREDICTOR_FORMAT = "dexfuture-predictor"
 
 class PredictorCheckpointError(ValueError):
     """A predictor folder that cannot be loaded; the message is one line naming the file."""
-
-
-def _sha256(path: Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()
 
 
 def save_predictor(
@@ -62,8 +53,10 @@ def save_predictor(
             state = {k: v.to(torch.bfloat16) if v.is_floating_point() else v for k, v in state.items()}
         save_file(state, str(tmp / WEIGHTS_FILE))
         record = dict(meta or {})
-        record["weights_sha256"] = _sha256(tmp / WEIGHTS_FILE)
+        record["weights_sha256"] = file_sha256(tmp / WEIGHTS_FILE)
         (tmp / META_FILE).write_text(json.dumps(record, indent=2, sort_keys=True, default=str) + "\n")
+        for f in tmp.iterdir():
+            f.chmod(0o644)  # shared outputs (safetensors' writer leaves 0600)
     return path
 
 
@@ -90,7 +83,7 @@ def load_predictor(path: str | Path) -> tuple[FuturePredictor, dict[str, Any]]:
     except (TypeError, ValueError, KeyError) as err:
         raise PredictorCheckpointError(f"{path / CONFIG_FILE}: {err}") from None
     expected = meta.get("weights_sha256")
-    if expected is not None and _sha256(path / WEIGHTS_FILE) != expected:
+    if expected is not None and file_sha256(path / WEIGHTS_FILE) != expected:
         raise PredictorCheckpointError(f"{path / WEIGHTS_FILE}: sha256 differs from meta.json's weights_sha256")
     try:
         state = load_file(str(path / WEIGHTS_FILE))

@@ -26,7 +26,7 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from dexfuture.atomic import atomic_dir, write_text_atomic
+from dexfuture.atomic import write_text_atomic
 from dexfuture.control.target_sources import make_target_source
 from dexfuture.data.completion import TaskCompletion
 from dexfuture.data.io import DemoDataset
@@ -35,7 +35,7 @@ from dexfuture.models.checkpoint import TRAIN_SEEDS_KEY, load_checkpoint, train_
 from dexfuture.models.policy import PolicyConfig, make_policy
 from dexfuture.sim.env import EnvConfig, TrackingEnv, load_episodes
 from dexfuture.spec.vec_env import VecEnv
-from dexfuture.train.logging import RunLogger, git_commit
+from dexfuture.train.logging import RunLogger, commit_checkpoint, git_commit, training_state_path
 from dexfuture.train.memory import retain_freed_memory
 from dexfuture.train.ppo.algorithm import PPO, PPOHyperParams
 from dexfuture.train.ppo.gae import compute_gae
@@ -143,25 +143,23 @@ class PPORunner:
     def save(self) -> Path:
         """Write ``checkpoints/iter_N`` (policy folder + training state) as one atomic folder, then point
         ``latest`` at it atomically: a kill at any moment leaves ``latest`` naming a complete checkpoint."""
-        ckpt = self.run / "checkpoints" / f"iter_{self.iteration:06d}"
         state = {
             "iteration": self.iteration, "env_steps": self.env_steps, "ppo": self.ppo.state_dict(),
             "torch_rng": torch.get_rng_state(), "generator": self.generator.get_state(),
             "env": self.env.get_state(), "obs": self.obs,
         }  # fmt: skip
         env_config = getattr(self.env, "config", None)  # None: an injected VecEnv that is not the tracking env
-        with atomic_dir(ckpt) as tmp:
+
+        def fill(tmp: Path) -> None:
             write_policy(tmp / "policy", self.policy, target=self.config.target, ppo=asdict(self.config.ppo),
                          env_config=env_config if isinstance(env_config, EnvConfig) else None,
                          meta=self.checkpoint_meta())  # fmt: skip
             torch.save(state, tmp / "training_state.pt")
-        write_text_atomic(self.run / "latest", str(ckpt.relative_to(self.run)))
-        return ckpt
+
+        return commit_checkpoint(self.run, f"iter_{self.iteration:06d}", fill)
 
     def _load(self, ckpt: Path) -> None:
-        state_path = ckpt / "training_state.pt"
-        if not state_path.is_file():
-            raise FileNotFoundError(f"{state_path}: missing (checkpoint incomplete?)")
+        state_path = training_state_path(ckpt)
         saved = load_checkpoint(ckpt / "policy")
         self.policy, self._earlier_train_seeds = saved.policy, saved.train_seeds
         if saved.train_seeds is None:

@@ -31,7 +31,7 @@ import torch
 import torch.distributed as dist
 from tqdm import tqdm
 
-from dexfuture.atomic import atomic_dir, write_text_atomic
+from dexfuture.atomic import write_text_atomic
 from dexfuture.data.io import DemoDataset
 from dexfuture.models.encoders import make_encoder
 from dexfuture.models.encoders.cache import ensure_features
@@ -40,7 +40,7 @@ from dexfuture.models.predictor.checkpoint import load_predictor, save_predictor
 from dexfuture.models.predictor.config import HORIZON_SCHEDULES, PredictorConfig
 from dexfuture.models.predictor.loss import predictor_loss
 from dexfuture.models.predictor.model import FuturePredictor
-from dexfuture.train.logging import RunLogger, git_commit
+from dexfuture.train.logging import RunLogger, commit_checkpoint, git_commit, training_state_path
 from dexfuture.train.predictor.data import PredictorWindows, change_scales
 
 log = logging.getLogger(__name__)
@@ -195,18 +195,16 @@ class PredictorTrainer:
         }  # fmt: skip
 
     def save(self) -> Path:
-        ckpt = self.run / "checkpoints" / f"step_{self.step:06d}"
         state = {"step": self.step, "optimizer": self.optimizer.state_dict(), "torch_rng": torch.get_rng_state()}
-        with atomic_dir(ckpt) as tmp:
+
+        def fill(tmp: Path) -> None:
             save_predictor(self.model, tmp / "predictor", meta=self.meta())
             torch.save(state, tmp / "training_state.pt")
-        write_text_atomic(self.run / "latest", str(ckpt.relative_to(self.run)))
-        return ckpt
+
+        return commit_checkpoint(self.run, f"step_{self.step:06d}", fill)
 
     def _load(self, ckpt: Path) -> None:
-        state_path = ckpt / "training_state.pt"
-        if not state_path.is_file():
-            raise FileNotFoundError(f"{state_path}: missing (checkpoint incomplete?)")
+        state_path = training_state_path(ckpt)
         model, meta = load_predictor(ckpt / "predictor")
         if meta.get("encoder_weights_sha256") != self.encoder_sha:
             raise ValueError(f"{ckpt}: trained on features of encoder weights {meta.get('encoder_weights_sha256')}, "
