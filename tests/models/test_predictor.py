@@ -325,3 +325,23 @@ def test_window_attention_equals_the_direct_form():
     w = ((qh * k.reshape(b, t, links, 25, h, dh)).sum(-1) * dh**-0.5).softmax(dim=3)[..., None]
     direct = (w * v.reshape(b, t, links, 25, h, dh)).sum(3).reshape(b, t, links, d)
     assert torch.allclose(fast, direct, atol=1e-5), (fast - direct).abs().max()
+
+
+@pytest.mark.parametrize("name", ["foldA", "foldB"])
+def test_bundled_predictors_load_and_predict(name):
+    """The shipped predictors (bf16 weights) rebuild alone, record what they trained on, and predict finite
+    futures for inputs of the real shapes (EfficientNet-Lite0 grid, 4 entity slots of 16 anchors)."""
+    from dexfuture.assets import bundled_predictor, bundled_predictors
+
+    assert name in bundled_predictors()
+    model, meta = load_predictor(bundled_predictor(name))
+    c = model.config
+    assert (c.encoder, c.feature_dim, c.feature_grid, c.horizons) == ("efficientnet_lite0", 112, (14, 14),
+                                                                     tuple(range(0, 17, 2)))  # fmt: skip
+    assert len(meta["tasks"]) == 4 and all(s % 5 != 4 for seeds in meta["train_seeds"].values() for s in seeds)
+    inp = random_inputs(c, b=2)
+    inp["entity_valid"] = torch.tensor([[True, True, False, False]] * 2)
+    inp["entity_type"] = torch.tensor([[0, 1, 0, 0]] * 2)
+    with torch.no_grad():
+        pred = model(inp)["pred"]
+    assert all(torch.isfinite(v).all() for v in pred.values())
