@@ -239,7 +239,9 @@ def test_loss_is_zero_at_the_truth_and_grows_with_error():
     # flipping the sign of every target quaternion changes nothing
     tg = targets_from(out["pred"], noise=0.01)
     tg_flipped = {**tg, "wrist_quat": -tg["wrist_quat"], "entity_quat": -tg["entity_quat"]}
-    assert float(predictor_loss(out, tg_flipped, model.heads, c)[0]) == pytest.approx(float(wrong), rel=1e-6)
+    assert float(predictor_loss(out, tg_flipped, model.heads, c)[0].detach()) == pytest.approx(
+        float(wrong.detach()), rel=1e-6
+    )
 
 
 def test_masked_horizons_do_not_count():
