@@ -351,3 +351,12 @@ def test_verify_detects_silent_corruption(ds_path):
     ds = DemoDataset(ds_path)
     ds.episode(1)
     expect_error(ds.verify, "data.zarr/joint_pos", "sha256", "episode 1")
+
+
+def test_history_rows_are_global_and_clamped_like_windows(ds_path):
+    ds = DemoDataset(ds_path)
+    rows = ds.history_rows([0, 1, 2], [1, 32, 5], 4)
+    assert rows.tolist() == [[0, 0, 0, 1], [20 + 29, 20 + 30, 20 + 31, 20 + 32], [53 + 2, 53 + 3, 53 + 4, 53 + 5]]
+    # the same frames window() returns as its history
+    w = ds.window(1, 32, history=3, fields=["frame_index"])
+    assert ds.episodes[1]["start"] + w["hist/frame_index"].tolist()[0] == rows[1][0]

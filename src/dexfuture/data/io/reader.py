@@ -281,6 +281,16 @@ class DemoDataset:
             if (split is None or ep["split"] == split) and (tasks is None or ep["task"] in tasks)
         ]
 
+    def history_rows(self, episodes: Sequence[int], t: Sequence[int], num_frames: int) -> np.ndarray:
+        """Global frame rows (N, num_frames) of frames t−num_frames+1..t of each (episode, t), oldest first,
+        clamped to the episode (as :meth:`window` clamps); for reading per-frame caches such as features."""
+        offsets = np.arange(-num_frames + 1, 1)
+        rows = []
+        for e, tt in zip(episodes, t):
+            ep = self.episodes[self._episode_index(int(e))]
+            rows.append(ep["start"] + np.clip(int(tt) + offsets, 0, ep["length"] - 1))
+        return np.asarray(rows, dtype=np.int64).reshape(len(rows), num_frames)
+
     def window(
         self,
         episode: int,

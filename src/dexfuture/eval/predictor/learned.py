@@ -36,13 +36,6 @@ class LearnedForecaster:
         self.fields = tuple(HISTORY_FIELDS) + tuple(EPISODE_FIELDS)
         self.horizons = tuple(model.config.horizons)
 
-    def _frame_rows(self, episodes: np.ndarray, t: np.ndarray, num_frames: int) -> np.ndarray:
-        rows = []
-        for e, tt in zip(episodes, t):
-            ep = self.dataset.episodes[int(e)]
-            rows.append(ep["start"] + np.clip(np.arange(tt - num_frames + 1, tt + 1), 0, ep["length"] - 1))
-        return np.asarray(rows, dtype=np.int64)
-
     @torch.no_grad()
     def predict(self, batch: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
         c = self.model.config
@@ -53,7 +46,7 @@ class LearnedForecaster:
             raise ValueError(f"{self.name}: sees {c.num_frames} frames, the windows have {num_frames}")
         tensors = {k: torch.from_numpy(np.ascontiguousarray(v)) for k, v in batch.items() if k != "horizons"}
         if self.store is not None:
-            rows = self._frame_rows(batch["episode"], batch["t"], num_frames)
+            rows = self.dataset.history_rows(batch["episode"], batch["t"], num_frames)
             feats = self.store.read(rows.reshape(-1))
             tensors["features"] = torch.from_numpy(feats).reshape(len(rows), num_frames, *feats.shape[1:])
         with torch.autocast("cpu", dtype=torch.bfloat16, enabled=self.precision == "bf16"):

@@ -65,18 +65,10 @@ class PredictorWindows:
         out["episode"] = torch.from_numpy(self.index[ids, 0].copy())
         out["t"] = torch.from_numpy(self.index[ids, 1].copy())
         if self.features is not None:
-            out["features"] = torch.from_numpy(self.features.read(self.frame_rows(ids).reshape(-1)))
+            out["features"] = torch.from_numpy(self.features.read(
+                self.dataset.history_rows(self.index[ids, 0], self.index[ids, 1], self.history + 1).reshape(-1)))
             out["features"] = out["features"].reshape(len(ids), self.history + 1, *out["features"].shape[1:])
         return out
-
-    def frame_rows(self, ids: np.ndarray) -> np.ndarray:
-        """Global dataset rows of the history frames of windows ``ids`` (B, K+1), clamped to each episode."""
-        rows = []
-        for e, t in self.index[ids]:
-            ep = self.dataset.episodes[int(e)]
-            local = np.clip(np.arange(t - self.history, t + 1), 0, ep["length"] - 1)
-            rows.append(ep["start"] + local)
-        return np.asarray(rows, dtype=np.int64)
 
 
 def change_scales(

@@ -250,8 +250,9 @@ class PredictorTrainer:
         for j in range(self.config.val_batches):
             ids = self.val_windows.sample(self.config.batch_size, seed=10_000 + self.config.seed, step=j)
             with torch.autocast("cpu", dtype=torch.bfloat16, enabled=self.config.precision == "bf16"):
-                out = self.model(model_inputs(self.val_windows.batch(ids)))
-            _, logs = predictor_loss(out, model_targets(self.val_windows.batch(ids), self.model.config.entity_of_hand),
+                batch = self.val_windows.batch(ids)  # read once: inputs and targets come from it
+                out = self.model(model_inputs(batch))
+            _, logs = predictor_loss(out, model_targets(batch, self.model.config.entity_of_hand),
                                      self.model.heads, self.model.config)  # fmt: skip
             rows.append(logs)
         return {f"val/{k}": float(np.mean([r[k] for r in rows])) for k in rows[0]}
