@@ -181,12 +181,15 @@ FLAGS = {
                          "--min-episodes-per-task", "--allow-train-seeds"],  # the last two: evaluation protocol
     ("eval", "compare"): ["--data", "--policies", "--split", "--episodes", "--out", "--markdown", "--no-video",
                           "--min-episodes-per-task", "--allow-train-seeds"],  # the last two: evaluation protocol
+    ("eval", "table1"): ["--data", "--predictors", "--mlp", "--linktf", "--linktf-none", "--dexfuture", "--roles",
+                         "--split", "--episodes", "--refresh-stride", "--out", "--video", "--min-episodes-per-task",
+                         "--allow-train-seeds"],
     ("run",): ["--out", "--per-task", "--image-size", "--eval-per-task"],
 }  # fmt: skip
 REQUIRED = {"--out": {("demos", "generate"), ("demos", "video"), ("demos", "sheet"), ("train", "policy"),
                     ("train", "average"), ("train", "predictor"), ("train", "export-predictor"),
-                    ("eval", "predictor"), ("eval", "predictor-horizons")},
-            "--predictors": {("eval", "predictor"), ("eval", "predictor-horizons")},
+                    ("eval", "predictor"), ("eval", "predictor-horizons"), ("eval", "table1")},
+            "--predictors": {("eval", "predictor"), ("eval", "predictor-horizons"), ("eval", "table1")},
             "--predictor": {("train", "export-predictor")},
             "--data": {k for k in FLAGS if "--data" in FLAGS[k]}, "--ckpt": {("eval", "policy")},
             "--policies": {("eval", "compare")}, "--run": {("train", "average")}, "--first": {("train", "average")},

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 import torch
@@ -263,6 +265,8 @@ def test_loss_backpropagates_to_every_parameter():
         torch.nn.init.normal_(block.modulation[-1].weight, std=0.1)
     for head in (model.heads.link, model.heads.wrist, model.heads.hand, model.heads.scene, model.tokenizer.film):
         torch.nn.init.normal_(head[-1].weight, std=0.1)  # zero-initialised layers pass no gradient back
+    for layer in (model.tokenizer.link_attn_out, model.tokenizer.anchor_visual):
+        torch.nn.init.normal_(layer.weight, std=0.1)
     out = model(random_inputs(c))
     loss, _ = predictor_loss(out, targets_from(out["pred"], noise=0.05), model.heads, c)
     loss.backward()
@@ -347,3 +351,22 @@ def test_bundled_predictors_load_and_predict(name):
     with torch.no_grad():
         pred = model(inp)["pred"]
     assert all(torch.isfinite(v).all() for v in pred.values())
+
+
+def test_untrained_vision_model_equals_its_no_vision_ablation():
+    """Vision enters the tokens through zero-initialised projections: before training the visual
+    features change nothing, and the state pathway is the no-vision model's (same seed, same weights)."""
+    c = small_config()
+    torch.manual_seed(0)
+    vision = FuturePredictor(c)
+    torch.manual_seed(0)
+    blind = FuturePredictor(dataclasses.replace(c, use_vision=False))
+    shared = blind.state_dict()
+    missing = vision.load_state_dict(shared, strict=False).missing_keys
+    assert missing and all(k.startswith("tokenizer.") for k in missing)
+    inputs = random_inputs(c)
+    a = vision(inputs)["pred"]["link_pos"]
+    inputs["features"] = inputs["features"] * 10.0 + 3.0
+    b = vision(inputs)["pred"]["link_pos"]
+    torch.testing.assert_close(a, b)
+    torch.testing.assert_close(a, blind(inputs)["pred"]["link_pos"])

@@ -19,6 +19,7 @@ from dexfuture.cli.configs import (
     EvalHorizonsCommand,
     EvalPolicyCommand,
     EvalPredictorCommand,
+    EvalTable1Command,
     ExportPredictorCommand,
     FloorCommand,
     GenerateCommand,
@@ -520,6 +521,65 @@ def eval_compare(cfg: EvalCompareCommand) -> dict[str, list[dict]]:
     return results
 
 
+def eval_table1(cfg: EvalTable1Command) -> dict[str, list[dict]]:
+    """Table 1 on the embedded suite (``dexfuture.eval.table1``): the PD floor and every row on the same demos,
+    in one run → {row: metrics rows}; markdown (overall with McNemar vs the floor, and per task), CSVs, chart."""
+    from dexfuture.atomic import write_text_atomic
+    from dexfuture.eval.protocol import check_train_seeds, demo_seeds
+    from dexfuture.eval.table1 import default_rows, run_table1, sr_bar_chart
+    from dexfuture.eval.tables import BASELINE, comparison_markdown, per_task_markdown, summary_records, write_rows_csv
+    from dexfuture.models.encoders import make_encoder
+    from dexfuture.models.predictor.checkpoint import load_predictor
+    from dexfuture.sim.env import EpisodeData
+
+    ds = _open_dataset(cfg.data)
+    indices = _chosen_episodes(cfg.data, ds, cfg.split, cfg.episodes)
+    specs = {"mlp_demo": cfg.mlp, "linktf_demo": cfg.linktf, "linktf_none": cfg.linktf_none}
+    if cfg.dexfuture:
+        specs["dexfuture"] = cfg.dexfuture
+    checkpoints = {key: _load_policy_for_eval(spec)[0] for key, spec in specs.items()}
+    folds = [load_predictor(resolve_predictor_dir(p)) for p in cfg.predictors]
+    trained = {f"policy {specs[k]}": c.train_seeds for k, c in checkpoints.items()}
+    trained |= {f"predictor {p}": {t: set(s) for t, s in m.get("train_seeds", {}).items()}
+                for p, (_, m) in zip(cfg.predictors, folds)}  # fmt: skip
+    notes = [*_protocol_notes(cfg, ds, indices),
+             *check_train_seeds(trained, demo_seeds(ds.episodes, indices), allow=cfg.allow_train_seeds)]  # fmt: skip
+    encoder = None
+    vision = [m for m, _ in folds if m.config.use_vision]
+    if vision:
+        encoder = make_encoder(vision[0].config.encoder)
+        for p, (m, meta) in zip(cfg.predictors, folds):
+            if m.config.use_vision and meta.get("encoder_weights_sha256") != encoder.weights_sha256:
+                raise ValueError(f"{p}: trained on features of encoder weights {meta.get('encoder_weights_sha256')}, "
+                                 f"{encoder.name} here has {encoder.weights_sha256}")  # fmt: skip
+    rows = default_rows(list(specs), cfg.roles.split(","))
+    notes += [f"rows: {len(rows)} + the PD floor; predicted targets refreshed every {cfg.refresh_stride} control "
+              "steps (60 Hz), interpolated between horizons in between",
+              *(f"{k}: {v}" for k, v in specs.items()),
+              *(f"predictor {p}: trained on {', '.join(m.get('tasks', []))}"
+                for p, (_, m) in zip(cfg.predictors, folds))]  # fmt: skip
+    shared = dict(data=cfg.data, split=cfg.split, min_episodes_per_task=cfg.min_episodes_per_task)
+    results = {BASELINE: floor(FloorCommand(**shared, max_episodes_per_task=cfg.episodes))}
+    episodes = [EpisodeData.from_dataset(ds, i) for i in indices]
+    policies = {k: (c.policy, c.env_config) for k, c in checkpoints.items()}
+    out = Path(cfg.out)
+    results |= run_table1(episodes, rows, policies, folds, episodes_per_task=cfg.episodes,
+                          refresh_stride=cfg.refresh_stride, encoder=encoder,
+                          video_dir=out / "videos" if cfg.video else None)  # fmt: skip
+    table = comparison_markdown(results, baseline=BASELINE, notes=notes)
+    per_task = "\n\n".join(f"### {name}\n\n" + per_task_markdown(r) for name, r in results.items())
+    records = summary_records(results, baseline=BASELINE)
+    out.mkdir(parents=True, exist_ok=True)
+    write_text_atomic(out / "table1.md", table + "\n")
+    write_text_atomic(out / "table1_per_task.md", per_task + "\n")
+    write_rows_csv(records, out / "summary.csv")
+    write_rows_csv([dict(r, row=name) for name, rs in results.items() for r in rs], out / "episodes.csv")
+    sr_bar_chart(records, out / "table1_sr.png")
+    print(table)
+    print(f"Table 1 in {out}/ (table1.md, table1_per_task.md, summary.csv, episodes.csv, table1_sr.png)")
+    return results
+
+
 def run_main_job(cfg: RunCommand) -> Path:
     """Demos of every task, contact sheet, episode video, tracking floor, and the bundled policies on
     held-out demos (unless ``eval_per_task`` is 0) → the output directory."""
@@ -577,5 +637,6 @@ COMMANDS: dict[tuple[str, ...], tuple[type[Command], Callable]] = {
     ("eval", "compare"): (EvalCompareCommand, eval_compare),
     ("eval", "predictor"): (EvalPredictorCommand, eval_predictor),
     ("eval", "predictor-horizons"): (EvalHorizonsCommand, eval_horizons),
+    ("eval", "table1"): (EvalTable1Command, eval_table1),
     ("run",): (RunCommand, run_main_job),
 }

@@ -318,6 +318,35 @@ class EvalCompareCommand(Command):
 
 
 @dataclass(frozen=True, kw_only=True)
+class EvalTable1Command(Command):
+    """Table 1: trackers with demo / no / predicted targets and the hierarchy, all on the same test demos"""
+
+    data: Path = arg(help="test demos (seeds no policy or predictor trained on)")
+    predictors: tuple[str, ...] = arg(
+        help="comma-separated fold predictors (bundled:NAME or folders): each task's predicted rows use one that "
+        "never saw the task (unseen) and, with --roles seen, one that trained on other demos of it", parse=comma_list)
+    mlp: str = arg("bundled:mlp_demo", help="the MLP tracker trained with the demo target")
+    linktf: str = arg("bundled:linktf_demo", help="the per-link transformer trained with the demo target")
+    linktf_none: str = arg("bundled:linktf_none", help="the per-link transformer trained with no target")
+    dexfuture: str | None = arg(None, help="the policy trained on predicted targets (the two PPO stages); "
+                                "without one the DexFuture rows are left out")  # fmt: skip
+    roles: str = arg("unseen,seen", help="predictor roles of the predicted rows: unseen, seen or both")
+    split: Split = arg("all", help="which demos of --data")
+    episodes: int = arg(24, help="episodes per task", at_least=1)
+    refresh_stride: int = arg(4, help="S: control steps between predictor refreshes", at_least=1)
+    out: Path = arg(help="folder for table1.md, table1_per_task.md, summary.csv, the episodes' CSVs and the chart")
+    video: bool = arg(False, help="also write one mp4 per task and row (slow)")
+    min_episodes_per_task: int = _min_episodes()
+    allow_train_seeds: bool = _allow_train_seeds()
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        bad = sorted(set(self.roles.split(",")) - {"unseen", "seen"})
+        if bad or not self.roles:
+            raise ValueError(f"--roles: expected unseen, seen or unseen,seen, got {self.roles!r}")
+
+
+@dataclass(frozen=True, kw_only=True)
 class RunCommand(Command):
     """main job: demos of every task, contact sheet, video, tracking floor"""
 

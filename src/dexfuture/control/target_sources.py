@@ -3,10 +3,10 @@
 Every source implements :class:`dexfuture.target_source.TargetSource`: from the env's per-step
 :class:`~dexfuture.target_source.TargetView` it returns the :class:`~dexfuture.targets.Reference` each env
 should track next (or ``None`` for "no target"); the env composes the 900-D vector with the shared
-:class:`~dexfuture.targets.TargetBuilder`, so ``demo`` (privileged), ``none``, and later ``predicted``
-(DexFuture) and ``planned`` (CEM) all give the policy the same interface. Without a reference the target
-keeps its current-state blocks and every reference-derived entry is 0
-(:data:`~dexfuture.spec.target_layout.CURRENT_STATE_BLOCKS`).
+:class:`~dexfuture.targets.TargetBuilder`, so ``demo`` (privileged), ``none``, ``predicted``
+(DexFuture, :mod:`dexfuture.control.predicted`) and later ``planned`` (CEM) all give the policy the same
+interface. Without a reference the target keeps its current-state blocks and every reference-derived
+entry is 0 (:data:`~dexfuture.spec.target_layout.CURRENT_STATE_BLOCKS`).
 """
 
 from __future__ import annotations
@@ -48,7 +48,14 @@ class NoTargets:
         return None
 
 
-_SOURCES: dict[str, Callable[..., TargetSource]] = {"demo": DemoTargets, "none": NoTargets}
+def _predicted(**kwargs) -> TargetSource:
+    """DexFuture's predicted targets (:mod:`dexfuture.control.predicted`; imports torch only when asked for)."""
+    from dexfuture.control.predicted import PredictedTargets
+
+    return PredictedTargets(**kwargs)
+
+
+_SOURCES: dict[str, Callable[..., TargetSource]] = {"demo": DemoTargets, "none": NoTargets, "predicted": _predicted}
 
 
 def register_target_source(name: str, factory: Callable[..., TargetSource]) -> None:

@@ -360,6 +360,35 @@ class Scene:
             "entity_ang_vel": ent_ang,
         }
 
+    def scene_frame(self, data: mujoco.MjData, intrinsics: np.ndarray | None = None) -> dict[str, np.ndarray]:
+        """The structured frame a predictor reads (:data:`dexfuture.target_source.SCENE_FRAME_FIELDS`) from the
+        simulator state: poses and exact velocities of the links and of every entity slot (padding slots at
+        the origin, identity, at rest), anchors, their projections into the egocentric camera (``intrinsics``
+        (3, 3) of the image the uv refer to; the scene camera's by default), fingertip → entity distances.
+        float32, the dataset's names and units."""
+        pose = self.read_pose(data)
+        vel = self.read_velocities(data)
+        k = self.intrinsics if intrinsics is None else intrinsics
+
+        def project(points_world: np.ndarray) -> np.ndarray:
+            return project_points(points_world, k, self.extrinsics)
+
+        frame = {
+            "link_pos": pose["link_pos"], "link_vel": vel["link_vel"], "link_uv": project(pose["link_pos"]),
+            "wrist_quat": pose["wrist_quat"], "wrist_ang_vel": vel["wrist_ang_vel"], "joint_pos": pose["joint_pos"],
+            "tip_entity_dist": self.tip_entity_distances(data),
+            "entity_pos": pose["entity_pos"], "entity_quat": pose["entity_quat"],
+            "entity_lin_vel": vel["entity_lin_vel"], "entity_ang_vel": vel["entity_ang_vel"],
+            "entity_uv": project(pose["entity_pos"]),
+            "anchor_pos": pose["anchor_pos"], "anchor_uv": project(pose["anchor_pos"]),
+        }  # fmt: skip
+        return {k: np.asarray(v, np.float32) for k, v in frame.items()}
+
+    def scene_entities(self) -> dict[str, np.ndarray]:
+        """Per-episode entity fields (:data:`dexfuture.target_source.SCENE_ENTITY_FIELDS`) of this scene."""
+        return {"entity_valid": self.entity_valid.copy(), "entity_type": self.entity_type.copy(),
+                "entity_bps": self.entity_bps.copy()}  # fmt: skip
+
     def project(self, points_world: np.ndarray) -> np.ndarray:
         """World points (..., 3) → egocentric pixel coordinates (..., 2)."""
         return project_points(points_world, self.intrinsics, self.extrinsics)

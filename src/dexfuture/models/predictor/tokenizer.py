@@ -89,7 +89,11 @@ class StructuredTokenizer(nn.Module):
         self.anchor_geom = nn.Linear(5, d)  # W_a [x_a, u_a]
         self.entity_norm = nn.LayerNorm(d)
         if c.use_vision:  # the "no visual features" ablation has none of these
-            # visual projection W_v + patch-position embedding
+            # visual projection W_v + patch-position embedding. The frozen features are layer-normalised
+            # first: EfficientNet's stride-16 activations have std ≈ 6 and channel means up to ±10, which
+            # swamped the unit-scale state inputs (session 12: the vision model fit its own training
+            # windows worse than the no-vision one).
+            self.patch_norm = nn.LayerNorm(c.feature_dim)
             self.patch_proj = nn.Linear(c.feature_dim, d)
             self.patch_pos = nn.Parameter(torch.zeros(c.feature_grid[0] * c.feature_grid[1], d))
             nn.init.normal_(self.patch_pos, std=0.02)
@@ -99,6 +103,11 @@ class StructuredTokenizer(nn.Module):
             self.link_attn_kv = nn.Linear(d, 2 * d)
             self.link_attn_out = nn.Linear(d, d)
             self.anchor_visual = nn.Linear(d, d, bias=False)  # W_vis
+            # the two places vision enters a token start at zero, so an untrained model equals the
+            # no-vision ablation and visual evidence is added as far as it lowers the loss
+            nn.init.zeros_(self.link_attn_out.weight)
+            nn.init.zeros_(self.link_attn_out.bias)
+            nn.init.zeros_(self.anchor_visual.weight)
 
     # -- normalised inputs -------------------------------------------------------------------------
     def _pos(self, x: torch.Tensor) -> torch.Tensor:
@@ -119,7 +128,7 @@ class StructuredTokenizer(nn.Module):
                 f"{self.config.feature_grid[1]}), got {tuple(features.shape)}"
             )
         flat = features.flatten(-2).transpose(-1, -2).to(self.patch_proj.weight.dtype)
-        return self.patch_proj(flat) + self.patch_pos
+        return self.patch_proj(self.patch_norm(flat)) + self.patch_pos
 
     # -- hand links ---------------------------------------------------------------------------------
     def link_tokens(self, inputs: dict[str, torch.Tensor], patches: torch.Tensor | None) -> torch.Tensor:

@@ -92,6 +92,9 @@ class TrackingEnv:
         self._target_ref: Reference | None = None  # the source's reference the last observation holds
         self._history: LiveState | None = None  # (N, K + 1) live states, oldest first (when the source asks)
         self._rgb: np.ndarray | None = None  # (N, K + 1, H, W, 3) egocentric frames (when the source asks)
+        self._scene_frames: dict[str, np.ndarray] | None = None  # {field: (N, K + 1, ...)} (when the source asks)
+        self._step_count = 0  # control steps taken; the histories get one entry per step
+        self._viewed_step = -1
         self._renderers: OrderedDict[int, object] = OrderedDict()
         # called with the env right after each step's physics (``frame`` already advanced), before rewards,
         # metrics and resets: a reader of ``sim.datas`` there sees the last step of an ending episode too
@@ -194,6 +197,9 @@ class TrackingEnv:
     # ---- the target source's view -------------------------------------------------------------
     def _view(self, live: LiveState) -> TargetView:
         needs, fresh = self.needs, self._episode_start.copy()
+        # one history entry per control step: a second view within a step (after resets) replaces the newest
+        advance = self._viewed_step != self._step_count
+        self._viewed_step = self._step_count
         target_frame = self.frame + self.config.lookahead
         view = dict(
             frame=self.frame.copy(), target_frame=target_frame, episode_length=self.episode_lengths(), live=live,
@@ -204,13 +210,27 @@ class TrackingEnv:
             episode_of_env = self.episode_of_env.copy()
             view["demo_reference"] = lambda frames: self.bank.gather(episode_of_env, frames)
         if needs.state_history:
-            view["state_history"] = self._history = _push_history(self._history, live, needs.state_history, fresh)
+            hist = _push_fields(None if self._history is None else self._history.to_dict(), live.to_dict(),
+                                needs.state_history, fresh, advance)  # fmt: skip
+            view["state_history"] = self._history = LiveState(**hist)
+        scenes, datas = self.sim.scenes, self.sim.datas
+        if needs.rgb:  # the intrinsics of the frames rendered, not of the scene's camera
+            size = needs.rgb_size
+            view["extrinsics"] = np.stack([s.extrinsics for s in scenes])
+            cams = [replace(s.config.camera, width=size, height=size) for s in scenes]
+            view["intrinsics"] = np.stack([c.intrinsics for c in cams])
+        if needs.scene_history is not None:  # uv in px of the frames the view carries
+            ks = view.get("intrinsics", [None] * self.num_envs)
+            frames = [scenes[i].scene_frame(datas[i], ks[i]) for i in range(self.num_envs)]
+            now = {k: np.stack([f[k] for f in frames]) for k in frames[0]}
+            view["scene_frames"] = self._scene_frames = _push_fields(self._scene_frames, now, needs.scene_history,
+                                                                     fresh, advance)  # fmt: skip
+            ents = [s.scene_entities() for s in scenes]
+            view["scene_entities"] = {k: np.stack([e[k] for e in ents]) for k in ents[0]}
         if needs.rgb:
             frames = np.stack([self._render(i) for i in range(self.num_envs)])
-            self._rgb = _push_frames(self._rgb, frames, needs.rgb_history, fresh)
-            scenes, size = self.sim.scenes, needs.rgb_size  # the intrinsics of the frames rendered, not of 224 px
-            view.update(rgb=self._rgb, extrinsics=np.stack([s.extrinsics for s in scenes]), intrinsics=np.stack(
-                [replace(s.config.camera, width=size, height=size).intrinsics for s in scenes]))  # fmt: skip
+            view["rgb"] = self._rgb = _push_fields(None if self._rgb is None else {"rgb": self._rgb}, {"rgb": frames},
+                                                   needs.rgb_history, fresh, advance)["rgb"]  # fmt: skip
         self._episode_start[:] = False
         return TargetView(**view)
 
@@ -253,6 +273,7 @@ class TrackingEnv:
             self.sim.step(fingers, wrist_goal=wrist, after=self.state.capture)
         self.frame += 1
         self.steps += 1
+        self._step_count += 1
         unstable = self.state.unstable()
         for i in np.flatnonzero(unstable):  # keep the numbers finite for the metrics below
             d = self.sim.datas[i]
@@ -348,6 +369,8 @@ class TrackingEnv:
             state["state_history"] = self._history.to_dict()
         if self._rgb is not None:
             state["rgb_history"] = self._rgb.copy()
+        if self._scene_frames is not None:
+            state["scene_history"] = {k: v.copy() for k, v in self._scene_frames.items()}
         return state
 
     def set_state(self, state: dict) -> None:
@@ -375,7 +398,10 @@ class TrackingEnv:
             self.state.capture(i, data)
         self._history = LiveState.from_dict(state["state_history"]) if "state_history" in state else None
         self._rgb = np.array(state["rgb_history"]) if "rgb_history" in state else None
+        self._scene_frames = ({k: np.array(v) for k, v in state["scene_history"].items()}
+                              if "scene_history" in state else None)  # fmt: skip
         self._episode_start[:] = False
+        self._viewed_step = self._step_count  # the view below re-reads the restored step; it adds no entry
         # the reference the restored observation was built with (the source's own state is its business)
         self._target_ref = self.target_source.reference(self._view(self.state.live_state()))
 
@@ -386,24 +412,19 @@ class TrackingEnv:
         self.sim.close()
 
 
-def _push_history(history: LiveState | None, live: LiveState, k: int, fresh: np.ndarray) -> LiveState:
-    """Append ``live (N,)`` to ``history (N, k + 1)``, oldest dropped; envs in ``fresh`` get ``live`` k + 1 times."""
-    new = {}
-    for name, cur in live.to_dict().items():
+def _push_fields(
+    history: dict[str, np.ndarray] | None, now: dict[str, np.ndarray], k: int, fresh: np.ndarray, advance: bool
+) -> dict[str, np.ndarray]:
+    """Per field: append ``now (N, ...)`` to ``history (N, k + 1, ...)``, oldest dropped (``advance``), or replace
+    the newest entry (a second view within one control step); envs in ``fresh`` get ``now`` k + 1 times."""
+    out = {}
+    for name, cur in now.items():
         cur = np.asarray(cur)
         if history is None:
-            new[name] = np.repeat(cur[:, None], k + 1, axis=1)
+            out[name] = np.repeat(cur[:, None], k + 1, axis=1)
             continue
-        arr = np.concatenate([getattr(history, name)[:, 1:], cur[:, None]], axis=1)
+        arr = np.concatenate([history[name][:, 1:], cur[:, None]], axis=1) if advance else history[name].copy()
+        arr[:, -1] = cur
         arr[fresh] = cur[fresh][:, None]
-        new[name] = arr
-    return LiveState(**new)
-
-
-def _push_frames(frames: np.ndarray | None, new: np.ndarray, k: int, fresh: np.ndarray) -> np.ndarray:
-    """Same as :func:`_push_history` for ``(N, k + 1, H, W, 3)`` images."""
-    if frames is None:
-        return np.repeat(new[:, None], k + 1, axis=1)
-    out = np.concatenate([frames[:, 1:], new[:, None]], axis=1)
-    out[fresh] = new[fresh][:, None]
+        out[name] = arr
     return out

@@ -1,0 +1,136 @@
+"""The whole DexFuture closed loop on this machine: per-component latency and the control rate.
+
+    python benchmarks/control.py [--envs 1] [--steps 64] [--strides 1,4,16] [--tasks cut_apple,stir_bowl]
+
+One control step of the hierarchy = render the egocentric frame + encode the frames a refresh reads
+(each once) + the predictor's refresh (every S steps, amortised) + the tracking policy's forward +
+physics and the env's bookkeeping (observations, target, reward, metrics). Each row runs the bundled
+``linktf_demo`` policy on fresh demos of ``--tasks`` (seeds 3000+, which no shipped model saw) with
+``--envs`` envs in one batch; the ``predicted`` rows use the bundled fold predictor that never saw the
+task. The ``demo`` row (privileged demo target: no pixels, no predictor) is the same loop without the
+high level, measured in the same run, so the ratio says what the hierarchy costs. Times are ms per
+control step of one env (the batch's time over ``--envs``); the control rate is the steps/s every env of
+the batch makes (with ``--envs 1``: the real-time rate of one robot), env steps/s the batch's. Run
+nothing else beside it.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import time
+from dataclasses import replace
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+import numpy as np  # noqa: E402
+import torch  # noqa: E402
+
+from dexfuture.assets import bundled_policy, bundled_predictor, bundled_predictors  # noqa: E402
+from dexfuture.control.predicted import PredictedTargets  # noqa: E402
+from dexfuture.control.target_sources import make_target_source  # noqa: E402
+from dexfuture.data.demos.generate import iter_demos  # noqa: E402
+from dexfuture.models.checkpoint import load_checkpoint  # noqa: E402
+from dexfuture.models.encoders import make_encoder  # noqa: E402
+from dexfuture.models.predictor.checkpoint import load_predictor  # noqa: E402
+from dexfuture.sim.entities import EntitySpec  # noqa: E402
+from dexfuture.sim.env import EpisodeData, TrackingEnv  # noqa: E402
+
+
+def unseen_predictors(tasks: list[str]) -> dict:
+    """{task: the bundled predictor that did not train on it}."""
+    out = {}
+    for name in bundled_predictors():
+        model, meta = load_predictor(bundled_predictor(name))
+        for task in tasks:
+            if task not in meta["tasks"] and task not in out:
+                out[task] = model
+    missing = sorted(set(tasks) - set(out))
+    if missing:
+        raise SystemExit(f"no bundled predictor left {missing} unseen")
+    return out
+
+
+def run_loop(policy, episodes, env_config, source, steps: int, warmup: int) -> dict[str, float]:
+    """Step the closed loop; → seconds per control step of the batch, by component."""
+    env = TrackingEnv(episodes, replace(env_config, num_envs=len(episodes), random_start=False, thresholds="test"),
+                      source)  # fmt: skip
+    render_s = [0.0]
+    inner_render = env._render
+
+    def timed_render(i: int):
+        t0 = time.perf_counter()
+        frame = inner_render(i)
+        render_s[0] += time.perf_counter() - t0
+        return frame
+
+    env._render = timed_render
+    obs = env.reset(episodes=np.arange(len(episodes)))
+    totals = {"policy": 0.0, "env": 0.0}
+    marks = {}
+    for k in range(warmup + steps):
+        if k == warmup:  # start the clocks
+            totals = {"policy": 0.0, "env": 0.0}
+            render_s[0] = 0.0
+            marks = dict(getattr(source, "timings", {}))
+        t0 = time.perf_counter()
+        with torch.no_grad():
+            action = policy.act({n: torch.from_numpy(v) for n, v in obs.items()}, deterministic=True).numpy()
+        t1 = time.perf_counter()
+        obs, *_ = env.step(action)
+        t2 = time.perf_counter()
+        totals["policy"] += t1 - t0
+        totals["env"] += t2 - t1
+    env.close()
+    timings = getattr(source, "timings", {})
+    encode = timings.get("encode_s", 0.0) - marks.get("encode_s", 0.0)
+    predict = timings.get("predict_s", 0.0) - marks.get("predict_s", 0.0)
+    per_step = {
+        "render": render_s[0], "encode": encode, "predict": predict, "policy": totals["policy"],
+        "physics + env": totals["env"] - render_s[0] - encode - predict,
+    }  # fmt: skip
+    return {k: v / steps for k, v in per_step.items()}
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--envs", type=int, default=1)
+    ap.add_argument("--steps", type=int, default=64)
+    ap.add_argument("--warmup", type=int, default=8)
+    ap.add_argument("--strides", default="1,4,16")
+    ap.add_argument("--tasks", default="cut_apple,stir_bowl")
+    ap.add_argument("--policy", default="linktf_demo")
+    ap.add_argument("--json", help="also write the figures here")
+    args = ap.parse_args()
+    tasks = args.tasks.split(",")
+    demos = iter_demos(tasks, max(1, -(-args.envs // len(tasks))), seed=3000, render=False)
+    episodes = [EpisodeData(k, meta["task"], frames, [EntitySpec.from_json(e) for e in meta["entities"]], meta)
+                for k, (frames, _, meta, _) in enumerate(demos)][: args.envs]  # fmt: skip
+    ckpt = load_checkpoint(bundled_policy(args.policy))
+    policy = ckpt.policy.eval()
+    predictors = unseen_predictors(tasks)
+    encoder = make_encoder(next(iter(predictors.values())).config.encoder)
+    rows = {"demo target (no high level)": run_loop(policy, episodes, ckpt.env_config, make_target_source("demo"),
+                                                    args.steps, args.warmup)}  # fmt: skip
+    for s in (int(x) for x in args.strides.split(",")):
+        source = PredictedTargets(predictors, refresh_stride=s, encoder=encoder)
+        rows[f"predicted, S = {s}"] = run_loop(policy, episodes, ckpt.env_config, source, args.steps, args.warmup)
+    base = sum(rows["demo target (no high level)"].values())
+    parts = list(next(iter(rows.values())))
+    print(f"closed loop, {args.envs} env(s), {args.steps} timed steps, tasks {', '.join(tasks)}; "
+          f"torch threads {torch.get_num_threads()}; ms per control step of one env")  # fmt: skip
+    print("| row | " + " | ".join(parts) + " | total | control rate per env (Hz) | env steps/s | × demo-target step |")
+    print("|---|" + "---:|" * (len(parts) + 4))
+    for name, r in rows.items():
+        total = sum(r.values())
+        cells = " | ".join(f"{1e3 * r[p] / args.envs:.2f}" for p in parts)
+        print(f"| {name} | {cells} | {1e3 * total / args.envs:.2f} | {1 / total:.1f} | {args.envs / total:.1f} "
+              f"| {total / base:.2f} |")  # fmt: skip
+    if args.json:
+        with open(args.json, "w") as f:
+            json.dump({"envs": args.envs, "steps": args.steps, "rows": rows}, f, indent=2)
+
+
+if __name__ == "__main__":
+    main()

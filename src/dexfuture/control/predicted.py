@@ -1,0 +1,212 @@
+"""DexFuture's target source: the future-state predictor, refreshed every S control steps (paper §3.4,
+Algorithm 3; DESIGN §9).
+
+Each control step the env's view brings the newest egocentric frame and structured scene frame of every
+env (histories of K + 1, oldest first). The source keeps a ring of frozen-encoder features aligned with
+the env's frame ring, encoding each frame once and only when a prediction needs it. Every ``S`` steps
+(and at an episode start) it runs the predictor on the envs that are due, batched, and stores the
+decoded future references at the predictor's horizons h ∈ H, counted from that refresh. In between, the
+reference for the view's target frame is interpolated between the two neighbouring horizons (linear for
+vectors, slerp for quaternions; clamped to [h_0, h_max]); the env builds the 900-D target from it against
+the live state, as for every source.
+
+One predictor for every task, or a mapping task → predictor (the paper's protocol: each task answered
+by a predictor that never saw it). All predictors must read the same history length, horizons, frame
+size and encoder.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Mapping
+
+import numpy as np
+import torch
+
+from dexfuture.geometry.rotations import quat_slerp
+from dexfuture.models.encoders import FrozenEncoder, make_encoder
+from dexfuture.models.predictor.batch import EPISODE_FIELDS, HISTORY_FIELDS, model_inputs
+from dexfuture.models.predictor.model import FuturePredictor
+from dexfuture.target_source import SourceNeeds, TargetView
+from dexfuture.targets import Reference
+
+QUAT_FIELDS = ("wrist_quat", "entity_quat")
+
+
+class PredictedTargets:
+    """``PredictedTargets(predictor, refresh_stride=S)``: see the module docstring.
+
+    ``predictor``: a :class:`FuturePredictor`, or {task: FuturePredictor} (every task the env runs must be
+    a key). ``encoder``: the frozen encoder the predictors' features came from (built from their config
+    with ``encoder_weights`` when None; not needed by a no-vision predictor). ``timings`` holds the
+    seconds spent encoding and predicting, and ``refreshes`` the number of env refreshes, since
+    construction."""
+
+    name = "predicted"
+
+    def __init__(
+        self,
+        predictor: FuturePredictor | Mapping[str, FuturePredictor],
+        *,
+        refresh_stride: int = 4,
+        encoder: FrozenEncoder | None = None,
+        encoder_weights: str | None = None,
+        precision: str = "bf16",
+    ) -> None:
+        if refresh_stride < 1:
+            raise ValueError(f"refresh_stride: expected ≥ 1 control steps, got {refresh_stride}")
+        self.by_task = dict(predictor) if isinstance(predictor, Mapping) else None
+        models = list({id(m): m for m in (self.by_task or {"*": predictor}).values()}.values())
+        if not models:
+            raise ValueError("predictor: an empty mapping of tasks to predictors")
+        c = models[0].config
+        for m in models[1:]:
+            for key in ("history", "horizons", "image_size", "encoder", "feature_dim", "feature_grid", "use_vision"):
+                if getattr(m.config, key) != getattr(c, key):
+                    raise ValueError(f"predictor: the predictors differ in {key} ({getattr(m.config, key)} vs "
+                                     f"{getattr(c, key)}); one source needs one frame layout")  # fmt: skip
+        if c.image_size[0] != c.image_size[1]:
+            raise ValueError(f"predictor: trained on {c.image_size} frames; the env renders square frames only")
+        self.models = [m.eval() for m in models]
+        self.config = c
+        self.refresh_stride = int(refresh_stride)
+        self.precision = precision
+        self.horizons = np.asarray(c.horizons, dtype=np.float64)
+        k = c.history
+        self.needs = SourceNeeds(scene_history=k, rgb=c.use_vision, rgb_history=k if c.use_vision else 0,
+                                 rgb_size=c.image_size[0])  # fmt: skip
+        self.encoder = None
+        if c.use_vision:
+            self.encoder = encoder or make_encoder(c.encoder, weights=encoder_weights, precision=precision)
+            if (self.encoder.feature_dim, tuple(self.encoder.grid)) != (c.feature_dim, tuple(c.feature_grid)):
+                got = f"{self.encoder.feature_dim} × {self.encoder.grid}"
+                raise ValueError(f"encoder {self.encoder.name}: gives {got}, the predictor reads "
+                                 f"{c.feature_dim} × {c.feature_grid}")  # fmt: skip
+        self.timings = {"encode_s": 0.0, "predict_s": 0.0}
+        self.refreshes = 0
+        self._n = 0
+
+    # ---- per-env state ------------------------------------------------------------------------
+    def _allocate(self, n: int) -> None:
+        c, k1 = self.config, self.config.history + 1
+        self._n = n
+        self._last_frame = np.full(n, -(10**9), np.int64)  # frame of each env's newest ring entry
+        self._age = np.zeros(n, np.int64)  # frames seen since the episode started (0 at the start)
+        self._refresh_frame = np.zeros(n, np.int64)  # frame the stored prediction was made at
+        self._has_pred = np.zeros(n, bool)
+        self._encoded = np.zeros((n, k1), bool)
+        self._feats = np.zeros((n, k1, c.feature_dim, *c.feature_grid), np.float16) if c.use_vision else None
+        self._pred: dict[str, np.ndarray] | None = None  # Reference fields (N, M, ...)
+
+    def reset(self, env_ids: np.ndarray, view: TargetView) -> None:
+        if self._n != view.num_envs:
+            self._allocate(view.num_envs)
+        ids = np.asarray(env_ids, dtype=np.int64)
+        self._has_pred[ids] = False
+        self._encoded[ids] = False
+        self._age[ids] = 0
+        self._last_frame[ids] = view.frame[ids]
+
+    def _advance(self, view: TargetView) -> None:
+        """Align the feature ring with the env's frame ring: one slot per control step."""
+        fresh = view.episode_start | (view.frame < self._last_frame)
+        moved = np.where(fresh, 0, np.clip(view.frame - self._last_frame, 0, self.config.history + 1))
+        for d in np.unique(moved[moved > 0]):
+            ids = np.flatnonzero(moved == d)
+            self._encoded[ids] = np.roll(self._encoded[ids], -d, axis=1)
+            self._encoded[ids, -d:] = False
+            if self._feats is not None:
+                self._feats[ids] = np.roll(self._feats[ids], -d, axis=1)
+        self._age = np.where(fresh, 0, self._age + moved)
+        self._encoded[fresh] = False
+        self._has_pred[fresh] = False
+        self._last_frame = view.frame.copy()
+
+    # ---- the source ---------------------------------------------------------------------------
+    def reference(self, view: TargetView) -> Reference:
+        if view.scene_frames is None or (self.config.use_vision and view.rgb is None):
+            raise ValueError("predicted: the view lacks the scene frames / RGB this source's needs ask for")
+        if self._n != view.num_envs:
+            self._allocate(view.num_envs)
+        self._advance(view)
+        due = ~self._has_pred | (view.frame - self._refresh_frame >= self.refresh_stride)
+        if due.any():
+            self._refresh(view, np.flatnonzero(due))
+        return self._interpolate(view.target_frame - self._refresh_frame)
+
+    def _valid_slots(self, ids: np.ndarray) -> np.ndarray:
+        """(B, K + 1) bool: ring slots that hold frames of the running episode (the rest repeat its first)."""
+        k1 = self.config.history + 1
+        return np.arange(k1)[None] >= (k1 - 1 - np.minimum(self._age[ids], k1 - 1))[:, None]
+
+    def _features(self, view: TargetView, ids: np.ndarray, valid: np.ndarray) -> torch.Tensor:
+        """(B, K + 1, C, h, w) features of the envs ``ids``, encoding the frames not encoded yet (once each)."""
+        k1 = self.config.history + 1
+        first = k1 - valid.sum(1)  # slot of each env's oldest frame of its episode
+        todo = valid & ~self._encoded[ids]
+        rows, slots = np.nonzero(todo)
+        if len(rows):
+            t0 = time.perf_counter()
+            rgb = torch.from_numpy(np.ascontiguousarray(view.rgb[ids[rows], slots]))
+            feats = self.encoder(rgb).to(torch.float16).numpy()  # float16, as the training cache stores them
+            self._feats[ids[rows], slots] = feats
+            self._encoded[ids[rows], slots] = True
+            self.timings["encode_s"] += time.perf_counter() - t0
+        out = self._feats[ids].copy()
+        for b, f in enumerate(first):  # slots before the episode hold its first frame, as the env's ring does
+            out[b, :f] = out[b, f]
+        return torch.from_numpy(out)
+
+    @torch.no_grad()
+    def _refresh(self, view: TargetView, ids: np.ndarray) -> None:
+        valid = self._valid_slots(ids)
+        batch = {f"hist/{f}": torch.from_numpy(np.ascontiguousarray(view.scene_frames[f][ids])) for f in HISTORY_FIELDS}
+        for f in EPISODE_FIELDS:
+            batch[f] = torch.from_numpy(np.ascontiguousarray(view.scene_entities[f][ids]))
+        batch["hist_mask"] = torch.from_numpy(valid)
+        if self.config.use_vision:
+            batch["features"] = self._features(view, ids, valid)
+        inputs = model_inputs(batch)
+        t0 = time.perf_counter()
+        for model, members in self._groups(view, ids):
+            sub = {k: v[members] for k, v in inputs.items()}
+            with torch.autocast("cpu", dtype=torch.bfloat16, enabled=self.precision == "bf16"):
+                pred = model(sub)["pred"]
+            ref = FuturePredictor.reference(pred).to_dict()
+            if self._pred is None:
+                self._pred = {k: np.zeros((self._n, *v.shape[1:])) for k, v in ref.items()}
+            for k, v in ref.items():
+                self._pred[k][ids[members]] = v
+        self.timings["predict_s"] += time.perf_counter() - t0
+        self._refresh_frame[ids] = view.frame[ids]
+        self._has_pred[ids] = True
+        self.refreshes += len(ids)
+
+    def _groups(self, view: TargetView, ids: np.ndarray) -> list[tuple[FuturePredictor, np.ndarray]]:
+        """(predictor, positions in ``ids``) of the envs each predictor answers."""
+        if self.by_task is None:
+            return [(self.models[0], np.arange(len(ids)))]
+        tasks = [view.task[i] for i in ids]
+        missing = sorted(set(tasks) - set(self.by_task))
+        if missing:
+            raise ValueError(f"predicted: no predictor for task(s) {missing} (have {sorted(self.by_task)})")
+        return [(m, np.flatnonzero([self.by_task[t] is m for t in tasks])) for m in self.models
+                if any(self.by_task[t] is m for t in tasks)]  # fmt: skip
+
+    def _interpolate(self, offset: np.ndarray) -> Reference:
+        """Reference at ``offset (N,)`` control steps after each env's refresh, between neighbouring horizons."""
+        h = self.horizons
+        x = np.clip(offset.astype(np.float64), h[0], h[-1])
+        if len(h) == 1:
+            j, w = np.zeros(len(x), np.int64), np.zeros(len(x))
+        else:
+            j = np.clip(np.searchsorted(h, x, side="right") - 1, 0, len(h) - 2)
+            w = (x - h[j]) / (h[j + 1] - h[j])
+        rows = np.arange(len(x))
+        j1 = np.minimum(j + 1, len(h) - 1)
+        out = {}
+        for k, v in self._pred.items():
+            a, b = v[rows, j], v[rows, j1]
+            t = w.reshape(-1, *([1] * (a.ndim - 1)))
+            out[k] = quat_slerp(a, b, t[..., 0]) if k in QUAT_FIELDS else a + t * (b - a)
+        return Reference(**out)

@@ -1,0 +1,164 @@
+"""Table 1 of the paper on the embedded suite: every row on the same test demos, in one run.
+
+A row is (policy, target source): the learned trackers with the privileged demo target (the oracle
+block), the per-link transformer with no target, and the hierarchy — the predicted target of a
+predictor that never saw the task (the paper's protocol) or of one that trained on other demos of it.
+Two rows the paper lacks say what each level buys: the PD drives following the predicted target with
+no learned low level (:class:`FollowTarget`, action 0), and the demo-target policy fed predicted
+targets without being trained on them. The PD floor (:func:`dexfuture.eval.floor.replay_pd`) is the
+paired baseline of every row; ``PD drives, demo target`` is the same zero-action controller inside the
+tracking env, which separates what the env's controller does from what the predicted target does.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import torch
+
+from dexfuture.control.predicted import PredictedTargets
+from dexfuture.control.target_sources import make_target_source
+from dexfuture.eval.rollout import EvalConfig, evaluate_policy
+from dexfuture.models.predictor.model import FuturePredictor
+from dexfuture.sim.env import EnvConfig, EpisodeData
+from dexfuture.spec.layout import ACTION_DIM
+
+#: the zero-action controller's row key in ``policies``
+FOLLOW = "follow"
+PREDICTOR_ROLES = ("unseen", "seen")
+
+
+class FollowTarget:
+    """The PD drives following the target, no learned low level: action 0 (the env's residual action base
+    puts the wrist drive on the target's wrist pose and the fingers on its joint angles, squeezed)."""
+
+    @torch.no_grad()
+    def act(self, obs: Mapping[str, torch.Tensor], deterministic: bool = True, **_) -> torch.Tensor:
+        return torch.zeros(obs["proprio"].shape[0], ACTION_DIM)
+
+
+@dataclass(frozen=True)
+class Table1Row:
+    name: str
+    policy: str  # key of ``policies`` (FOLLOW: :class:`FollowTarget`)
+    target: str  # "demo" | "none" | "predicted"
+    predictor: str | None = None  # with "predicted": "unseen" (never saw the task) or "seen"
+
+    def __post_init__(self) -> None:
+        if (self.target == "predicted") != (self.predictor in PREDICTOR_ROLES):
+            raise ValueError(f"{self.name}: a predicted target needs predictor 'unseen' or 'seen', others none")
+
+
+def default_rows(policies: Sequence[str], roles: Sequence[str] = PREDICTOR_ROLES) -> list[Table1Row]:
+    """The table's rows for the policies there are (keys ``mlp_demo``, ``linktf_demo``, ``linktf_none``,
+    ``dexfuture``) and the predictor roles asked for, in the paper's order."""
+    have = set(policies) | {FOLLOW}
+    rows = [
+        Table1Row("PD drives, demo target", FOLLOW, "demo"),
+        Table1Row("MLP, demo target", "mlp_demo", "demo"),
+        Table1Row("per-link transformer, demo target", "linktf_demo", "demo"),
+        Table1Row("per-link transformer, no target", "linktf_none", "none"),
+    ]
+    for role in roles:
+        label = "unseen-task predictor" if role == "unseen" else "same-task predictor"
+        rows += [
+            Table1Row(f"DexFuture ({label})", "dexfuture", "predicted", role),
+            Table1Row(f"PD drives, predicted target ({label})", FOLLOW, "predicted", role),
+            Table1Row(f"demo-target transformer, predicted target ({label})", "linktf_demo", "predicted", role),
+        ]
+    return [r for r in rows if r.policy in have]
+
+
+def route_predictors(
+    folds: Sequence[tuple[FuturePredictor, Mapping]], tasks: Sequence[str], role: str
+) -> dict[str, FuturePredictor]:
+    """{task: the first fold predictor that did not (``unseen``) / did (``seen``) train on it}; a task no fold
+    answers is an error."""
+    out = {}
+    for task in tasks:
+        for model, meta in folds:
+            if (task in meta.get("tasks", [])) == (role == "seen"):
+                out[task] = model
+                break
+        else:
+            raise ValueError(f"no predictor has {task!r} {role}: the folds trained on "
+                             + "; ".join(", ".join(m.get("tasks", [])) for _, m in folds))  # fmt: skip
+    return out
+
+
+def run_table1(
+    episodes: Sequence[EpisodeData],
+    rows: Sequence[Table1Row],
+    policies: Mapping[str, tuple[object, EnvConfig]],
+    folds: Sequence[tuple[FuturePredictor, Mapping]] = (),
+    *,
+    episodes_per_task: int,
+    refresh_stride: int = 4,
+    encoder=None,
+    num_envs: int = 16,
+    video_dir: str | Path | None = None,
+) -> dict[str, list[dict]]:
+    """Every row on ``episodes`` (the first ``episodes_per_task`` of each task, frame 0, test thresholds) →
+    {row name: metrics rows}. ``policies``: {key: (policy, the env config it trained with)}; FOLLOW may be
+    left out (it then runs in ``linktf_demo``'s env config). Predicted rows build one
+    :class:`PredictedTargets` per row over ``folds`` (``encoder`` shared)."""
+    tasks = sorted({ep.task for ep in episodes})
+    results: dict[str, list[dict]] = {}
+    for row in rows:
+        if row.policy == FOLLOW and FOLLOW not in policies:
+            base = policies.get("linktf_demo", (None, EnvConfig()))[1]
+            policy, env_config = FollowTarget(), base
+        else:
+            policy, env_config = policies[row.policy]
+        if row.target == "predicted":
+            by_task = route_predictors(folds, tasks, row.predictor)
+            source = PredictedTargets(by_task, refresh_stride=refresh_stride, encoder=encoder)
+        else:
+            source = make_target_source(row.target)
+        videos = None if video_dir is None else str(Path(video_dir) / _slug(row.name))
+        config = EvalConfig(episodes_per_task=episodes_per_task, target=row.target, num_envs=num_envs,
+                            video_dir=videos)  # fmt: skip
+        results[row.name] = evaluate_policy(policy, episodes, config, target_source=source, env_config=env_config)
+    return results
+
+
+def _slug(name: str) -> str:
+    return "".join(c if c.isalnum() else "_" for c in name.lower()).strip("_")
+
+
+def sr_bar_chart(records: Sequence[Mapping], path: str | Path, *, title: str = "Table 1: success rate") -> Path:
+    """Bars of every row's overall SR with its Wilson 95 % interval (``summary_records``' ``all`` records)
+    as a PNG."""
+    from PIL import Image, ImageDraw
+
+    overall = [r for r in records if r["task"] == "all"]
+    bar_h, gap, left, top = 22, 8, 420, 40
+    width, plot = 1000, 1000 - 420 - 60
+    height = top + len(overall) * (bar_h + gap) + 40
+    img = Image.new("RGB", (width, height), "white")
+    d = ImageDraw.Draw(img)
+    d.text((10, 10), title, fill="black")
+    for pct in (0, 25, 50, 75, 100):
+        x = left + plot * pct / 100
+        d.line([(x, top - 5), (x, height - 30)], fill=(220, 220, 220))
+        d.text((x - 8, height - 25), f"{pct}", fill="black")
+    for i, rec in enumerate(overall):
+        y = top + i * (bar_h + gap)
+        sr, lo, hi = rec["SR"], rec["SR_low"], rec["SR_high"]
+        hierarchy = "predicted" in rec["method"] or "DexFuture" in rec["method"]
+        colour = (70, 120, 190) if hierarchy else (150, 150, 150)
+        d.text((10, y + 5), f"{rec['method']} ({rec['episodes']})", fill="black")
+        d.rectangle([left, y, left + plot * sr / 100, y + bar_h], fill=colour)
+        xl, xh = left + plot * lo / 100, left + plot * hi / 100
+        d.line([(xl, y + bar_h / 2), (xh, y + bar_h / 2)], fill="black", width=2)
+        for x in (xl, xh):
+            d.line([(x, y + 4), (x, y + bar_h - 4)], fill="black", width=2)
+        d.text((left + plot * hi / 100 + 6, y + 5), f"{sr:.1f}", fill="black")
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.name + ".tmp")
+    img.save(tmp, format="PNG")
+    tmp.replace(path)
+    return path

@@ -1,0 +1,75 @@
+"""Table 1: its rows, the routing of fold predictors, and one small end-to-end run of ``eval table1``."""
+
+from __future__ import annotations
+
+import csv
+
+import numpy as np
+import pytest
+import torch
+
+from dexfuture.cli import main
+from dexfuture.eval.table1 import FOLLOW, FollowTarget, Table1Row, default_rows, route_predictors
+from dexfuture.models.encoders import make_encoder
+from dexfuture.models.predictor.checkpoint import save_predictor
+from dexfuture.spec.layout import ACTION_DIM
+from tests.control.test_predicted_source import tiny_predictor
+
+
+def test_rows_in_the_papers_order_for_the_policies_there_are():
+    rows = default_rows(["mlp_demo", "linktf_demo", "linktf_none"], ["unseen"])
+    assert [r.name for r in rows] == [
+        "PD drives, demo target", "MLP, demo target", "per-link transformer, demo target",
+        "per-link transformer, no target", "PD drives, predicted target (unseen-task predictor)",
+        "demo-target transformer, predicted target (unseen-task predictor)",
+    ]  # fmt: skip
+    both = default_rows(["linktf_demo", "dexfuture"])
+    assert [r.name for r in both if r.policy == "dexfuture"] == ["DexFuture (unseen-task predictor)",
+                                                                  "DexFuture (same-task predictor)"]  # fmt: skip
+    assert all(r.policy in {FOLLOW, "linktf_demo", "dexfuture"} for r in both)
+    with pytest.raises(ValueError, match="predicted target needs"):
+        Table1Row("x", "linktf_demo", "predicted")
+    obs = {"proprio": torch.zeros(3, 166)}
+    assert torch.equal(FollowTarget().act(obs), torch.zeros(3, ACTION_DIM))
+
+
+def test_each_task_is_routed_to_a_fold_that_never_saw_it_or_that_did():
+    a, b = object(), object()
+    folds = [(a, {"tasks": ["cut_bread", "pour_mug"]}), (b, {"tasks": ["stir_bowl"]})]
+    tasks = ["cut_bread", "pour_mug", "stir_bowl"]
+    assert route_predictors(folds, tasks, "unseen") == {"cut_bread": b, "pour_mug": b, "stir_bowl": a}
+    assert route_predictors(folds, tasks, "seen") == {"cut_bread": a, "pour_mug": a, "stir_bowl": b}
+    with pytest.raises(ValueError, match="no predictor has 'cut_bread' unseen"):
+        route_predictors(folds[:1], tasks, "unseen")
+
+
+@pytest.mark.slow
+def test_eval_table1_end_to_end(tmp_path, capsys):
+    """Two tasks, one fresh demo each; two tiny fold predictors (each trained on one of the tasks); every row
+    runs on the same episodes and the files are written."""
+    data = tmp_path / "demos"
+    assert main(["demos", "generate", "--tasks", "cut_bread,stir_bowl", "--per-task", "1", "--seed", "5000",
+                 "--no-rgb", "--out", str(data)]) == 0  # fmt: skip
+    sha = make_encoder("tiny_test").weights_sha256
+    folds = []
+    for k, task in enumerate(["cut_bread", "stir_bowl"]):
+        model = tiny_predictor(seed=k, entity_slots=4, num_anchors=16)
+        meta = {"tasks": [task], "train_seeds": {task: [0, 1]}, "encoder": "tiny_test", "encoder_weights_sha256": sha}
+        folds.append(str(save_predictor(model, tmp_path / f"fold{k}", meta=meta)))
+    out = tmp_path / "table1"
+    assert main(["eval", "table1", "--data", str(data), "--predictors", ",".join(folds), "--roles", "unseen",
+                 "--episodes", "1", "--min-episodes-per-task", "1", "--out", str(out)]) == 0  # fmt: skip
+    text = (out / "table1.md").read_text()
+    for name in ("PD floor", "PD drives, demo target", "per-link transformer, demo target",
+                 "PD drives, predicted target (unseen-task predictor)",
+                 "demo-target transformer, predicted target (unseen-task predictor)"):  # fmt: skip
+        assert f"| {name} |" in text, name
+    with open(out / "episodes.csv") as f:
+        episodes = list(csv.DictReader(f))
+    by_row = {}
+    for r in episodes:
+        by_row.setdefault(r["row"], []).append((r["task"], r["seed"]))
+    assert len(by_row) == 7 and all(sorted(v) == sorted(by_row["PD floor"]) for v in by_row.values())
+    assert (out / "table1_sr.png").stat().st_size > 0 and (out / "table1_per_task.md").is_file()
+    steps = np.array([float(r["steps"]) for r in episodes])
+    assert np.all(steps > 0)
