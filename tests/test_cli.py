@@ -170,9 +170,9 @@ FLAGS = {
                           "--precision", "--retain-memory"],  # the last two added with bf16 training
     ("train", "average"): ["--run", "--first", "--last", "--out"],
     ("train", "predictor"): ["--data", "--out", "--tasks", "--split", "--encoder", "--encoder-weights", "--no-vision",
-                             "--horizons", "--history", "--steps", "--batch-size", "--lr", "--warmup-steps", "--seed",
-                             "--checkpoint-every", "--precision", "--hidden-dim", "--num-layers", "--torch-threads",
-                             "--no-resume"],
+                             "--vision-dropout", "--horizons", "--history", "--steps", "--batch-size", "--lr",
+                             "--warmup-steps", "--seed", "--checkpoint-every", "--precision", "--hidden-dim",
+                             "--num-layers", "--torch-threads", "--no-resume"],
     ("train", "export-predictor"): ["--predictor", "--out"],
     ("eval", "predictor"): ["--data", "--predictors", "--ablations", "--train-data", "--tasks", "--stride", "--out",
                             "--allow-train-seeds"],

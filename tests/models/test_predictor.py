@@ -370,3 +370,23 @@ def test_untrained_vision_model_equals_its_no_vision_ablation():
     b = vision(inputs)["pred"]["link_pos"]
     torch.testing.assert_close(a, b)
     torch.testing.assert_close(a, blind(inputs)["pred"]["link_pos"])
+
+
+def test_vision_dropout_drops_whole_windows_in_training_only():
+    c = small_config(vision_dropout=0.5)
+    model = FuturePredictor(c)
+    for layer in (model.tokenizer.link_attn_out, model.tokenizer.anchor_visual):
+        torch.nn.init.normal_(layer.weight, std=0.1)
+    blind = FuturePredictor(dataclasses.replace(c, use_vision=False))
+    blind.load_state_dict(model.state_dict(), strict=False)
+    inputs = random_inputs(c, b=16)
+    model.train()
+    torch.manual_seed(0)
+    tokens = model.tokenizer(inputs)
+    without = blind.tokenizer(inputs)
+    same = torch.isclose(tokens, without, atol=1e-6).flatten(1).all(1)  # windows seen without vision
+    assert 0 < int(same.sum()) < 16
+    model.eval()
+    assert not torch.isclose(model.tokenizer(inputs), without, atol=1e-6).flatten(1).all(1).any()
+    with pytest.raises(ValueError, match="vision_dropout"):
+        small_config(vision_dropout=1.0)

@@ -217,6 +217,8 @@ class TrainPredictorCommand(Command):
     encoder: str = arg("efficientnet_lite0", help="frozen image encoder (efficientnet_lite0, dinov2_vits14/b14/l14)")
     encoder_weights: Path | None = arg(None, help="local weights of the encoder (DINOv2 needs them; no downloads)")
     no_vision: bool = arg(False, help="ablation: the same model without visual features")
+    vision_dropout: float = arg(0.0, help="training: probability that a window's visual terms are dropped",
+                                at_least=0.0, at_most=0.9)
     horizons: Literal["h8", "h16", "h24"] = arg("h16", help="horizon schedule: h8 = 0..8, h16 = 0,2..16, h24 = 0,3..24")
     history: int = arg(8, help="K: past frames besides the current one", at_least=0)
     steps: int = arg(2000, help="train until this step (a resumed run continues up to it)", at_least=1)

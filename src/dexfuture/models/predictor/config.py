@@ -30,6 +30,9 @@ class PredictorConfig:
     feature_grid: tuple = (14, 14)  # (h, w) cells
     image_size: tuple = (224, 224)  # (H, W) px of the stored frames the uv coordinates refer to
     use_vision: bool = True  # False: the "no visual features" ablation (same model, visual terms removed)
+    # training only: probability that a window's visual terms are dropped (the window is tokenised as the
+    # no-vision model would), so the state pathway stays a complete predictor and vision adds to it
+    vision_dropout: float = 0.0
     # scene
     entity_slots: int = 4  # E_max
     num_anchors: int = 16  # A per entity
@@ -88,6 +91,9 @@ class PredictorConfig:
             raise ValueError(f"PredictorConfig.horizons: expected strictly increasing steps ≥ 0, got {self.horizons}")
         if self.token_dim % self.tokenizer_heads or self.hidden_dim % self.num_heads:
             raise ValueError("PredictorConfig: token_dim / hidden_dim must be divisible by their head counts")
+        if not 0.0 <= self.vision_dropout < 1.0:
+            raise ValueError(f"PredictorConfig.vision_dropout: expected a probability in [0, 1), "
+                             f"got {self.vision_dropout}")  # fmt: skip
         if self.history < 0:
             raise ValueError(f"PredictorConfig.history: expected ≥ 0, got {self.history}")
 

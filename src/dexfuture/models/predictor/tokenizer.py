@@ -131,7 +131,9 @@ class StructuredTokenizer(nn.Module):
         return self.patch_proj(self.patch_norm(flat)) + self.patch_pos
 
     # -- hand links ---------------------------------------------------------------------------------
-    def link_tokens(self, inputs: dict[str, torch.Tensor], patches: torch.Tensor | None) -> torch.Tensor:
+    def link_tokens(
+        self, inputs: dict[str, torch.Tensor], patches: torch.Tensor | None, keep: torch.Tensor | None = None
+    ) -> torch.Tensor:
         c = self.config
         pos = inputs["link_pos"].flatten(2, 3)  # (B, T, 56, 3)
         vel = inputs["link_vel"].flatten(2, 3)
@@ -148,7 +150,8 @@ class StructuredTokenizer(nn.Module):
         if patches is None:
             return q
         flat, offset = window_indices(uv, grid=c.feature_grid, image_size=c.image_size, window=c.window)
-        return q + self.link_attn_out(self.window_attention(self.link_attn_q(q), patches, flat, offset))
+        visual = self.link_attn_out(self.window_attention(self.link_attn_q(q), patches, flat, offset))
+        return q + (visual if keep is None else visual * keep)
 
     def window_attention(
         self, q: torch.Tensor, patches: torch.Tensor, flat: torch.Tensor, offset: torch.Tensor
@@ -187,8 +190,10 @@ class StructuredTokenizer(nn.Module):
 
 
     # -- entities -----------------------------------------------------------------------------------
-    def entity_tokens(self, inputs: dict[str, torch.Tensor], patches: torch.Tensor | None) -> torch.Tensor:
-        """Per-slot entity tokens (B, T, E, d)."""
+    def entity_tokens(
+        self, inputs: dict[str, torch.Tensor], patches: torch.Tensor | None, keep: torch.Tensor | None = None
+    ) -> torch.Tensor:
+        """Per-slot entity tokens (B, T, E, d); ``keep (B, 1, 1, 1)`` scales the visual terms (vision dropout)."""
         c = self.config
         state = torch.cat(
             [self._pos(inputs["entity_pos"]), inputs["entity_quat"], inputs["entity_lin_vel"] / c.vel_scale,
@@ -207,7 +212,8 @@ class StructuredTokenizer(nn.Module):
             sample_at = self._uv(anchor_uv).reshape(b * t, e * a, 1, 2).to(grid_img.dtype)
             sampled = F.grid_sample(grid_img, sample_at, mode="bilinear", padding_mode="border", align_corners=False)
             sampled = sampled[..., 0].transpose(1, 2).reshape(b, t, e, a, d)
-            anchors = anchors + self.anchor_visual(sampled)
+            visual = self.anchor_visual(sampled)
+            anchors = anchors + (visual if keep is None else visual * keep[..., None])
         types = inputs["entity_type"].long().clamp(0, 1)  # (B, E)
         tok = (
             self.entity_type(types)[:, None]
@@ -232,8 +238,12 @@ class StructuredTokenizer(nn.Module):
         """
         c = self.config
         patches = self.patch_tokens(inputs["features"]) if c.use_vision else None
-        links = self.link_tokens(inputs, patches)
-        ents = self.entity_tokens(inputs, patches)
+        keep = None
+        if patches is not None and self.training and c.vision_dropout > 0:  # per window: all visual terms or none
+            b = patches.shape[0]
+            keep = (torch.rand(b, device=patches.device) >= c.vision_dropout).to(patches.dtype).view(b, 1, 1, 1)
+        links = self.link_tokens(inputs, patches, keep)
+        ents = self.entity_tokens(inputs, patches, keep)
         valid, types = inputs["entity_valid"], inputs["entity_type"]
         tool = masked_type_pool(ents, valid, types, ENTITY_TYPE_TOOL)
         obj = masked_type_pool(ents, valid, types, ENTITY_TYPE_OBJECT)
