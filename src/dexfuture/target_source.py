@@ -51,6 +51,9 @@ class SourceNeeds:
     """What a source asks the env to put into its view.
 
     - ``demo_reference``: privileged access to the demonstration's own reference (the oracle).
+    - ``demo_episode``: which recorded demo each env replays (its dataset index), for a source that reads
+      the demo's own recorded observations (a predictor trained on them, run on them: the first of the
+      paper's two policy-training stages).
     - ``state_history``: number of past live states besides the current one (K; the view holds K + 1).
     - ``scene_history``: number of past scene frames (:data:`SCENE_FRAME_FIELDS`) besides the current one.
     - ``rgb_history``: number of past egocentric RGB frames besides the current one (K; 0 with
@@ -59,6 +62,7 @@ class SourceNeeds:
     """
 
     demo_reference: bool = False
+    demo_episode: bool = False
     state_history: int = 0
     scene_history: int | None = None
     rgb: bool = False
@@ -85,6 +89,7 @@ class TargetView:
       episode since the last view (its histories hold only that episode).
     - ``demo_reference(frames (N,)) -> Reference``: the demo's reference at per-env frames (clamped to the
       episode) — present only for a source whose needs say ``demo_reference``.
+    - ``demo_episode (N,)``: dataset index of the demo each env replays — present only when asked for.
     - ``state_history``: :class:`LiveState` with batch ``(N, K + 1)``, oldest first, the last entry is
       ``live`` (at an episode start the first state repeated) — present when asked for.
     - ``scene_frames``: {name: ``(N, K + 1, ...)``} of :data:`SCENE_FRAME_FIELDS`, oldest first, and
@@ -104,6 +109,7 @@ class TargetView:
     task: tuple[str, ...]
     episode_start: np.ndarray
     demo_reference: Callable[[np.ndarray], Reference] | None = None
+    demo_episode: np.ndarray | None = None
     state_history: LiveState | None = None
     scene_frames: dict[str, np.ndarray] | None = None
     scene_entities: dict[str, np.ndarray] | None = None

@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 import torch
 
-from dexfuture.control.predicted import PredictedTargets
+from dexfuture.control.predicted import DemoObservations, PredictedTargets
 from dexfuture.control.target_sources import make_target_source
 from dexfuture.data.demos.base import record_demo
 from dexfuture.data.demos.generate import iter_demos, make_demo, scene_config
@@ -68,7 +68,7 @@ class CountingEncoder(torch.nn.Module):
         return self.inner(rgb)
 
 
-def view_of_episode(ep: dict, t: int, k: int, target_offset: int, task: str) -> TargetView:
+def view_of_episode(ep: dict, t: int, k: int, target_offset: int, task: str, episode: int = 0) -> TargetView:
     """The view an env replaying ``ep`` exactly would give at frame ``t`` (one env)."""
     idx = np.clip(np.arange(t - k, t + 1), 0, None)  # oldest first; the first frame repeated at the start
     live = LiveState(
@@ -83,6 +83,7 @@ def view_of_episode(ep: dict, t: int, k: int, target_offset: int, task: str) -> 
         live=live, entity_bps=ep["entity_bps"][None, :2], task=(task,), episode_start=np.array([t == 0]),
         scene_frames={f: ep[f][idx][None] for f in SCENE_FRAME_FIELDS},
         scene_entities={f: ep[f][None] for f in SCENE_ENTITY_FIELDS}, rgb=ep["rgb"][idx][None],
+        demo_episode=np.array([episode]),
     )  # fmt: skip
 
 
@@ -96,8 +97,10 @@ def test_the_scene_fields_are_the_predictors_history_fields():
     assert set(EPISODE_FIELDS) == set(SCENE_ENTITY_FIELDS)
 
 
-@pytest.mark.parametrize("stride", [1, 3])
-def test_online_predictions_equal_the_offline_forecaster_and_each_frame_is_encoded_once(tiny_ds, stride):
+@pytest.mark.parametrize("stride, inputs", [(1, "live"), (3, "live"), (3, "demo")])
+def test_online_predictions_equal_the_offline_forecaster_and_each_frame_is_encoded_once(tiny_ds, stride, inputs):
+    """``live``: from the view's scene frames and RGB (encoded once each); ``demo``: from the recorded demo
+    and its feature cache (stage 1)."""
     model = tiny_predictor()
     k, horizons = model.config.history, model.config.horizons
     store = ensure_features(tiny_ds, make_encoder("tiny_test"), progress=False)
@@ -111,11 +114,19 @@ def test_online_predictions_equal_the_offline_forecaster_and_each_frame_is_encod
                                    fields=offline.fields, batch_size=length)  # fmt: skip
     expected = offline.predict({kk: v for kk, v in batch.items() if not kk.startswith("future/")})
     encoder = CountingEncoder()
-    src = PredictedTargets(model, refresh_stride=stride, encoder=encoder, precision="fp32")
-    assert isinstance(src, TargetSource) and src.needs.scene_history == k and src.needs.rgb_history == k
+    if inputs == "live":
+        src = PredictedTargets(model, refresh_stride=stride, encoder=encoder, precision="fp32")
+        assert src.needs.scene_history == k and src.needs.rgb_history == k and not src.needs.demo_episode
+    else:
+        obs = DemoObservations(tiny_ds, store)
+        src = PredictedTargets(model, refresh_stride=stride, observations=obs, precision="fp32")
+        assert src.needs.demo_episode and src.needs.scene_history is None and not src.needs.rgb
+    assert isinstance(src, TargetSource)
     offset = 1  # the env's lookahead
     for t in range(length - 1):
         view = view_of_episode(ep, t, k, offset, task)
+        if inputs == "demo":  # the recorded demo only: nothing of the live scene
+            view = dataclasses.replace(view, scene_frames=None, scene_entities=None, rgb=None)
         if t == 0:
             src.reset(np.array([0]), view)
         ref = src.reference(view)
@@ -125,7 +136,7 @@ def test_online_predictions_equal_the_offline_forecaster_and_each_frame_is_encod
         np.testing.assert_allclose(ref.entity_pos[0, 0], expected["entity_pos"][r, h, 0], atol=2e-5)
     last_refresh = (length - 2) - (length - 2) % stride
     assert src.refreshes == last_refresh // stride + 1
-    assert encoder.frames == last_refresh + 1  # frames 0 .. last refresh, each once
+    assert encoder.frames == (last_refresh + 1 if inputs == "live" else 0)  # frames 0 .. last refresh, each once
 
 
 def test_between_refreshes_the_reference_follows_the_horizons(tiny_ds):

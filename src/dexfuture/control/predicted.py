@@ -13,6 +13,11 @@ the live state, as for every source.
 One predictor for every task, or a mapping task → predictor (the paper's protocol: each task answered
 by a predictor that never saw it). All predictors must read the same history length, horizons, frame
 size and encoder.
+
+What the predictor looks at is its ``observations``: :class:`LiveObservations` (default) — the env's live
+scene frames and the frames it renders from the rollout (stage 2 of the paper's policy training, and
+deployment) — or :class:`DemoObservations` — the recorded demo's own frames and cached features at the
+env's frame (stage 1: "offline demo RGB"; nothing rendered or encoded).
 """
 
 from __future__ import annotations
@@ -23,9 +28,11 @@ from collections.abc import Mapping
 import numpy as np
 import torch
 
+from dexfuture.data.io import DemoDataset
 from dexfuture.geometry.rotations import quat_slerp
-from dexfuture.models.encoders import FrozenEncoder, make_encoder
+from dexfuture.models.encoders import FeatureStore, FrozenEncoder, make_encoder
 from dexfuture.models.predictor.batch import EPISODE_FIELDS, HISTORY_FIELDS, model_inputs
+from dexfuture.models.predictor.config import PredictorConfig
 from dexfuture.models.predictor.model import FuturePredictor
 from dexfuture.target_source import SourceNeeds, TargetView
 from dexfuture.targets import Reference
@@ -33,14 +40,141 @@ from dexfuture.targets import Reference
 QUAT_FIELDS = ("wrist_quat", "entity_quat")
 
 
+class LiveObservations:
+    """The predictor's inputs from the env's view: the structured scene frames and the rendered RGB of the
+    last K + 1 control steps. Keeps a ring of encoder features aligned with the env's frame ring; a frame
+    is encoded once, when the first refresh that reads it comes."""
+
+    def __init__(self, encoder: FrozenEncoder | None = None, encoder_weights: str | None = None) -> None:
+        self.encoder = encoder
+        self.encoder_weights = encoder_weights
+        self.timings = {"encode_s": 0.0}
+
+    def bind(self, config: PredictorConfig, precision: str) -> SourceNeeds:
+        self.config, k = config, config.history
+        if config.use_vision:
+            if self.encoder is None:
+                self.encoder = make_encoder(config.encoder, weights=self.encoder_weights, precision=precision)
+            got = (self.encoder.feature_dim, tuple(self.encoder.grid))
+            if got != (config.feature_dim, tuple(config.feature_grid)):
+                raise ValueError(f"encoder {self.encoder.name}: gives {got[0]} × {got[1]}, the predictor reads "
+                                 f"{config.feature_dim} × {config.feature_grid}")  # fmt: skip
+        self._n = 0
+        return SourceNeeds(scene_history=k, rgb=config.use_vision, rgb_history=k if config.use_vision else 0,
+                           rgb_size=config.image_size[0])  # fmt: skip
+
+    def _allocate(self, n: int) -> None:
+        c, k1 = self.config, self.config.history + 1
+        self._n = n
+        self._last_frame = np.full(n, -(10**9), np.int64)  # frame of each env's newest ring entry
+        self._age = np.zeros(n, np.int64)  # frames seen since the episode started (0 at the start)
+        self._encoded = np.zeros((n, k1), bool)
+        self._feats = np.zeros((n, k1, c.feature_dim, *c.feature_grid), np.float16) if c.use_vision else None
+
+    def advance(self, view: TargetView) -> np.ndarray:
+        """Align the ring with the env's frame ring (one slot per control step) → (N,) bool: envs whose
+        history restarted (a new episode)."""
+        if view.scene_frames is None or (self.config.use_vision and view.rgb is None):
+            raise ValueError("predicted: the view lacks the scene frames / RGB this source's needs ask for")
+        if self._n != view.num_envs:
+            self._allocate(view.num_envs)
+        fresh = view.episode_start | (view.frame < self._last_frame)
+        moved = np.where(fresh, 0, np.clip(view.frame - self._last_frame, 0, self.config.history + 1))
+        for d in np.unique(moved[moved > 0]):
+            ids = np.flatnonzero(moved == d)
+            self._encoded[ids] = np.roll(self._encoded[ids], -d, axis=1)
+            self._encoded[ids, -d:] = False
+            if self._feats is not None:
+                self._feats[ids] = np.roll(self._feats[ids], -d, axis=1)
+        self._age = np.where(fresh, 0, self._age + moved)
+        self._encoded[fresh] = False
+        self._last_frame = view.frame.copy()
+        return fresh
+
+    def _valid_slots(self, ids: np.ndarray) -> np.ndarray:
+        """(B, K + 1) bool: ring slots that hold frames of the running episode (the rest repeat its first)."""
+        k1 = self.config.history + 1
+        return np.arange(k1)[None] >= (k1 - 1 - np.minimum(self._age[ids], k1 - 1))[:, None]
+
+    def _features(self, view: TargetView, ids: np.ndarray, valid: np.ndarray) -> torch.Tensor:
+        """(B, K + 1, C, h, w) features of the envs ``ids``, encoding the frames not encoded yet (once each)."""
+        k1 = self.config.history + 1
+        first = k1 - valid.sum(1)  # slot of each env's oldest frame of its episode
+        rows, slots = np.nonzero(valid & ~self._encoded[ids])
+        if len(rows):
+            t0 = time.perf_counter()
+            rgb = torch.from_numpy(np.ascontiguousarray(view.rgb[ids[rows], slots]))
+            feats = self.encoder(rgb).to(torch.float16).numpy()  # float16, as the training cache stores them
+            self._feats[ids[rows], slots] = feats
+            self._encoded[ids[rows], slots] = True
+            self.timings["encode_s"] += time.perf_counter() - t0
+        out = self._feats[ids].copy()
+        for b, f in enumerate(first):  # slots before the episode hold its first frame, as the env's ring does
+            out[b, :f] = out[b, f]
+        return torch.from_numpy(out)
+
+    def window(self, view: TargetView, ids: np.ndarray) -> dict[str, torch.Tensor]:
+        """The collated window batch (dataset key names) of the envs ``ids`` at their current frame."""
+        valid = self._valid_slots(ids)
+        batch = {f"hist/{f}": torch.from_numpy(np.ascontiguousarray(view.scene_frames[f][ids])) for f in HISTORY_FIELDS}
+        for f in EPISODE_FIELDS:
+            batch[f] = torch.from_numpy(np.ascontiguousarray(view.scene_entities[f][ids]))
+        batch["hist_mask"] = torch.from_numpy(valid)
+        if self.config.use_vision:
+            batch["features"] = self._features(view, ids, valid)
+        return batch
+
+
+class DemoObservations:
+    """The predictor's inputs from the recorded demo each env replays (``dataset``, the one the env's episodes
+    came from): its frames K..0 before the env's frame and their cached ``features`` (the dataset's feature
+    cache of the predictor's encoder; not needed by a no-vision predictor). Nothing is rendered or encoded:
+    the paper's first policy-training stage ("offline demo RGB")."""
+
+    def __init__(self, dataset: DemoDataset, features: FeatureStore | None = None) -> None:
+        self.dataset = dataset
+        self.store = features
+        self.timings: dict[str, float] = {}
+
+    def bind(self, config: PredictorConfig, precision: str) -> SourceNeeds:
+        if config.use_vision and self.store is None:
+            raise ValueError(f"predicted: the predictor reads visual features; give the feature cache of "
+                             f"{self.dataset.path}")  # fmt: skip
+        want = (config.feature_dim, tuple(config.feature_grid))
+        if self.store is not None and (self.store.feature_dim, tuple(self.store.grid)) != want:
+            raise ValueError(f"{self.dataset.path}: cached features are {self.store.feature_dim} × "
+                             f"{self.store.grid}, the predictor reads {want[0]} × {want[1]}")  # fmt: skip
+        self.config = config
+        return SourceNeeds(demo_episode=True)
+
+    def advance(self, view: TargetView) -> np.ndarray:
+        if view.demo_episode is None:
+            raise ValueError("predicted: the view lacks the demo episode this source's needs ask for")
+        return view.episode_start.copy()
+
+    def window(self, view: TargetView, ids: np.ndarray) -> dict[str, torch.Tensor]:
+        k = self.config.history
+        episodes, frames = view.demo_episode[ids], view.frame[ids]
+        items = [self.dataset.window(int(e), int(t), history=k, horizons=(0,), fields=HISTORY_FIELDS + EPISODE_FIELDS)
+                 for e, t in zip(episodes, frames)]  # fmt: skip
+        batch = {key: torch.from_numpy(np.stack([it[key] for it in items]))
+                 for key in items[0] if not key.startswith("future")}  # fmt: skip
+        if self.config.use_vision:
+            rows = self.dataset.history_rows(episodes, frames, k + 1)
+            feats = self.store.read(rows.reshape(-1))
+            batch["features"] = torch.from_numpy(feats).reshape(len(ids), k + 1, *feats.shape[1:])
+        return batch
+
+
 class PredictedTargets:
-    """``PredictedTargets(predictor, refresh_stride=S)``: see the module docstring.
+    """``PredictedTargets(predictor, refresh_stride=S, observations=LiveObservations())``: see the module
+    docstring.
 
     ``predictor``: a :class:`FuturePredictor`, or {task: FuturePredictor} (every task the env runs must be
-    a key). ``encoder``: the frozen encoder the predictors' features came from (built from their config
-    with ``encoder_weights`` when None; not needed by a no-vision predictor). ``timings`` holds the
-    seconds spent encoding and predicting, and ``refreshes`` the number of env refreshes, since
-    construction."""
+    a key). ``encoder`` / ``encoder_weights``: shorthands for ``LiveObservations(encoder, encoder_weights)``
+    (the encoder is built from the predictors' config when None; a no-vision predictor needs none).
+    ``timings`` holds the seconds spent encoding and predicting, and ``refreshes`` the number of env
+    refreshes, since construction."""
 
     name = "predicted"
 
@@ -49,6 +183,7 @@ class PredictedTargets:
         predictor: FuturePredictor | Mapping[str, FuturePredictor],
         *,
         refresh_stride: int = 4,
+        observations: LiveObservations | DemoObservations | None = None,
         encoder: FrozenEncoder | None = None,
         encoder_weights: str | None = None,
         precision: str = "bf16",
@@ -72,101 +207,43 @@ class PredictedTargets:
         self.refresh_stride = int(refresh_stride)
         self.precision = precision
         self.horizons = np.asarray(c.horizons, dtype=np.float64)
-        k = c.history
-        self.needs = SourceNeeds(scene_history=k, rgb=c.use_vision, rgb_history=k if c.use_vision else 0,
-                                 rgb_size=c.image_size[0])  # fmt: skip
-        self.encoder = None
-        if c.use_vision:
-            self.encoder = encoder or make_encoder(c.encoder, weights=encoder_weights, precision=precision)
-            if (self.encoder.feature_dim, tuple(self.encoder.grid)) != (c.feature_dim, tuple(c.feature_grid)):
-                got = f"{self.encoder.feature_dim} × {self.encoder.grid}"
-                raise ValueError(f"encoder {self.encoder.name}: gives {got}, the predictor reads "
-                                 f"{c.feature_dim} × {c.feature_grid}")  # fmt: skip
-        self.timings = {"encode_s": 0.0, "predict_s": 0.0}
+        self.observations = observations or LiveObservations(encoder, encoder_weights)
+        self.needs = self.observations.bind(c, precision)
+        self.predict_s = 0.0
         self.refreshes = 0
         self._n = 0
 
-    # ---- per-env state ------------------------------------------------------------------------
+    @property
+    def timings(self) -> dict[str, float]:
+        return {"encode_s": self.observations.timings.get("encode_s", 0.0), "predict_s": self.predict_s}
+
+    @property
+    def encoder(self) -> FrozenEncoder | None:
+        return getattr(self.observations, "encoder", None)
+
     def _allocate(self, n: int) -> None:
-        c, k1 = self.config, self.config.history + 1
         self._n = n
-        self._last_frame = np.full(n, -(10**9), np.int64)  # frame of each env's newest ring entry
-        self._age = np.zeros(n, np.int64)  # frames seen since the episode started (0 at the start)
         self._refresh_frame = np.zeros(n, np.int64)  # frame the stored prediction was made at
         self._has_pred = np.zeros(n, bool)
-        self._encoded = np.zeros((n, k1), bool)
-        self._feats = np.zeros((n, k1, c.feature_dim, *c.feature_grid), np.float16) if c.use_vision else None
         self._pred: dict[str, np.ndarray] | None = None  # Reference fields (N, M, ...)
 
     def reset(self, env_ids: np.ndarray, view: TargetView) -> None:
         if self._n != view.num_envs:
             self._allocate(view.num_envs)
-        ids = np.asarray(env_ids, dtype=np.int64)
-        self._has_pred[ids] = False
-        self._encoded[ids] = False
-        self._age[ids] = 0
-        self._last_frame[ids] = view.frame[ids]
+        self._has_pred[np.asarray(env_ids, dtype=np.int64)] = False
 
-    def _advance(self, view: TargetView) -> None:
-        """Align the feature ring with the env's frame ring: one slot per control step."""
-        fresh = view.episode_start | (view.frame < self._last_frame)
-        moved = np.where(fresh, 0, np.clip(view.frame - self._last_frame, 0, self.config.history + 1))
-        for d in np.unique(moved[moved > 0]):
-            ids = np.flatnonzero(moved == d)
-            self._encoded[ids] = np.roll(self._encoded[ids], -d, axis=1)
-            self._encoded[ids, -d:] = False
-            if self._feats is not None:
-                self._feats[ids] = np.roll(self._feats[ids], -d, axis=1)
-        self._age = np.where(fresh, 0, self._age + moved)
-        self._encoded[fresh] = False
-        self._has_pred[fresh] = False
-        self._last_frame = view.frame.copy()
-
-    # ---- the source ---------------------------------------------------------------------------
     def reference(self, view: TargetView) -> Reference:
-        if view.scene_frames is None or (self.config.use_vision and view.rgb is None):
-            raise ValueError("predicted: the view lacks the scene frames / RGB this source's needs ask for")
         if self._n != view.num_envs:
             self._allocate(view.num_envs)
-        self._advance(view)
+        self._has_pred[self.observations.advance(view)] = False
         due = ~self._has_pred | (view.frame - self._refresh_frame >= self.refresh_stride)
         if due.any():
             self._refresh(view, np.flatnonzero(due))
         return self._interpolate(view.target_frame - self._refresh_frame)
 
-    def _valid_slots(self, ids: np.ndarray) -> np.ndarray:
-        """(B, K + 1) bool: ring slots that hold frames of the running episode (the rest repeat its first)."""
-        k1 = self.config.history + 1
-        return np.arange(k1)[None] >= (k1 - 1 - np.minimum(self._age[ids], k1 - 1))[:, None]
-
-    def _features(self, view: TargetView, ids: np.ndarray, valid: np.ndarray) -> torch.Tensor:
-        """(B, K + 1, C, h, w) features of the envs ``ids``, encoding the frames not encoded yet (once each)."""
-        k1 = self.config.history + 1
-        first = k1 - valid.sum(1)  # slot of each env's oldest frame of its episode
-        todo = valid & ~self._encoded[ids]
-        rows, slots = np.nonzero(todo)
-        if len(rows):
-            t0 = time.perf_counter()
-            rgb = torch.from_numpy(np.ascontiguousarray(view.rgb[ids[rows], slots]))
-            feats = self.encoder(rgb).to(torch.float16).numpy()  # float16, as the training cache stores them
-            self._feats[ids[rows], slots] = feats
-            self._encoded[ids[rows], slots] = True
-            self.timings["encode_s"] += time.perf_counter() - t0
-        out = self._feats[ids].copy()
-        for b, f in enumerate(first):  # slots before the episode hold its first frame, as the env's ring does
-            out[b, :f] = out[b, f]
-        return torch.from_numpy(out)
-
     @torch.no_grad()
     def _refresh(self, view: TargetView, ids: np.ndarray) -> None:
-        valid = self._valid_slots(ids)
-        batch = {f"hist/{f}": torch.from_numpy(np.ascontiguousarray(view.scene_frames[f][ids])) for f in HISTORY_FIELDS}
-        for f in EPISODE_FIELDS:
-            batch[f] = torch.from_numpy(np.ascontiguousarray(view.scene_entities[f][ids]))
-        batch["hist_mask"] = torch.from_numpy(valid)
-        if self.config.use_vision:
-            batch["features"] = self._features(view, ids, valid)
-        inputs = model_inputs(batch)
+        inputs = model_inputs(self.observations.window(view, ids))
         t0 = time.perf_counter()
         for model, members in self._groups(view, ids):
             sub = {k: v[members] for k, v in inputs.items()}
@@ -177,7 +254,7 @@ class PredictedTargets:
                 self._pred = {k: np.zeros((self._n, *v.shape[1:])) for k, v in ref.items()}
             for k, v in ref.items():
                 self._pred[k][ids[members]] = v
-        self.timings["predict_s"] += time.perf_counter() - t0
+        self.predict_s += time.perf_counter() - t0
         self._refresh_frame[ids] = view.frame[ids]
         self._has_pred[ids] = True
         self.refreshes += len(ids)

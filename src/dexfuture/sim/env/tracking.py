@@ -209,6 +209,8 @@ class TrackingEnv:
         if needs.demo_reference:
             episode_of_env = self.episode_of_env.copy()
             view["demo_reference"] = lambda frames: self.bank.gather(episode_of_env, frames)
+        if needs.demo_episode:
+            view["demo_episode"] = np.array([self.episodes[int(e)].index for e in self.episode_of_env], np.int64)
         if needs.state_history:
             hist = _push_fields(None if self._history is None else self._history.to_dict(), live.to_dict(),
                                 needs.state_history, fresh, advance)  # fmt: skip
