@@ -133,4 +133,8 @@ class TargetSource(Protocol):
         """Envs ``env_ids`` started a new episode (``view`` is the first step of it)."""
 
     def reference(self, view: TargetView) -> Reference | None:
-        """Reference of every env for ``view.target_frame`` (batch ``(N,)``), or None for no target."""
+        """Reference of every env for ``view.target_frame`` (batch ``(N,)``), or None for no target.
+
+        A source whose references depend on its own memory (stored predictions, a frame ring) also has
+        ``get_state() -> dict`` and ``set_state(dict)``; the env saves and restores it with its own state,
+        so a restored env continues bit-identically."""

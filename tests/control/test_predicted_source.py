@@ -249,3 +249,32 @@ def test_the_env_runs_the_predicted_source(episodes):
     for f, x in before.items():  # restoring adds no history entry
         np.testing.assert_array_equal(env._scene_frames[f], x)
     env.close()
+
+
+def test_a_restored_env_continues_bit_identically_with_the_predicted_source(episodes):
+    """The source's stored predictions, refresh frames and feature ring travel with the env's state: a fresh
+    env + source restored from it (mid-way between refreshes) gives the same observations as the original."""
+    model = tiny_predictor(entity_slots=4, num_anchors=16)
+
+    def make():
+        src = PredictedTargets(model, refresh_stride=3, encoder=make_encoder("tiny_test"), precision="fp32")
+        return TrackingEnv(episodes, EnvConfig(num_envs=2, seed=0), src)
+
+    env = make()
+    env.reset()
+    rng = np.random.default_rng(1)
+    for _ in range(4):
+        env.step(rng.uniform(-0.3, 0.3, size=(2, ACTION_DIM)))
+    state = env.get_state()
+    actions = rng.uniform(-0.3, 0.3, size=(6, 2, ACTION_DIM))
+    first = [env.step(a)[0] for a in actions]
+    other = make()
+    other.reset()
+    other.set_state(state)
+    again = [other.step(a)[0] for a in actions]
+    assert other.target_source.refreshes == env.target_source.refreshes
+    for o1, o2 in zip(first, again):
+        for k in o1:
+            np.testing.assert_array_equal(o1[k], o2[k], err_msg=k)
+    env.close()
+    other.close()

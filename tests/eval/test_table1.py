@@ -9,7 +9,8 @@ import pytest
 import torch
 
 from dexfuture.cli import main
-from dexfuture.eval.table1 import FOLLOW, FollowTarget, Table1Row, default_rows, route_predictors
+from dexfuture.control.predicted import route_predictors
+from dexfuture.eval.table1 import FOLLOW, FollowTarget, Table1Row, default_rows
 from dexfuture.models.encoders import make_encoder
 from dexfuture.models.predictor.checkpoint import save_predictor
 from dexfuture.spec.layout import ACTION_DIM

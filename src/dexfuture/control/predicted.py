@@ -23,7 +23,7 @@ env's frame (stage 1: "offline demo RGB"; nothing rendered or encoded).
 from __future__ import annotations
 
 import time
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 
 import numpy as np
 import torch
@@ -38,6 +38,25 @@ from dexfuture.target_source import SourceNeeds, TargetView
 from dexfuture.targets import Reference
 
 QUAT_FIELDS = ("wrist_quat", "entity_quat")
+#: which fold predictor answers a task: one that never trained on it, or one that trained on other demos of it
+PREDICTOR_ROLES = ("unseen", "seen")
+
+
+def route_predictors(
+    folds: Sequence[tuple[FuturePredictor, Mapping]], tasks: Sequence[str], role: str
+) -> dict[str, FuturePredictor]:
+    """{task: the first fold predictor that did not (``unseen``) / did (``seen``) train on it}; a task no fold
+    answers is an error."""
+    out = {}
+    for task in tasks:
+        for model, meta in folds:
+            if (task in meta.get("tasks", [])) == (role == "seen"):
+                out[task] = model
+                break
+        else:
+            raise ValueError(f"no predictor has {task!r} {role}: the folds trained on "
+                             + "; ".join(", ".join(m.get("tasks", [])) for _, m in folds))  # fmt: skip
+    return out
 
 
 class LiveObservations:
@@ -70,6 +89,16 @@ class LiveObservations:
         self._age = np.zeros(n, np.int64)  # frames seen since the episode started (0 at the start)
         self._encoded = np.zeros((n, k1), bool)
         self._feats = np.zeros((n, k1, c.feature_dim, *c.feature_grid), np.float16) if c.use_vision else None
+
+    _STATE = ("_last_frame", "_age", "_encoded", "_feats")
+
+    def get_state(self) -> dict:
+        return {k: np.copy(getattr(self, k)) for k in self._STATE if getattr(self, k, None) is not None}
+
+    def set_state(self, state: dict) -> None:
+        self._allocate(len(state["_last_frame"]))
+        for k, v in state.items():
+            setattr(self, k, np.array(v, copy=True))
 
     def advance(self, view: TargetView) -> np.ndarray:
         """Align the ring with the env's frame ring (one slot per control step) → (N,) bool: envs whose
@@ -146,6 +175,12 @@ class DemoObservations:
                              f"{self.store.grid}, the predictor reads {want[0]} × {want[1]}")  # fmt: skip
         self.config = config
         return SourceNeeds(demo_episode=True)
+
+    def get_state(self) -> dict:
+        return {}
+
+    def set_state(self, state: dict) -> None:
+        pass
 
     def advance(self, view: TargetView) -> np.ndarray:
         if view.demo_episode is None:
@@ -231,6 +266,21 @@ class PredictedTargets:
         if self._n != view.num_envs:
             self._allocate(view.num_envs)
         self._has_pred[np.asarray(env_ids, dtype=np.int64)] = False
+
+    def get_state(self) -> dict:
+        """Everything the next references depend on (for an env's exact save / restore): the stored
+        predictions, their refresh frames, the observation ring."""
+        pred = None if self._pred is None else {k: v.copy() for k, v in self._pred.items()}
+        return {"refresh_frame": self._refresh_frame.copy(), "has_pred": self._has_pred.copy(), "pred": pred,
+                "observations": self.observations.get_state(), "refreshes": self.refreshes}  # fmt: skip
+
+    def set_state(self, state: dict) -> None:
+        self._allocate(len(state["refresh_frame"]))
+        self._refresh_frame = np.array(state["refresh_frame"], copy=True)
+        self._has_pred = np.array(state["has_pred"], copy=True)
+        self._pred = None if state["pred"] is None else {k: np.array(v, copy=True) for k, v in state["pred"].items()}
+        self.observations.set_state(state["observations"])
+        self.refreshes = int(state["refreshes"])
 
     def reference(self, view: TargetView) -> Reference:
         if self._n != view.num_envs:

@@ -18,7 +18,7 @@ from pathlib import Path
 
 import torch
 
-from dexfuture.control.predicted import PredictedTargets
+from dexfuture.control.predicted import PREDICTOR_ROLES, PredictedTargets, route_predictors
 from dexfuture.control.target_sources import make_target_source
 from dexfuture.eval.rollout import EvalConfig, evaluate_policy
 from dexfuture.models.predictor.model import FuturePredictor
@@ -27,7 +27,6 @@ from dexfuture.spec.layout import ACTION_DIM
 
 #: the zero-action controller's row key in ``policies``
 FOLLOW = "follow"
-PREDICTOR_ROLES = ("unseen", "seen")
 
 
 class FollowTarget:
@@ -69,23 +68,6 @@ def default_rows(policies: Sequence[str], roles: Sequence[str] = PREDICTOR_ROLES
             Table1Row(f"demo-target transformer, predicted target ({label})", "linktf_demo", "predicted", role),
         ]
     return [r for r in rows if r.policy in have]
-
-
-def route_predictors(
-    folds: Sequence[tuple[FuturePredictor, Mapping]], tasks: Sequence[str], role: str
-) -> dict[str, FuturePredictor]:
-    """{task: the first fold predictor that did not (``unseen``) / did (``seen``) train on it}; a task no fold
-    answers is an error."""
-    out = {}
-    for task in tasks:
-        for model, meta in folds:
-            if (task in meta.get("tasks", [])) == (role == "seen"):
-                out[task] = model
-                break
-        else:
-            raise ValueError(f"no predictor has {task!r} {role}: the folds trained on "
-                             + "; ".join(", ".join(m.get("tasks", [])) for _, m in folds))  # fmt: skip
-    return out
 
 
 def run_table1(

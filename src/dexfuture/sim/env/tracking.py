@@ -373,6 +373,8 @@ class TrackingEnv:
             state["rgb_history"] = self._rgb.copy()
         if self._scene_frames is not None:
             state["scene_history"] = {k: v.copy() for k, v in self._scene_frames.items()}
+        if hasattr(self.target_source, "get_state"):  # a source with a memory (e.g. stored predictions)
+            state["target_source"] = self.target_source.get_state()
         return state
 
     def set_state(self, state: dict) -> None:
@@ -404,6 +406,8 @@ class TrackingEnv:
                               if "scene_history" in state else None)  # fmt: skip
         self._episode_start[:] = False
         self._viewed_step = self._step_count  # the view below re-reads the restored step; it adds no entry
+        if "target_source" in state:
+            self.target_source.set_state(state["target_source"])
         # the reference the restored observation was built with (the source's own state is its business)
         self._target_ref = self.target_source.reference(self._view(self.state.live_state()))
 
