@@ -167,7 +167,9 @@ FLAGS = {
                           "--horizon", "--minibatch", "--seed", "--checkpoint-every", "--no-resume", "--wrist-action",
                           "--action-base", "--thresholds", "--first-frame-start", "--task-sampling", "--epochs",
                           "--lr", "--kl-target", "--max-log-std", "--init-log-std", "--critic", "--torch-threads",
-                          "--precision", "--retain-memory"],  # the last two added with bf16 training
+                          "--precision", "--retain-memory",  # the last two added with bf16 training
+                          "--predictors", "--predictor-role", "--predictor-inputs", "--refresh-stride",
+                          "--init-policy"],  # these with the hierarchy (issue 14)
     ("train", "average"): ["--run", "--first", "--last", "--out"],
     ("train", "predictor"): ["--data", "--out", "--tasks", "--split", "--encoder", "--encoder-weights", "--no-vision",
                              "--vision-dropout", "--horizons", "--history", "--steps", "--batch-size", "--lr",
@@ -198,7 +200,9 @@ CHOICES = {"--split": ["train", "heldout", "all"], "--target": ["demo", "none"],
            "--wrist-action": ["pose", "force"], "--action-base": ["target", "current"],
            "--thresholds": ["train", "test"], "--task-sampling": ["uniform", "failure"],
            "--precision": ["fp32", "bf16"], "--critic": ["mlp", "token"],
-           "--horizons": ["h8", "h16", "h24"]}  # fmt: skip
+           "--horizons": ["h8", "h16", "h24"], "--predictor-role": ["seen", "unseen"],
+           "--predictor-inputs": ["demo", "live"],
+           (("train", "policy"), "--target"): ["demo", "none", "predicted"]}  # fmt: skip
 
 
 def _leaf_parsers(parser, path=()):
@@ -221,7 +225,7 @@ def test_flags_choices_and_required_match_the_recorded_cli():
         for a in actions:
             flag = a.option_strings[0]
             assert a.required == (path in REQUIRED.get(flag, ())), (path, flag)
-            assert a.choices == CHOICES.get(flag), (path, flag)
+            assert a.choices == CHOICES.get((path, flag), CHOICES.get(flag)), (path, flag)
 
 
 @pytest.mark.parametrize("path", list(FLAGS), ids=" ".join)

@@ -169,6 +169,10 @@ def train_policy(cfg: TrainPolicyCommand) -> list[dict]:
              "first_frame_start": cfg.first_frame_start, "task_sampling": cfg.task_sampling},
         torch_threads=cfg.torch_threads, retain_memory=cfg.retain_memory,
         policy={"critic": cfg.critic, **({} if cfg.init_log_std is None else {"init_log_std": cfg.init_log_std})},
+        target_options={} if cfg.target != "predicted" else {
+            "predictors": list(cfg.predictors), "role": cfg.predictor_role, "observations": cfg.predictor_inputs,
+            "refresh_stride": cfg.refresh_stride},
+        init_policy=cfg.init_policy,
     )  # fmt: skip
     rows = PPORunner(train, resume=not cfg.no_resume).train()
     if rows:
@@ -201,23 +205,6 @@ def train_predictor(cfg: TrainPredictorCommand) -> list[dict]:
         print(f"step {last['step']}: loss {last['loss/total']:.4f}, {last['samples_per_s']:.1f} windows/s")
         print(f"checkpoints in {cfg.out}/checkpoints (latest: {(Path(cfg.out) / 'latest').read_text().strip()})")
     return rows
-
-
-def resolve_predictor_dir(path: str | os.PathLike) -> Path:
-    """``bundled:NAME``, a predictor folder, a checkpoint folder (its ``predictor/``) or a run folder (its latest
-    checkpoint)."""
-    if str(path).startswith("bundled:"):
-        from dexfuture.assets import bundled_predictor
-
-        return bundled_predictor(str(path).split(":", 1)[1])
-    p = Path(path)
-    if (p / "latest").is_file():
-        p = p / (p / "latest").read_text().strip()
-    if (p / "predictor").is_dir():
-        p = p / "predictor"
-    if not (p / "config.json").is_file():
-        raise FileNotFoundError(f"{path}: not a predictor, checkpoint or run folder (no config.json)")
-    return p
 
 
 def export_predictor(cfg: ExportPredictorCommand) -> Path:
@@ -395,26 +382,17 @@ def eval_predictor(cfg: EvalPredictorCommand) -> dict:
 
 
 def resolve_policy_dir(path: str) -> Path:
-    """A policy folder (``config.json`` + ``model.safetensors``) from: ``bundled:NAME`` (shipped with the
-    package), a policy folder, a checkpoint folder, or a run folder (its latest checkpoint)."""
-    if path.startswith("bundled:"):
-        from dexfuture.assets import bundled_policy
+    """:func:`dexfuture.models.checkpoint.resolve_policy_dir` (imported when called: ``--help`` stays light)."""
+    from dexfuture.models.checkpoint import resolve_policy_dir as resolve
 
-        return bundled_policy(path.split(":", 1)[1])
-    p = Path(path)
-    files = ("config.json", "model.safetensors")  # a run folder has a config.json too: its training config
-    if not all((p / name).is_file() for name in files):
-        if (p / "policy").is_dir():  # a checkpoint folder
-            p = p / "policy"
-        elif (p / "latest").is_file():  # a run folder
-            p = p / (p / "latest").read_text().strip() / "policy"
-    missing = [name for name in files if not (p / name).is_file()]
-    if missing:
-        raise FileNotFoundError(
-            f"{path}: not a policy, checkpoint or run folder (no {' / '.join(missing)}"
-            + (f" in {p})" if p != Path(path) else ")")
-        )
-    return p
+    return resolve(path)
+
+
+def resolve_predictor_dir(path: str | os.PathLike) -> Path:
+    """:func:`dexfuture.models.predictor.checkpoint.resolve_predictor_dir`, imported when called."""
+    from dexfuture.models.predictor.checkpoint import resolve_predictor_dir as resolve
+
+    return resolve(path)
 
 
 def _load_policy_for_eval(path: str):

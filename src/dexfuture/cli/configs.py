@@ -19,6 +19,7 @@ from typing import Any, Literal
 
 Split = Literal["train", "heldout", "all"]
 Target = Literal["demo", "none"]
+TrainTarget = Literal["demo", "none", "predicted"]
 PROTOCOL_EPISODES_PER_TASK = 24  # = dexfuture.eval.protocol's (a test keeps them equal; this module imports nothing)
 
 
@@ -146,7 +147,7 @@ class TrainPolicyCommand(Command):
     """PPO on the tracking env (resumes from --out if a checkpoint exists)"""
 
     data: Path = arg(help="dataset of demos (references)")
-    target: Target = arg("demo", help="target source the policy sees")
+    target: TrainTarget = arg("demo", help="target source the policy sees (predicted: the frozen predictors')")
     arch: Literal["linktf", "mlp"] = arg("linktf", help="actor-critic: per-link transformer or MLP")
     tasks: str = arg("all", help=_TASKS_HELP)
     out: Path = arg(help="run folder")
@@ -189,6 +190,20 @@ class TrainPolicyCommand(Command):
     precision: Literal["fp32", "bf16"] = arg(
         "fp32", help="compute precision of the policy's forward/backward in rollouts and updates (bf16: AMX CPUs)")
     retain_memory: bool = arg(False, help="keep freed heap memory for reuse (faster torch steps, more resident memory)")
+    predictors: tuple[str, ...] = arg(
+        (), help="with --target predicted: comma-separated fold predictors (bundled:NAME or folders)", parse=comma_list)
+    predictor_role: Literal["seen", "unseen"] = arg(
+        "seen", help="each task's predictor: one that trained on other demos of it, or one that never saw it")
+    predictor_inputs: Literal["demo", "live"] = arg(
+        "demo", help="what the predictor reads: the recorded demo and its cached features (stage 1) or the frames "
+        "rendered from the rollout (stage 2)")
+    refresh_stride: int = arg(4, help="control steps between predictor refreshes", at_least=1)
+    init_policy: str = arg("", help="start from this policy's weights (bundled:NAME or a folder)")
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        if (self.target == "predicted") != bool(self.predictors):
+            raise ValueError("--predictors: needed with --target predicted, and only with it")
 
 
 @dataclass(frozen=True, kw_only=True)

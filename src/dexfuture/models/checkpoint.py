@@ -406,3 +406,26 @@ def upgrade_format1(directory: str | Path, *, resolved: dict | None = None, note
                 "weights_sha256": file_sha256(directory / WEIGHTS_FILE)}  # fmt: skip
     write_text_atomic(path, _dumps(tracking))
     return tracking
+
+
+def resolve_policy_dir(path: str) -> Path:
+    """A policy folder (``config.json`` + ``model.safetensors``) from: ``bundled:NAME`` (shipped with the
+    package), a policy folder, a checkpoint folder, or a run folder (its latest checkpoint)."""
+    if path.startswith("bundled:"):
+        from dexfuture.assets import bundled_policy
+
+        return bundled_policy(path.split(":", 1)[1])
+    p = Path(path)
+    files = ("config.json", "model.safetensors")  # a run folder has a config.json too: its training config
+    if not all((p / name).is_file() for name in files):
+        if (p / "policy").is_dir():  # a checkpoint folder
+            p = p / "policy"
+        elif (p / "latest").is_file():  # a run folder
+            p = p / (p / "latest").read_text().strip() / "policy"
+    missing = [name for name in files if not (p / name).is_file()]
+    if missing:
+        raise FileNotFoundError(
+            f"{path}: not a policy, checkpoint or run folder (no {' / '.join(missing)}"
+            + (f" in {p})" if p != Path(path) else ")")
+        )
+    return p

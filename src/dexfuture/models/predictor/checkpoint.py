@@ -106,3 +106,20 @@ def export_predictor(src: str | Path, dst: str | Path, *, weights_dtype: str = "
     meta = {k: v for k, v in meta.items() if k != "weights_sha256"}
     meta["exported_from"] = str(src)
     return save_predictor(model, dst, meta=meta, weights_dtype=weights_dtype)
+
+
+def resolve_predictor_dir(path: str | Path) -> Path:
+    """``bundled:NAME``, a predictor folder, a checkpoint folder (its ``predictor/``) or a run folder (its latest
+    checkpoint)."""
+    if str(path).startswith("bundled:"):
+        from dexfuture.assets import bundled_predictor
+
+        return bundled_predictor(str(path).split(":", 1)[1])
+    p = Path(path)
+    if (p / "latest").is_file():
+        p = p / (p / "latest").read_text().strip()
+    if (p / "predictor").is_dir():
+        p = p / "predictor"
+    if not (p / "config.json").is_file():
+        raise FileNotFoundError(f"{path}: not a predictor, checkpoint or run folder (no config.json)")
+    return p

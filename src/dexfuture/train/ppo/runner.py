@@ -27,11 +27,16 @@ import torch
 from tqdm import tqdm
 
 from dexfuture.atomic import write_text_atomic
-from dexfuture.control.target_sources import make_target_source
 from dexfuture.data.completion import TaskCompletion
 from dexfuture.data.io import DemoDataset
 from dexfuture.metrics import summarize
-from dexfuture.models.checkpoint import TRAIN_SEEDS_KEY, load_checkpoint, train_seeds_record, write_policy
+from dexfuture.models.checkpoint import (
+    TRAIN_SEEDS_KEY,
+    load_checkpoint,
+    resolve_policy_dir,
+    train_seeds_record,
+    write_policy,
+)
 from dexfuture.models.policy import PolicyConfig, make_policy
 from dexfuture.sim.env import EnvConfig, TrackingEnv, load_episodes
 from dexfuture.spec.vec_env import VecEnv
@@ -39,6 +44,7 @@ from dexfuture.train.logging import RunLogger, commit_checkpoint, git_commit, tr
 from dexfuture.train.memory import retain_freed_memory
 from dexfuture.train.ppo.algorithm import PPO, PPOHyperParams
 from dexfuture.train.ppo.gae import compute_gae
+from dexfuture.train.ppo.targets import make_training_source
 
 log = logging.getLogger(__name__)
 
@@ -47,7 +53,9 @@ log = logging.getLogger(__name__)
 class TrainConfig:
     data: str = ""
     out: str = "runs/policy"
-    target: str = "demo"  # demo | none
+    target: str = "demo"  # demo | none | predicted
+    target_options: dict = field(default_factory=dict)  # the source's options (dexfuture.train.ppo.targets)
+    init_policy: str = ""  # a policy folder whose weights and normalisers start a fresh run (fine-tuning)
     arch: str = "linktf"  # linktf | mlp
     tasks: tuple[str, ...] = ()
     split: str = "train"
@@ -75,7 +83,8 @@ def make_env(config: TrainConfig) -> TrackingEnv:
         dataset, split=None if config.split in (None, "all") else config.split, tasks=config.tasks or None
     )
     env_cfg = EnvConfig(num_envs=config.num_envs, random_start=config.random_start, seed=config.seed, **config.env)
-    return TrackingEnv(episodes, env_cfg, make_target_source(config.target), completion=TaskCompletion())
+    source = make_training_source(config.target, config.target_options, dataset, [ep.task for ep in episodes])
+    return TrackingEnv(episodes, env_cfg, source, completion=TaskCompletion())
 
 
 class PPORunner:
@@ -94,12 +103,20 @@ class PPORunner:
         torch.manual_seed(config.seed)
         self.generator = torch.Generator().manual_seed(config.seed)
         self.policy = make_policy(PolicyConfig(arch=config.arch, **config.policy))
+        if config.init_policy:  # fine-tuning: start from a trained policy (weights, normalisers, log std)
+            start = load_checkpoint(resolve_policy_dir(config.init_policy))
+            if start.policy.config.arch != config.arch:
+                raise ValueError(f"init_policy {config.init_policy}: a {start.policy.config.arch} policy, this run "
+                                 f"trains {config.arch}")  # fmt: skip
+            self.policy = start.policy
         self.ppo = PPO(self.policy, config.ppo)
         self.iteration = 0
         self.env_steps = 0
         self.obs = None
         # {task: demo seeds} earlier segments of this run trained on (None: a checkpoint that did not record them)
         self._earlier_train_seeds: dict[str, frozenset[int]] | None = {}
+        if config.init_policy:  # what it trained on is this run's too (None: not recorded, nor then this run's)
+            self._earlier_train_seeds = start.train_seeds
         latest = self.run / "latest"
         if resume and latest.exists():
             self._load(self.run / latest.read_text().strip())
@@ -123,6 +140,10 @@ class PPORunner:
         c = self.config
         meta = {"arch": c.arch, "iteration": self.iteration, "env_steps": self.env_steps, "seed": c.seed,
                 "data": c.data, "split": c.split, "tasks": list(c.tasks), "git_commit": git_commit()}  # fmt: skip
+        if c.target_options:
+            meta["target_options"] = dict(c.target_options)
+        if c.init_policy:
+            meta["init_policy"] = c.init_policy
         seeds = self.trained_seeds()
         if seeds is not None:
             meta[TRAIN_SEEDS_KEY] = seeds
