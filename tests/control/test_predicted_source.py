@@ -243,6 +243,18 @@ def test_the_env_runs_the_predicted_source(episodes):
     blocks = split_target(obs["target"])
     ref = np.concatenate([blocks[b].reshape(2, -1) for b in REFERENCE_BLOCKS], axis=1)
     assert np.all(np.isfinite(obs["target"])) and np.abs(ref).max() > 0
+    # the predicted future drawn as a ghost over an evaluation frame
+    from dexfuture.eval.rollout import _with_forecast
+    from dexfuture.sim.render import EgoRenderer
+
+    renderer = EgoRenderer(env.sim.scenes[0].model, height=96, width=96)
+    frame = renderer.render(env.sim.datas[0])
+    renderer.close()
+    ghost = _with_forecast(frame, src, 0, env)
+    links = src.forecast(0)
+    assert links.shape == (len(model.config.horizons), 2, 28, 3) and ghost.shape == frame.shape
+    changed = np.abs(ghost.astype(int) - frame.astype(int)).sum(-1) > 30
+    assert 0 < changed.mean() < 0.5
     state = env.get_state()
     before = {f: x.copy() for f, x in env._scene_frames.items()}
     env.set_state(state)

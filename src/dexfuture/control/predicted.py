@@ -267,6 +267,13 @@ class PredictedTargets:
             self._allocate(view.num_envs)
         self._has_pred[np.asarray(env_ids, dtype=np.int64)] = False
 
+    def forecast(self, env: int) -> np.ndarray | None:
+        """World positions (M, 2, 28, 3) of the hand links at the horizons of env ``env``'s latest refresh (for
+        drawing the predicted future); None before its first."""
+        if self._n == 0 or not self._has_pred[env] or self._pred is None:
+            return None
+        return self._pred["link_pos"][env].copy()
+
     def get_state(self) -> dict:
         """Everything the next references depend on (for an env's exact save / restore): the stored
         predictions, their refresh frames, the observation ring."""

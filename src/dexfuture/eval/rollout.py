@@ -16,8 +16,9 @@ import torch
 
 from dexfuture.control.target_sources import make_target_source
 from dexfuture.data.completion import TaskCompletion
-from dexfuture.eval.video import write_mp4
+from dexfuture.eval.video import draw_ghost, write_mp4
 from dexfuture.models.policy.base import ActorCritic
+from dexfuture.sim.camera import project_points
 from dexfuture.sim.env import EnvConfig, EpisodeData, TrackingEnv
 from dexfuture.target_source import TargetSource
 
@@ -96,7 +97,7 @@ def evaluate_policy(
                 action = policy.act({k: torch.from_numpy(v) for k, v in obs.items()}, deterministic=True).numpy()
             for i in frames:
                 if active[i]:
-                    frames[i].append(renderers[i].render(env.sim.datas[i]))
+                    frames[i].append(_with_forecast(renderers[i].render(env.sim.datas[i]), source, i, env))
             obs, _, term, trunc, info = env.step(action)
             done += info["episodes"]
             ended = term | trunc
@@ -110,6 +111,20 @@ def evaluate_policy(
             write_mp4(np.stack(frames[i]), Path(config.video_dir) / f"{group[i].task}.mp4")
         env.close()
     return rows
+
+
+def _with_forecast(frame: np.ndarray, source: TargetSource, i: int, env: TrackingEnv) -> np.ndarray:
+    """The frame with the source's predicted future of env ``i`` drawn as a ghost (for a source that has a
+    ``forecast``: the predicted hand links at its horizons), else as it is."""
+    forecast = getattr(source, "forecast", None)
+    links = forecast(i) if forecast is not None else None
+    if links is None:
+        return frame
+    scene = env.sim.scenes[i]
+    h, w = frame.shape[:2]
+    camera = replace(scene.config.camera, width=w, height=h)
+    uv = project_points(links.reshape(len(links), -1, 3), camera.intrinsics, scene.extrinsics)
+    return draw_ghost(frame, uv)
 
 
 def _order(done: list[dict], group: Sequence[EpisodeData]) -> list[dict]:

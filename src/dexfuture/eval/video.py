@@ -23,6 +23,22 @@ def write_mp4(frames_rgb: np.ndarray, out: str | Path, fps: float = 60.0) -> Pat
     return out
 
 
+def draw_ghost(frame_rgb: np.ndarray, uv: np.ndarray, *, radius: float = 1.5) -> np.ndarray:
+    """The predicted future drawn over a frame: ``uv (M, L, 2)`` px of L points at M horizons (nearest first),
+    as translucent dots from yellow (soon) to red (the last horizon) → a new (H, W, 3) uint8 frame."""
+    img = Image.fromarray(np.ascontiguousarray(frame_rgb)).convert("RGBA")
+    layer = Image.new("RGBA", img.size, (0, 0, 0, 0))
+    draw = ImageDraw.Draw(layer)
+    m = len(uv)
+    for j, points in enumerate(np.asarray(uv, np.float64)):
+        f = j / max(m - 1, 1)
+        colour = (255, int(230 * (1 - f)), 0, 150)
+        for u, v in points:
+            if np.isfinite(u) and np.isfinite(v):
+                draw.ellipse([u - radius, v - radius, u + radius, v + radius], fill=colour)
+    return np.asarray(Image.alpha_composite(img, layer).convert("RGB"))
+
+
 def episode_video(dataset: DemoDataset, episode: int, out: str | Path) -> Path:
     if not dataset.has_images:
         raise DatasetError(f"{dataset.path}: dataset has no rgb field (generated without images)")
