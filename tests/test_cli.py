@@ -186,12 +186,16 @@ FLAGS = {
     ("eval", "table1"): ["--data", "--predictors", "--mlp", "--linktf", "--linktf-none", "--dexfuture", "--roles",
                          "--split", "--episodes", "--refresh-stride", "--out", "--video", "--min-episodes-per-task",
                          "--allow-train-seeds"],
+    ("eval", "refresh-strides"): ["--data", "--predictors", "--policy", "--role", "--strides", "--split",
+                                  "--episodes", "--out", "--min-episodes-per-task", "--allow-train-seeds"],
     ("run",): ["--out", "--per-task", "--image-size", "--eval-per-task"],
 }  # fmt: skip
 REQUIRED = {"--out": {("demos", "generate"), ("demos", "video"), ("demos", "sheet"), ("train", "policy"),
                     ("train", "average"), ("train", "predictor"), ("train", "export-predictor"),
-                    ("eval", "predictor"), ("eval", "predictor-horizons"), ("eval", "table1")},
-            "--predictors": {("eval", "predictor"), ("eval", "predictor-horizons"), ("eval", "table1")},
+                    ("eval", "predictor"), ("eval", "predictor-horizons"), ("eval", "table1"),
+                    ("eval", "refresh-strides")},
+            "--predictors": {("eval", "predictor"), ("eval", "predictor-horizons"), ("eval", "table1"),
+                             ("eval", "refresh-strides")},
             "--predictor": {("train", "export-predictor")},
             "--data": {k for k in FLAGS if "--data" in FLAGS[k]}, "--ckpt": {("eval", "policy")},
             "--policies": {("eval", "compare")}, "--run": {("train", "average")}, "--first": {("train", "average")},
@@ -202,7 +206,7 @@ CHOICES = {"--split": ["train", "heldout", "all"], "--target": ["demo", "none"],
            "--precision": ["fp32", "bf16"], "--critic": ["mlp", "token"],
            "--horizons": ["h8", "h16", "h24"], "--predictor-role": ["seen", "unseen"],
            "--predictor-inputs": ["demo", "live"],
-           (("train", "policy"), "--target"): ["demo", "none", "predicted"]}  # fmt: skip
+           (("train", "policy"), "--target"): ["demo", "none", "predicted"], "--role": ["unseen", "seen"]}  # fmt: skip
 
 
 def _leaf_parsers(parser, path=()):

@@ -44,11 +44,11 @@ def test_each_task_is_routed_to_a_fold_that_never_saw_it_or_that_did():
         route_predictors(folds[:1], tasks, "unseen")
 
 
-@pytest.mark.slow
-def test_eval_table1_end_to_end(tmp_path, capsys):
-    """Two tasks, one fresh demo each; two tiny fold predictors (each trained on one of the tasks); every row
-    runs on the same episodes and the files are written."""
-    data = tmp_path / "demos"
+@pytest.fixture(scope="module")
+def hierarchy_inputs(tmp_path_factory):
+    """Two tasks, one fresh demo each; two tiny fold predictors, each trained on one of the tasks."""
+    root = tmp_path_factory.mktemp("t1")
+    data = root / "demos"
     assert main(["demos", "generate", "--tasks", "cut_bread,stir_bowl", "--per-task", "1", "--seed", "5000",
                  "--no-rgb", "--out", str(data)]) == 0  # fmt: skip
     sha = make_encoder("tiny_test").weights_sha256
@@ -56,7 +56,14 @@ def test_eval_table1_end_to_end(tmp_path, capsys):
     for k, task in enumerate(["cut_bread", "stir_bowl"]):
         model = tiny_predictor(seed=k, entity_slots=4, num_anchors=16)
         meta = {"tasks": [task], "train_seeds": {task: [0, 1]}, "encoder": "tiny_test", "encoder_weights_sha256": sha}
-        folds.append(str(save_predictor(model, tmp_path / f"fold{k}", meta=meta)))
+        folds.append(str(save_predictor(model, root / f"fold{k}", meta=meta)))
+    return data, folds
+
+
+@pytest.mark.slow
+def test_eval_table1_end_to_end(hierarchy_inputs, tmp_path):
+    """Every row runs on the same episodes and the files are written."""
+    data, folds = hierarchy_inputs
     out = tmp_path / "table1"
     assert main(["eval", "table1", "--data", str(data), "--predictors", ",".join(folds), "--roles", "unseen",
                  "--episodes", "1", "--min-episodes-per-task", "1", "--out", str(out)]) == 0  # fmt: skip
@@ -74,3 +81,15 @@ def test_eval_table1_end_to_end(tmp_path, capsys):
     assert (out / "table1_sr.png").stat().st_size > 0 and (out / "table1_per_task.md").is_file()
     steps = np.array([float(r["steps"]) for r in episodes])
     assert np.all(steps > 0)
+
+
+@pytest.mark.slow
+def test_eval_refresh_strides_end_to_end(hierarchy_inputs, tmp_path, capsys):
+    data, folds = hierarchy_inputs
+    out = tmp_path / "strides"
+    assert main(["eval", "refresh-strides", "--data", str(data), "--predictors", ",".join(folds), "--strides", "1,8",
+                 "--episodes", "1", "--min-episodes-per-task", "1", "--out", str(out)]) == 0  # fmt: skip
+    lines = [ln for ln in (out / "strides.md").read_text().splitlines() if ln.startswith("| ") and ln[2].isdigit()]
+    assert [ln.split("|")[1].strip() for ln in lines] == ["1", "8"]
+    predict_ms = [float(ln.split("|")[7]) for ln in lines]
+    assert predict_ms[0] > predict_ms[1] > 0  # refreshing every step predicts about 8× as often

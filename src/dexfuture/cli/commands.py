@@ -19,6 +19,7 @@ from dexfuture.cli.configs import (
     EvalHorizonsCommand,
     EvalPolicyCommand,
     EvalPredictorCommand,
+    EvalStridesCommand,
     EvalTable1Command,
     ExportPredictorCommand,
     FloorCommand,
@@ -499,22 +500,16 @@ def eval_compare(cfg: EvalCompareCommand) -> dict[str, list[dict]]:
     return results
 
 
-def eval_table1(cfg: EvalTable1Command) -> dict[str, list[dict]]:
-    """Table 1 on the embedded suite (``dexfuture.eval.table1``): the PD floor and every row on the same demos,
-    in one run → {row: metrics rows}; markdown (overall with McNemar vs the floor, and per task), CSVs, chart."""
-    from dexfuture.atomic import write_text_atomic
+def _hierarchy_inputs(cfg, specs: dict[str, str]):
+    """The demos, policies and fold predictors of a Table 1 style run, every one loaded and checked (files,
+    training seeds against the evaluated demos, encoder weights) before any rollout → (ds, indices,
+    checkpoints, folds, encoder, notes)."""
     from dexfuture.eval.protocol import check_train_seeds, demo_seeds
-    from dexfuture.eval.table1 import default_rows, run_table1, sr_bar_chart
-    from dexfuture.eval.tables import BASELINE, comparison_markdown, per_task_markdown, summary_records, write_rows_csv
     from dexfuture.models.encoders import make_encoder
     from dexfuture.models.predictor.checkpoint import load_predictor
-    from dexfuture.sim.env import EpisodeData
 
     ds = _open_dataset(cfg.data)
     indices = _chosen_episodes(cfg.data, ds, cfg.split, cfg.episodes)
-    specs = {"mlp_demo": cfg.mlp, "linktf_demo": cfg.linktf, "linktf_none": cfg.linktf_none}
-    if cfg.dexfuture:
-        specs["dexfuture"] = cfg.dexfuture
     checkpoints = {key: _load_policy_for_eval(spec)[0] for key, spec in specs.items()}
     folds = [load_predictor(resolve_predictor_dir(p)) for p in cfg.predictors]
     trained = {f"policy {specs[k]}": c.train_seeds for k, c in checkpoints.items()}
@@ -530,12 +525,27 @@ def eval_table1(cfg: EvalTable1Command) -> dict[str, list[dict]]:
             if m.config.use_vision and meta.get("encoder_weights_sha256") != encoder.weights_sha256:
                 raise ValueError(f"{p}: trained on features of encoder weights {meta.get('encoder_weights_sha256')}, "
                                  f"{encoder.name} here has {encoder.weights_sha256}")  # fmt: skip
-    rows = default_rows(list(specs), cfg.roles.split(","))
-    notes += [f"rows: {len(rows)} + the PD floor; predicted targets refreshed every {cfg.refresh_stride} control "
-              "steps (60 Hz), interpolated between horizons in between",
-              *(f"{k}: {v}" for k, v in specs.items()),
+    notes += [*(f"{k}: {v}" for k, v in specs.items()),
               *(f"predictor {p}: trained on {', '.join(m.get('tasks', []))}"
                 for p, (_, m) in zip(cfg.predictors, folds))]  # fmt: skip
+    return ds, indices, checkpoints, folds, encoder, notes
+
+
+def eval_table1(cfg: EvalTable1Command) -> dict[str, list[dict]]:
+    """Table 1 on the embedded suite (``dexfuture.eval.table1``): the PD floor and every row on the same demos,
+    in one run → {row: metrics rows}; markdown (overall with McNemar vs the floor, and per task), CSVs, chart."""
+    from dexfuture.atomic import write_text_atomic
+    from dexfuture.eval.table1 import default_rows, run_table1, sr_bar_chart
+    from dexfuture.eval.tables import BASELINE, comparison_markdown, per_task_markdown, summary_records, write_rows_csv
+    from dexfuture.sim.env import EpisodeData
+
+    specs = {"mlp_demo": cfg.mlp, "linktf_demo": cfg.linktf, "linktf_none": cfg.linktf_none}
+    if cfg.dexfuture:
+        specs["dexfuture"] = cfg.dexfuture
+    ds, indices, checkpoints, folds, encoder, notes = _hierarchy_inputs(cfg, specs)
+    rows = default_rows(list(specs), cfg.roles.split(","))
+    notes.append(f"rows: {len(rows)} + the PD floor; predicted targets refreshed every {cfg.refresh_stride} "
+                 "control steps (60 Hz), interpolated between horizons in between")  # fmt: skip
     shared = dict(data=cfg.data, split=cfg.split, min_episodes_per_task=cfg.min_episodes_per_task)
     results = {BASELINE: floor(FloorCommand(**shared, max_episodes_per_task=cfg.episodes))}
     episodes = [EpisodeData.from_dataset(ds, i) for i in indices]
@@ -555,6 +565,33 @@ def eval_table1(cfg: EvalTable1Command) -> dict[str, list[dict]]:
     sr_bar_chart(records, out / "table1_sr.png")
     print(table)
     print(f"Table 1 in {out}/ (table1.md, table1_per_task.md, summary.csv, episodes.csv, table1_sr.png)")
+    return results
+
+
+def eval_strides(cfg: EvalStridesCommand) -> dict[str, list[dict]]:
+    """The refresh-stride ablation: the policy with predicted targets refreshed every S steps, each S on the
+    same demos → {"S = k": rows}; strides.md (SR, E_t, env steps/s, encode / predict ms per step)."""
+    from dexfuture.atomic import write_text_atomic
+    from dexfuture.eval.table1 import run_table1, stride_markdown, stride_rows
+    from dexfuture.eval.tables import summary_records, write_rows_csv
+    from dexfuture.sim.env import EpisodeData
+
+    ds, indices, checkpoints, folds, encoder, notes = _hierarchy_inputs(cfg, {"policy": cfg.policy})
+    episodes = [EpisodeData.from_dataset(ds, i) for i in indices]
+    policies = {k: (c.policy, c.env_config) for k, c in checkpoints.items()}
+    timings: dict[str, dict] = {}
+    num_envs = 16
+    rows = stride_rows("policy", cfg.role, [int(s) for s in cfg.strides])
+    results = run_table1(episodes, rows, policies, folds, episodes_per_task=cfg.episodes, encoder=encoder,
+                         num_envs=num_envs, timings=timings)  # fmt: skip
+    table = "\n".join([*(f"- {n}" for n in notes), f"- predictor role: {cfg.role}", "", stride_markdown(
+        results, timings, num_envs)])  # fmt: skip
+    out = Path(cfg.out)
+    out.mkdir(parents=True, exist_ok=True)
+    write_text_atomic(out / "strides.md", table + "\n")
+    write_rows_csv(summary_records(results, baseline=None), out / "summary.csv")
+    write_rows_csv([dict(r, row=name) for name, rs in results.items() for r in rs], out / "episodes.csv")
+    print(table)
     return results
 
 
@@ -616,5 +653,6 @@ COMMANDS: dict[tuple[str, ...], tuple[type[Command], Callable]] = {
     ("eval", "predictor"): (EvalPredictorCommand, eval_predictor),
     ("eval", "predictor-horizons"): (EvalHorizonsCommand, eval_horizons),
     ("eval", "table1"): (EvalTable1Command, eval_table1),
+    ("eval", "refresh-strides"): (EvalStridesCommand, eval_strides),
     ("run",): (RunCommand, run_main_job),
 }

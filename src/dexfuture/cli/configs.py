@@ -364,6 +364,28 @@ class EvalTable1Command(Command):
 
 
 @dataclass(frozen=True, kw_only=True)
+class EvalStridesCommand(Command):
+    """refresh-stride ablation: SR and evaluation speed of predicted targets refreshed every S steps"""
+
+    data: Path = arg(help="test demos (seeds no policy or predictor trained on)")
+    predictors: tuple[str, ...] = arg(help="comma-separated fold predictors (bundled:NAME or folders)",
+                                      parse=comma_list)
+    policy: str = arg("bundled:linktf_demo", help="the policy that follows the predicted targets")
+    role: Literal["unseen", "seen"] = arg("unseen", help="each task's predictor: never saw it, or trained on it")
+    strides: tuple[str, ...] = arg(("1", "2", "4", "8", "16"), help="comma-separated S values", parse=comma_list)
+    split: Split = arg("all", help="which demos of --data")
+    episodes: int = arg(24, help="episodes per task", at_least=1)
+    out: Path = arg(help="folder for strides.md, summary.csv and episodes.csv")
+    min_episodes_per_task: int = _min_episodes()
+    allow_train_seeds: bool = _allow_train_seeds()
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        if not self.strides or not all(s.isdigit() and int(s) >= 1 for s in self.strides):
+            raise ValueError(f"--strides: expected comma-separated integers ≥ 1, got {','.join(self.strides)!r}")
+
+
+@dataclass(frozen=True, kw_only=True)
 class RunCommand(Command):
     """main job: demos of every task, contact sheet, video, tracking floor"""
 

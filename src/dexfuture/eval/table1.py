@@ -12,6 +12,7 @@ tracking env, which separates what the env's controller does from what the predi
 
 from __future__ import annotations
 
+import time
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -44,6 +45,7 @@ class Table1Row:
     policy: str  # key of ``policies`` (FOLLOW: :class:`FollowTarget`)
     target: str  # "demo" | "none" | "predicted"
     predictor: str | None = None  # with "predicted": "unseen" (never saw the task) or "seen"
+    refresh_stride: int | None = None  # with "predicted": S for this row (None: the run's)
 
     def __post_init__(self) -> None:
         if (self.target == "predicted") != (self.predictor in PREDICTOR_ROLES):
@@ -81,11 +83,13 @@ def run_table1(
     encoder=None,
     num_envs: int = 16,
     video_dir: str | Path | None = None,
+    timings: dict | None = None,
 ) -> dict[str, list[dict]]:
     """Every row on ``episodes`` (the first ``episodes_per_task`` of each task, frame 0, test thresholds) →
     {row name: metrics rows}. ``policies``: {key: (policy, the env config it trained with)}; FOLLOW may be
     left out (it then runs in ``linktf_demo``'s env config). Predicted rows build one
-    :class:`PredictedTargets` per row over ``folds`` (``encoder`` shared)."""
+    :class:`PredictedTargets` per row over ``folds`` (``encoder`` shared). ``timings``, if given, gets per row
+    the wall seconds, the env steps evaluated and the source's encode / predict seconds."""
     tasks = sorted({ep.task for ep in episodes})
     results: dict[str, list[dict]] = {}
     for row in rows:
@@ -96,13 +100,20 @@ def run_table1(
             policy, env_config = policies[row.policy]
         if row.target == "predicted":
             by_task = route_predictors(folds, tasks, row.predictor)
-            source = PredictedTargets(by_task, refresh_stride=refresh_stride, encoder=encoder)
+            stride = row.refresh_stride or refresh_stride
+            source = PredictedTargets(by_task, refresh_stride=stride, encoder=encoder)
         else:
             source = make_target_source(row.target)
         videos = None if video_dir is None else str(Path(video_dir) / _slug(row.name))
         config = EvalConfig(episodes_per_task=episodes_per_task, target=row.target, num_envs=num_envs,
                             video_dir=videos)  # fmt: skip
-        results[row.name] = evaluate_policy(policy, episodes, config, target_source=source, env_config=env_config)
+        t0 = time.perf_counter()
+        rows_out = evaluate_policy(policy, episodes, config, target_source=source, env_config=env_config)
+        if timings is not None:
+            steps = sum(int(r["steps"]) for r in rows_out)
+            timings[row.name] = {"seconds": time.perf_counter() - t0, "env_steps": steps,
+                                 **getattr(source, "timings", {})}  # fmt: skip
+        results[row.name] = rows_out
     return results
 
 
@@ -144,3 +155,26 @@ def sr_bar_chart(records: Sequence[Mapping], path: str | Path, *, title: str = "
     img.save(tmp, format="PNG")
     tmp.replace(path)
     return path
+
+
+def stride_rows(policy: str, role: str, strides: Sequence[int]) -> list[Table1Row]:
+    """The refresh-stride ablation: ``policy`` with the predicted target of ``role``, one row per S."""
+    return [Table1Row(f"S = {s}", policy, "predicted", role, refresh_stride=int(s)) for s in strides]
+
+
+def stride_markdown(results: Mapping[str, Sequence[Mapping]], timings: Mapping[str, Mapping], num_envs: int) -> str:
+    """One line per S: SR [Wilson 95 %], E_t, and the evaluation's speed — env steps/s over the batch of
+    ``num_envs`` (wall time of the whole rollout: render, encode, predict, policy, physics) and the seconds
+    per env step the encoder and the predictor took."""
+    from dexfuture.eval.tables import ALL, summary_records
+
+    records = {r["method"]: r for r in summary_records(results, baseline=None) if r["task"] == ALL}
+    lines = [f"| S (control steps) | episodes | SR (%) | E_t (cm) | env steps/s ({num_envs} envs) | encode ms/step "
+             "| predict ms/step |", "|---:|---:|---:|---:|---:|---:|---:|"]  # fmt: skip
+    for name, rec in records.items():
+        t = timings[name]
+        n = max(t["env_steps"], 1)
+        lines.append(f"| {name.removeprefix('S = ')} | {rec['episodes']} | {rec['SR']:.1f} [{rec['SR_low']:.1f}, "
+                     f"{rec['SR_high']:.1f}] | {rec['E_t']:.2f} | {t['env_steps'] / t['seconds']:.0f} | "
+                     f"{1e3 * t.get('encode_s', 0) / n:.2f} | {1e3 * t.get('predict_s', 0) / n:.2f} |")  # fmt: skip
+    return "\n".join(lines)
