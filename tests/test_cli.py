@@ -184,7 +184,8 @@ FLAGS = {
     ("eval", "compare"): ["--data", "--policies", "--split", "--episodes", "--out", "--markdown", "--no-video",
                           "--min-episodes-per-task", "--allow-train-seeds"],  # the last two: evaluation protocol
     ("eval", "table1"): ["--data", "--predictors", "--mlp", "--linktf", "--linktf-none", "--dexfuture", "--roles",
-                         "--split", "--episodes", "--refresh-stride", "--out", "--video", "--min-episodes-per-task",
+                         "--split", "--episodes", "--refresh-stride", "--predictor-inputs", "--out", "--video",
+                         "--min-episodes-per-task",
                          "--allow-train-seeds"],
     ("eval", "refresh-strides"): ["--data", "--predictors", "--policy", "--role", "--strides", "--split",
                                   "--episodes", "--out", "--min-episodes-per-task", "--allow-train-seeds"],
@@ -205,7 +206,7 @@ CHOICES = {"--split": ["train", "heldout", "all"], "--target": ["demo", "none"],
            "--thresholds": ["train", "test"], "--task-sampling": ["uniform", "failure"],
            "--precision": ["fp32", "bf16"], "--critic": ["mlp", "token"],
            "--horizons": ["h8", "h16", "h24"], "--predictor-role": ["seen", "unseen"],
-           "--predictor-inputs": ["demo", "live"],
+           "--predictor-inputs": ["demo", "live"], (("eval", "table1"), "--predictor-inputs"): ["live", "demo"],
            (("train", "policy"), "--target"): ["demo", "none", "predicted"], "--role": ["unseen", "seen"]}  # fmt: skip
 
 

@@ -551,8 +551,15 @@ def eval_table1(cfg: EvalTable1Command) -> dict[str, list[dict]]:
     episodes = [EpisodeData.from_dataset(ds, i) for i in indices]
     policies = {k: (c.policy, c.env_config) for k, c in checkpoints.items()}
     out = Path(cfg.out)
+    demo_obs = None
+    if cfg.predictor_inputs == "demo":  # diagnostic: the predictor reads the recorded demo, not the rollout
+        from dexfuture.models.encoders import ensure_features
+
+        demo_obs = (ds, ensure_features(ds, encoder) if encoder is not None else None)
+        notes.append("DIAGNOSTIC: the predicted rows' predictor reads the recorded test demo (open loop, "
+                     "privileged), not the rollout")  # fmt: skip
     results |= run_table1(episodes, rows, policies, folds, episodes_per_task=cfg.episodes,
-                          refresh_stride=cfg.refresh_stride, encoder=encoder,
+                          refresh_stride=cfg.refresh_stride, encoder=encoder, demo_observations=demo_obs,
                           video_dir=out / "videos" if cfg.video else None)  # fmt: skip
     table = comparison_markdown(results, baseline=BASELINE, notes=notes)
     per_task = "\n\n".join(f"### {name}\n\n" + per_task_markdown(r) for name, r in results.items())

@@ -351,6 +351,9 @@ class EvalTable1Command(Command):
     split: Split = arg("all", help="which demos of --data")
     episodes: int = arg(24, help="episodes per task", at_least=1)
     refresh_stride: int = arg(4, help="S: control steps between predictor refreshes", at_least=1)
+    predictor_inputs: Literal["live", "demo"] = arg(
+        "live", help="what the predictor reads: the rollout (the system) or, as a diagnostic, the recorded test "
+        "demo (open loop, privileged; --data needs RGB)")
     out: Path = arg(help="folder for table1.md, table1_per_task.md, summary.csv, the episodes' CSVs and the chart")
     video: bool = arg(False, help="also write one mp4 per task and row (slow)")
     min_episodes_per_task: int = _min_episodes()

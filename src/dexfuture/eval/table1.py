@@ -19,7 +19,7 @@ from pathlib import Path
 
 import torch
 
-from dexfuture.control.predicted import PREDICTOR_ROLES, PredictedTargets, route_predictors
+from dexfuture.control.predicted import PREDICTOR_ROLES, DemoObservations, PredictedTargets, route_predictors
 from dexfuture.control.target_sources import make_target_source
 from dexfuture.eval.rollout import EvalConfig, evaluate_policy
 from dexfuture.models.predictor.model import FuturePredictor
@@ -84,12 +84,15 @@ def run_table1(
     num_envs: int = 16,
     video_dir: str | Path | None = None,
     timings: dict | None = None,
+    demo_observations: tuple | None = None,
 ) -> dict[str, list[dict]]:
     """Every row on ``episodes`` (the first ``episodes_per_task`` of each task, frame 0, test thresholds) →
     {row name: metrics rows}. ``policies``: {key: (policy, the env config it trained with)}; FOLLOW may be
     left out (it then runs in ``linktf_demo``'s env config). Predicted rows build one
     :class:`PredictedTargets` per row over ``folds`` (``encoder`` shared). ``timings``, if given, gets per row
-    the wall seconds, the env steps evaluated and the source's encode / predict seconds."""
+    the wall seconds, the env steps evaluated and the source's encode / predict seconds.
+    ``demo_observations`` = (dataset, feature store) of the evaluated demos: a diagnostic in which the
+    predictor reads the recorded demo instead of the rollout (open loop, privileged — not a deployable row)."""
     tasks = sorted({ep.task for ep in episodes})
     results: dict[str, list[dict]] = {}
     for row in rows:
@@ -101,7 +104,8 @@ def run_table1(
         if row.target == "predicted":
             by_task = route_predictors(folds, tasks, row.predictor)
             stride = row.refresh_stride or refresh_stride
-            source = PredictedTargets(by_task, refresh_stride=stride, encoder=encoder)
+            observations = DemoObservations(*demo_observations) if demo_observations else None
+            source = PredictedTargets(by_task, refresh_stride=stride, encoder=encoder, observations=observations)
         else:
             source = make_target_source(row.target)
         videos = None if video_dir is None else str(Path(video_dir) / _slug(row.name))
