@@ -223,7 +223,7 @@ def _load_forecaster(spec: str, role: str, ds, episodes: list[int], stores: dict
     cache of ``ds`` is made once per encoder (``stores``)."""
     from dexfuture.eval.predictor.learned import LearnedForecaster
     from dexfuture.models.encoders import ensure_features, make_encoder
-    from dexfuture.models.predictor.checkpoint import load_predictor
+    from dexfuture.models.predictor.checkpoint import check_encoder_weights, load_predictor
 
     model, meta = load_predictor(resolve_predictor_dir(spec))
     trained = {(t, int(s)) for t, seeds in meta.get("train_seeds", {}).items() for s in seeds}
@@ -236,10 +236,7 @@ def _load_forecaster(spec: str, role: str, ds, episodes: list[int], stores: dict
         key = (meta["encoder"], meta.get("encoder_weights_sha256"))
         if key not in stores:
             encoder = make_encoder(meta["encoder"])
-            if encoder.weights_sha256 != meta.get("encoder_weights_sha256"):
-                raise ValueError(f"{spec}: trained on features of encoder weights "
-                                 f"{meta.get('encoder_weights_sha256')}, {meta['encoder']} here has "
-                                 f"{encoder.weights_sha256}")  # fmt: skip
+            check_encoder_weights(spec, meta, encoder.weights_sha256, meta["encoder"])
             stores[key] = ensure_features(ds, encoder)
         store = stores[key]
     return LearnedForecaster(f"{role} {spec}", model, ds, store), meta
@@ -506,7 +503,7 @@ def _hierarchy_inputs(cfg, specs: dict[str, str]):
     checkpoints, folds, encoder, notes)."""
     from dexfuture.eval.protocol import check_train_seeds, demo_seeds
     from dexfuture.models.encoders import make_encoder
-    from dexfuture.models.predictor.checkpoint import load_predictor
+    from dexfuture.models.predictor.checkpoint import check_encoder_weights, load_predictor
 
     ds = _open_dataset(cfg.data)
     indices = _chosen_episodes(cfg.data, ds, cfg.split, cfg.episodes)
@@ -522,9 +519,8 @@ def _hierarchy_inputs(cfg, specs: dict[str, str]):
     if vision:
         encoder = make_encoder(vision[0].config.encoder)
         for p, (m, meta) in zip(cfg.predictors, folds):
-            if m.config.use_vision and meta.get("encoder_weights_sha256") != encoder.weights_sha256:
-                raise ValueError(f"{p}: trained on features of encoder weights {meta.get('encoder_weights_sha256')}, "
-                                 f"{encoder.name} here has {encoder.weights_sha256}")  # fmt: skip
+            if m.config.use_vision:
+                check_encoder_weights(p, meta, encoder.weights_sha256, encoder.name)
     notes += [*(f"{k}: {v}" for k, v in specs.items()),
               *(f"predictor {p}: trained on {', '.join(m.get('tasks', []))}"
                 for p, (_, m) in zip(cfg.predictors, folds))]  # fmt: skip

@@ -252,10 +252,6 @@ class PredictedTargets:
     def timings(self) -> dict[str, float]:
         return {"encode_s": self.observations.timings.get("encode_s", 0.0), "predict_s": self.predict_s}
 
-    @property
-    def encoder(self) -> FrozenEncoder | None:
-        return getattr(self.observations, "encoder", None)
-
     def _allocate(self, n: int) -> None:
         self._n = n
         self._refresh_frame = np.zeros(n, np.int64)  # frame the stored prediction was made at

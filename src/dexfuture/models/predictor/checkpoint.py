@@ -123,3 +123,11 @@ def resolve_predictor_dir(path: str | Path) -> Path:
     if not (p / "config.json").is_file():
         raise FileNotFoundError(f"{path}: not a predictor, checkpoint or run folder (no config.json)")
     return p
+
+
+def check_encoder_weights(where: str, meta: dict[str, Any], weights_sha256: str, encoder_name: str) -> None:
+    """A predictor (its ``meta``) must read features of the encoder weights it trained on: one-line
+    ValueError naming ``where`` otherwise."""
+    if meta.get("encoder_weights_sha256") != weights_sha256:
+        raise ValueError(f"{where}: trained on features of encoder weights {meta.get('encoder_weights_sha256')}, "
+                         f"{encoder_name} here has {weights_sha256}")  # fmt: skip

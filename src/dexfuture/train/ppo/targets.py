@@ -19,7 +19,7 @@ from dexfuture.control.predicted import DemoObservations, LiveObservations, Pred
 from dexfuture.control.target_sources import make_target_source
 from dexfuture.data.io import DemoDataset
 from dexfuture.models.encoders import ensure_features, make_encoder
-from dexfuture.models.predictor.checkpoint import load_predictor, resolve_predictor_dir
+from dexfuture.models.predictor.checkpoint import check_encoder_weights, load_predictor, resolve_predictor_dir
 from dexfuture.target_source import TargetSource
 
 PREDICTED_OPTIONS = {"predictors", "role", "observations", "refresh_stride"}
@@ -44,9 +44,8 @@ def make_training_source(
     kind = options.get("observations", "demo")
     encoder = make_encoder(config.encoder) if config.use_vision else None
     for path, (model, meta) in zip(options["predictors"], folds):
-        if model.config.use_vision and meta.get("encoder_weights_sha256") != encoder.weights_sha256:
-            raise ValueError(f"{path}: trained on features of encoder weights {meta.get('encoder_weights_sha256')}, "
-                             f"{encoder.name} here has {encoder.weights_sha256}")  # fmt: skip
+        if model.config.use_vision:
+            check_encoder_weights(str(path), meta, encoder.weights_sha256, encoder.name)
     if kind == "demo":
         store = ensure_features(dataset, encoder) if encoder is not None else None
         observations = DemoObservations(dataset, store)
