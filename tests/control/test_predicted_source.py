@@ -155,6 +155,25 @@ def test_between_refreshes_the_reference_follows_the_horizons(tiny_ds):
     assert np.abs(at[8].link_pos - at[0].link_pos).max() > 1e-4  # the horizons differ
 
 
+def test_a_lead_reads_the_prediction_that_many_steps_further_ahead(tiny_ds):
+    model = tiny_predictor(horizons=(0, 4, 8))
+    ep = tiny_ds.episode(0, fields=list(SCENE_FRAME_FIELDS) + list(SCENE_ENTITY_FIELDS) + [
+        "rgb", "wrist_pos", "wrist_lin_vel"])  # fmt: skip
+    view = view_of_episode(ep, 0, 2, 0, "cut_bread")
+    later = dataclasses.replace(view, episode_start=np.array([False]))
+    refs = {}
+    for lead in (0.0, 3.0):
+        src = PredictedTargets(model, refresh_stride=8, lead_steps=lead, encoder=make_encoder("tiny_test"))
+        src.reset(np.array([0]), view)
+        src.reference(view)
+        refs[lead] = {h: src.reference(dataclasses.replace(later, target_frame=np.array([h]))) for h in (1, 4, 7, 8)}
+    np.testing.assert_allclose(refs[3.0][1].link_pos, refs[0.0][4].link_pos, atol=1e-9)
+    np.testing.assert_allclose(refs[3.0][4].link_pos, refs[0.0][7].link_pos, atol=1e-9)
+    np.testing.assert_allclose(refs[3.0][7].link_pos, refs[0.0][8].link_pos)  # clamped to h_max, no extrapolation
+    with pytest.raises(ValueError, match="lead_steps"):
+        PredictedTargets(model, lead_steps=-1, encoder=make_encoder("tiny_test"))
+
+
 def test_predictors_by_task_answer_only_their_tasks(tiny_ds):
     a, b = tiny_predictor(seed=0), tiny_predictor(seed=5)
     enc = make_encoder("tiny_test")

@@ -390,3 +390,28 @@ def test_vision_dropout_drops_whole_windows_in_training_only():
     assert not torch.isclose(model.tokenizer(inputs), without, atol=1e-6).flatten(1).all(1).any()
     with pytest.raises(ValueError, match="vision_dropout"):
         small_config(vision_dropout=1.0)
+
+
+def test_the_task_clock_starts_silent_then_tells_the_start_from_later_and_saturates():
+    """With ``clock_steps`` the model reads the control steps since the task began: zero-initialised, so an
+    untrained clock equals the clock-free model; once trained, step 0 and step 20 differ, and every step
+    past ``clock_steps`` reads as ``clock_steps``. A clocked model without the step is one clear error."""
+    c = small_config()
+    torch.manual_seed(0)
+    plain = FuturePredictor(c)
+    torch.manual_seed(0)
+    clocked = FuturePredictor(dataclasses.replace(c, clock_steps=32))
+    missing = clocked.load_state_dict(plain.state_dict(), strict=False).missing_keys
+    assert missing and all(k.startswith("transformer.clock.") for k in missing)
+    inputs = random_inputs(c, b=4)
+    out = lambda step: clocked({**inputs, "task_step": torch.full((4,), float(step))})["pred"]["link_pos"]  # noqa: E731
+    torch.testing.assert_close(out(0), plain(inputs)["pred"]["link_pos"])
+    torch.testing.assert_close(out(20), out(0))
+    with torch.no_grad():  # "trained": every zero-initialised layer (clock, gates, heads) made live
+        for param in clocked.parameters():
+            if not torch.any(param != 0):
+                param.normal_(std=0.05)
+    assert (out(20) - out(0)).abs().max() > 1e-4
+    torch.testing.assert_close(out(32), out(500))
+    with pytest.raises(ValueError, match="task clock.*lack task_step"):
+        clocked(inputs)

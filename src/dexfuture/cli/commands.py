@@ -198,7 +198,8 @@ def train_predictor(cfg: TrainPredictorCommand) -> list[dict]:
         steps=cfg.steps, batch_size=cfg.batch_size, lr=cfg.lr, warmup_steps=cfg.warmup_steps, seed=cfg.seed,
         checkpoint_every=cfg.checkpoint_every,
         precision=cfg.precision, torch_threads=cfg.torch_threads,
-        model={"hidden_dim": cfg.hidden_dim, "num_layers": cfg.num_layers, "vision_dropout": cfg.vision_dropout},
+        model={"hidden_dim": cfg.hidden_dim, "num_layers": cfg.num_layers, "vision_dropout": cfg.vision_dropout,
+               "clock_steps": cfg.clock_steps},
     )  # fmt: skip
     rows = PredictorTrainer(train, resume=not cfg.no_resume).train()
     if rank == 0 and rows:

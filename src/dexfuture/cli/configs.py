@@ -236,13 +236,16 @@ class TrainPredictorCommand(Command):
                                 at_least=0.0, at_most=0.9)
     horizons: Literal["h8", "h16", "h24"] = arg("h16", help="horizon schedule: h8 = 0..8, h16 = 0,2..16, h24 = 0,3..24")
     history: int = arg(8, help="K: past frames besides the current one", at_least=0)
+    clock_steps: int = arg(0, help="task clock: the model also reads the control steps since the task began, "
+                           "saturating here (0 = none, the paper)", at_least=0)
     steps: int = arg(2000, help="train until this step (a resumed run continues up to it)", at_least=1)
     batch_size: int = arg(32, help="windows per step (split across torchrun ranks)", at_least=1)
     lr: float = arg(3e-4, help="peak learning rate (warm-up, then cosine)", above=0.0)
     warmup_steps: int = arg(100, help="steps of linear learning-rate warm-up", at_least=1)
     seed: int = arg(0, help="seeds the init and the window sampling", at_least=0)
     checkpoint_every: int = arg(500, help="steps between checkpoints", at_least=1)
-    precision: Literal["fp32", "bf16"] = arg("bf16", help="autocast precision (bf16: AMX CPUs)")
+    precision: Literal["auto", "fp32", "bf16"] = arg(
+        "auto", help="autocast precision (auto: bf16 where the CPU runs it natively, e.g. AMX; else fp32)")
     hidden_dim: int = arg(384, help="transformer width (paper: 384)", at_least=8)
     num_layers: int = arg(4, help="horizon-conditioned blocks", at_least=1)
     torch_threads: int = arg(0, help="0 = torch default", at_least=0)

@@ -10,6 +10,11 @@ reference for the view's target frame is interpolated between the two neighbouri
 vectors, slerp for quaternions; clamped to [h_0, h_max]); the env builds the 900-D target from it against
 the live state, as for every source.
 
+``lead_steps`` L (default 0, the paper's execution) reads the prediction L control steps further ahead
+than the target frame: the predictor extrapolates from the *live* state, which a tracker follows a few
+steps late, so without a lead each refresh starts from a state that lags the last target and the lag
+compounds (a deviation from the paper, measured in docs/hierarchy.md; L is picked on validation demos).
+
 One predictor for every task, or a mapping task → predictor (the paper's protocol: each task answered
 by a predictor that never saw it). All predictors must read the same history length, horizons, frame
 size and encoder.
@@ -31,6 +36,7 @@ import torch
 from dexfuture.data.io import DemoDataset
 from dexfuture.geometry.rotations import quat_slerp
 from dexfuture.models.encoders import FeatureStore, FrozenEncoder, make_encoder
+from dexfuture.models.precision import resolve_precision
 from dexfuture.models.predictor.batch import EPISODE_FIELDS, HISTORY_FIELDS, model_inputs
 from dexfuture.models.predictor.config import PredictorConfig
 from dexfuture.models.predictor.model import FuturePredictor
@@ -149,6 +155,7 @@ class LiveObservations:
         for f in EPISODE_FIELDS:
             batch[f] = torch.from_numpy(np.ascontiguousarray(view.scene_entities[f][ids]))
         batch["hist_mask"] = torch.from_numpy(valid)
+        batch["t"] = torch.from_numpy(view.frame[ids].astype(np.int64))  # the task clock (frame of the state)
         if self.config.use_vision:
             batch["features"] = self._features(view, ids, valid)
         return batch
@@ -194,6 +201,7 @@ class DemoObservations:
                  for e, t in zip(episodes, frames)]  # fmt: skip
         batch = {key: torch.from_numpy(np.stack([it[key] for it in items]))
                  for key in items[0] if not key.startswith("future")}  # fmt: skip
+        batch["t"] = torch.from_numpy(frames.astype(np.int64))
         if self.config.use_vision:
             rows = self.dataset.history_rows(episodes, frames, k + 1)
             feats = self.store.read(rows.reshape(-1))
@@ -202,8 +210,8 @@ class DemoObservations:
 
 
 class PredictedTargets:
-    """``PredictedTargets(predictor, refresh_stride=S, observations=LiveObservations())``: see the module
-    docstring.
+    """``PredictedTargets(predictor, refresh_stride=S, lead_steps=L, observations=LiveObservations())``: see
+    the module docstring.
 
     ``predictor``: a :class:`FuturePredictor`, or {task: FuturePredictor} (every task the env runs must be
     a key). ``encoder`` / ``encoder_weights``: shorthands for ``LiveObservations(encoder, encoder_weights)``
@@ -218,10 +226,11 @@ class PredictedTargets:
         predictor: FuturePredictor | Mapping[str, FuturePredictor],
         *,
         refresh_stride: int = 4,
+        lead_steps: float = 0.0,
         observations: LiveObservations | DemoObservations | None = None,
         encoder: FrozenEncoder | None = None,
         encoder_weights: str | None = None,
-        precision: str = "bf16",
+        precision: str = "auto",
     ) -> None:
         if refresh_stride < 1:
             raise ValueError(f"refresh_stride: expected ≥ 1 control steps, got {refresh_stride}")
@@ -240,7 +249,10 @@ class PredictedTargets:
         self.models = [m.eval() for m in models]
         self.config = c
         self.refresh_stride = int(refresh_stride)
-        self.precision = precision
+        if lead_steps < 0:
+            raise ValueError(f"lead_steps: expected ≥ 0 control steps, got {lead_steps}")
+        self.lead_steps = float(lead_steps)
+        self.precision = precision = resolve_precision(precision)
         self.horizons = np.asarray(c.horizons, dtype=np.float64)
         self.observations = observations or LiveObservations(encoder, encoder_weights)
         self.needs = self.observations.bind(c, precision)
@@ -292,7 +304,7 @@ class PredictedTargets:
         due = ~self._has_pred | (view.frame - self._refresh_frame >= self.refresh_stride)
         if due.any():
             self._refresh(view, np.flatnonzero(due))
-        return self._interpolate(view.target_frame - self._refresh_frame)
+        return self._interpolate(view.target_frame - self._refresh_frame + self.lead_steps)
 
     @torch.no_grad()
     def _refresh(self, view: TargetView, ids: np.ndarray) -> None:
@@ -326,7 +338,7 @@ class PredictedTargets:
     def _interpolate(self, offset: np.ndarray) -> Reference:
         """Reference at ``offset (N,)`` control steps after each env's refresh, between neighbouring horizons."""
         h = self.horizons
-        x = np.clip(offset.astype(np.float64), h[0], h[-1])
+        x = np.clip(np.asarray(offset, dtype=np.float64), h[0], h[-1])
         if len(h) == 1:
             j, w = np.zeros(len(x), np.int64), np.zeros(len(x))
         else:

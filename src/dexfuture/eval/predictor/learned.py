@@ -12,6 +12,7 @@ import torch
 
 from dexfuture.data.io import DemoDataset
 from dexfuture.models.encoders.cache import FeatureStore
+from dexfuture.models.precision import resolve_precision
 from dexfuture.models.predictor.batch import EPISODE_FIELDS, HISTORY_FIELDS, model_inputs
 from dexfuture.models.predictor.model import FuturePredictor
 
@@ -24,7 +25,7 @@ class LearnedForecaster:
         dataset: DemoDataset,
         features: FeatureStore | None,
         *,
-        precision: str = "bf16",
+        precision: str = "auto",
     ) -> None:
         if model.config.use_vision and features is None:
             raise ValueError(f"{name}: this predictor reads visual features; give it the dataset's feature cache")
@@ -32,7 +33,7 @@ class LearnedForecaster:
         self.model = model.eval()
         self.dataset = dataset
         self.store = features if model.config.use_vision else None
-        self.precision = precision
+        self.precision = resolve_precision(precision)
         self.fields = tuple(HISTORY_FIELDS) + tuple(EPISODE_FIELDS)
         self.horizons = tuple(model.config.horizons)
 

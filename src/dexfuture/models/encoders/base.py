@@ -25,6 +25,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from dexfuture.atomic import file_sha256  # noqa: F401  (re-exported for the encoders)
+from dexfuture.models.precision import resolve_precision
 
 #: compute precision of an encoder's forward pass
 PRECISIONS: dict[str, torch.dtype] = {"fp32": torch.float32, "bf16": torch.bfloat16}
@@ -51,7 +52,8 @@ class FrozenEncoder(nn.Module, abc.ABC):
         input_size: S, the square side in px every image is resized to.
         stride: px of the resized input per feature cell, so the grid is ``S // stride`` per side.
         weights_sha256: sha256 hex of the weights file loaded (of the state dict for random builds).
-        precision: "fp32" or "bf16" (weights and activations; the output is always float32).
+        precision: "fp32" or "bf16" (weights and activations; the output is always float32); built with
+            "auto" (the default), bf16 where this CPU runs it natively (:mod:`dexfuture.models.precision`).
     """
 
     name: str
@@ -61,11 +63,9 @@ class FrozenEncoder(nn.Module, abc.ABC):
     #: CNNs run faster on NHWC in reduced precision; transformers do not care
     channels_last_bf16: bool = False
 
-    def __init__(self, *, precision: str = "bf16") -> None:
+    def __init__(self, *, precision: str = "auto") -> None:
         super().__init__()
-        if precision not in PRECISIONS:
-            raise ValueError(f"precision must be one of {sorted(PRECISIONS)}, got {precision!r}")
-        self.precision = precision
+        self.precision = resolve_precision(precision)
         self.weights_sha256 = ""
         self.register_buffer("mean", torch.tensor(IMAGENET_MEAN).view(1, 3, 1, 1), persistent=False)
         self.register_buffer("std", torch.tensor(IMAGENET_STD).view(1, 3, 1, 1), persistent=False)
@@ -164,7 +164,7 @@ def register_encoder(name: str) -> Callable[[EncoderBuilder], EncoderBuilder]:
     return deco
 
 
-def make_encoder(name: str, *, weights: WeightsArg = None, precision: str = "bf16") -> FrozenEncoder:
+def make_encoder(name: str, *, weights: WeightsArg = None, precision: str = "auto") -> FrozenEncoder:
     """Build the frozen encoder ``name`` with the weights at ``weights`` (None: the encoder's default,
     where it has one). Raises ValueError for an unknown name, :class:`EncoderWeightsError` for weights."""
     if name not in ENCODERS:

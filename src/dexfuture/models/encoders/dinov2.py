@@ -86,7 +86,7 @@ class DinoV2Patches(FrozenEncoder):
     stride = PATCH
 
     def __init__(
-        self, name: str, model: Dinov2Model, *, precision: str = "bf16", weights_sha256: str | None = None
+        self, name: str, model: Dinov2Model, *, precision: str = "auto", weights_sha256: str | None = None
     ) -> None:
         super().__init__(precision=precision)
         self.name = name
@@ -146,7 +146,7 @@ def _safetensors_config(path: Path, name: str) -> dict[str, Any]:
     return config
 
 
-def load_dinov2(name: str, *, weights: WeightsArg = None, precision: str = "bf16") -> DinoV2Patches:
+def load_dinov2(name: str, *, weights: WeightsArg = None, precision: str = "auto") -> DinoV2Patches:
     """``name`` with the weights at ``weights``: a transformers folder or a single ``.safetensors`` file."""
     path = existing_path(weights, name, WEIGHTS_HINT)
     if path.is_dir():

@@ -219,7 +219,7 @@ class EfficientNetLite0(FrozenEncoder):
         self,
         state: Mapping[str, torch.Tensor] | None = None,
         *,
-        precision: str = "bf16",
+        precision: str = "auto",
         weights_sha256: str | None = None,
         source: str | os.PathLike = "<state dict>",
     ) -> None:
@@ -237,7 +237,7 @@ class EfficientNetLite0(FrozenEncoder):
 
 
 @register_encoder("efficientnet_lite0")
-def build_efficientnet_lite0(*, weights: WeightsArg = None, precision: str = "bf16") -> EfficientNetLite0:
+def build_efficientnet_lite0(*, weights: WeightsArg = None, precision: str = "auto") -> EfficientNetLite0:
     """EfficientNet-Lite0 with the ImageNet weights of the wheel (``weights`` None) or of a state-dict file."""
     path = shipped_weights_path() if weights is None else Path(weights).expanduser()
     state = read_state_dict(path)

@@ -43,6 +43,8 @@ def model_inputs(batch: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
         inputs["features"] = batch["features"]
     if "hist_mask" in batch:
         inputs["frame_valid"] = batch["hist_mask"].bool()
+    if "t" in batch:  # the window's current frame = control steps since the task began
+        inputs["task_step"] = torch.as_tensor(batch["t"]).float()
     return inputs
 
 

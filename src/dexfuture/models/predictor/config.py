@@ -45,6 +45,11 @@ class PredictorConfig:
     tokenizer_heads: int = 8
     # horizon-conditioned transformer
     history: int = 8  # K: the model sees K + 1 frames
+    # task clock (a deviation from the paper, which has none; 0 = off): the model also reads the control
+    # steps since the task began, saturating at clock_steps. Without it a hand at rest at the start (every
+    # demo closes its grasp in its first 20–36 steps) looks like a hand held still later, and the predictor
+    # forecasts no motion there; in closed loop the hands then never start (docs/hierarchy.md)
+    clock_steps: int = 0
     horizons: tuple = HORIZON_SCHEDULES["h16"]
     hidden_dim: int = 384
     num_layers: int = 4
@@ -94,6 +99,8 @@ class PredictorConfig:
         if not 0.0 <= self.vision_dropout < 1.0:
             raise ValueError(f"PredictorConfig.vision_dropout: expected a probability in [0, 1), "
                              f"got {self.vision_dropout}")  # fmt: skip
+        if self.clock_steps < 0:
+            raise ValueError(f"PredictorConfig.clock_steps: expected ≥ 0 (0 = no clock), got {self.clock_steps}")
         if self.history < 0:
             raise ValueError(f"PredictorConfig.history: expected ≥ 0, got {self.history}")
 

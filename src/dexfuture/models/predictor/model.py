@@ -41,7 +41,8 @@ class FuturePredictor(nn.Module):
 
     def forward(self, inputs: dict[str, torch.Tensor]) -> dict[str, torch.Tensor | dict[str, torch.Tensor]]:
         """inputs: see :meth:`StructuredTokenizer.forward` plus ``wrist_quat``, ``wrist_ang_vel (B, T, 2, ·)``,
-        ``joint_pos (B, T, 2, 22)``, ``tip_entity_dist (B, T, 2, 5)`` and optional ``frame_valid (B, T)``.
+        ``joint_pos (B, T, 2, 22)``, ``tip_entity_dist (B, T, 2, 5)``, optional ``frame_valid (B, T)`` and ``task_step (B,)`` (control steps
+        since the task began: the frame index of the current frame; needed by a model with a clock).
 
         Returns ``tokens`` Z (B, T, 58, d), ``z_hat`` Ẑ (B, M, 58, d) and ``pred``: {name: (B, M, ...)}
         float32 (:mod:`~dexfuture.models.predictor.heads`)."""
@@ -50,7 +51,7 @@ class FuturePredictor(nn.Module):
             raise ValueError(f"inputs: expected {t} frames (history {self.config.history}), "
                              f"got {inputs['link_pos'].shape[1]}")  # fmt: skip
         tokens = self.tokenizer(inputs)
-        z_hat = self.transformer(tokens, inputs.get("frame_valid"))
+        z_hat = self.transformer(tokens, inputs.get("frame_valid"), inputs.get("task_step"))
         pred = self.heads(z_hat, self.current_state(inputs))
         return {"tokens": tokens, "z_hat": z_hat, "pred": pred}
 

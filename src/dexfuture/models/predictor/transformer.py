@@ -99,13 +99,22 @@ class HorizonTransformer(nn.Module):
         for p in (self.slot, self.frame, self.memory_age):
             nn.init.normal_(p, std=0.02)
         self.horizon = HorizonEmbedding(dim, max_steps=max(32.0, float(max(c.horizons))))
+        self.clock_steps = int(c.clock_steps)
+        self.clock = None
+        if self.clock_steps:  # added to every query; zero-initialised, so an untrained clock changes nothing
+            self.clock = HorizonEmbedding(dim, max_steps=float(self.clock_steps))
+            nn.init.zeros_(self.clock.mlp[-1].weight)
+            nn.init.zeros_(self.clock.mlp[-1].bias)
         self.blocks = nn.ModuleList([HorizonBlock(dim, c.num_heads, c.ff_ratio) for _ in range(c.num_layers)])
         self.output = nn.Linear(dim, c.token_dim)  # W_out
         self.register_buffer("horizon_steps", torch.tensor(c.horizons, dtype=torch.float32), persistent=False)
 
-    def forward(self, tokens: torch.Tensor, frame_valid: torch.Tensor | None = None) -> torch.Tensor:
+    def forward(
+        self, tokens: torch.Tensor, frame_valid: torch.Tensor | None = None, task_step: torch.Tensor | None = None
+    ) -> torch.Tensor:
         """tokens Z (B, T, 58, d) oldest first, the last frame = now; frame_valid (B, T) bool (False = a
-        frame before the episode start, left out of the memory) → Ẑ (B, M, 58, d), one per horizon."""
+        frame before the episode start, left out of the memory); task_step (B,) control steps since the task
+        began (read with ``clock_steps > 0`` only) → Ẑ (B, M, 58, d), one per horizon."""
         b, t, n, _ = tokens.shape
         x = self.input(tokens)  # (B, T, N, D)
         memory = (x + self.slot + self.memory_age[-t:, None, :]).reshape(b, t * n, -1)
@@ -115,6 +124,12 @@ class HorizonTransformer(nn.Module):
             valid[:, -1] = True  # the current frame always exists
             mask = valid[:, :, None].expand(b, t, n).reshape(b, t * n)
         y = x[:, -1][:, None] + self.slot + self.frame[:, None, :]  # (B, M, N, D)
+        if self.clock is not None:
+            if task_step is None:
+                raise ValueError("predictor: this model reads the task clock (clock_steps "
+                                 f"{self.clock_steps}); the inputs lack task_step")  # fmt: skip
+            step = task_step.float().clamp(0.0, float(self.clock_steps))
+            y = y + self.clock(step)[:, None, None, :]
         cond = self.horizon(self.horizon_steps)
         for block in self.blocks:
             y = block(y, memory, cond, mask)

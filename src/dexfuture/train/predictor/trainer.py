@@ -35,6 +35,7 @@ from dexfuture.atomic import write_text_atomic
 from dexfuture.data.io import DemoDataset
 from dexfuture.models.encoders import make_encoder
 from dexfuture.models.encoders.cache import ensure_features
+from dexfuture.models.precision import resolve_precision
 from dexfuture.models.predictor.batch import model_inputs, model_targets
 from dexfuture.models.predictor.checkpoint import load_predictor, save_predictor
 from dexfuture.models.predictor.config import HORIZON_SCHEDULES, PredictorConfig
@@ -66,7 +67,7 @@ class PredictorTrainConfig:
     warmup_steps: int = 100
     min_lr_ratio: float = 0.1
     grad_clip: float = 1.0
-    precision: str = "bf16"  # bf16 autocast (AMX on this CPU) | fp32
+    precision: str = "auto"  # bf16 autocast | fp32 | auto: bf16 where the CPU runs it natively (AMX)
     seed: int = 0
     checkpoint_every: int = 500
     log_every: int = 10
@@ -105,8 +106,7 @@ class PredictorTrainer:
             torch.set_num_threads(c.torch_threads)
         if c.horizons not in HORIZON_SCHEDULES:
             raise ValueError(f"--horizons: expected one of {sorted(HORIZON_SCHEDULES)}, got {c.horizons!r}")
-        if c.precision not in ("bf16", "fp32"):
-            raise ValueError(f"--precision: expected bf16 or fp32, got {c.precision!r}")
+        c.precision = resolve_precision(c.precision)  # ValueError for an unknown one
         self.rank, self.world = _dist_info()
         if c.batch_size % self.world:
             raise ValueError(f"--batch-size {c.batch_size} is not divisible by the {self.world} torchrun ranks")
