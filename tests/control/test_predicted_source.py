@@ -100,8 +100,9 @@ def test_the_scene_fields_are_the_predictors_history_fields():
 @pytest.mark.parametrize("stride, inputs", [(1, "live"), (3, "live"), (3, "demo")])
 def test_online_predictions_equal_the_offline_forecaster_and_each_frame_is_encoded_once(tiny_ds, stride, inputs):
     """``live``: from the view's scene frames and RGB (encoded once each); ``demo``: from the recorded demo
-    and its feature cache (stage 1)."""
-    model = tiny_predictor()
+    and its feature cache (stage 1). The predictor reads the task clock, so the online clock must be the
+    recorded frame index the offline windows give it."""
+    model = tiny_predictor(clock_steps=6)
     k, horizons = model.config.history, model.config.horizons
     store = ensure_features(tiny_ds, make_encoder("tiny_test"), progress=False)
     offline = LearnedForecaster("offline", model, tiny_ds, store, precision="fp32")
@@ -153,25 +154,6 @@ def test_between_refreshes_the_reference_follows_the_horizons(tiny_ds):
     np.testing.assert_allclose(at[2].wrist_quat, quat_slerp(at[0].wrist_quat, at[4].wrist_quat, 0.5), atol=1e-9)
     np.testing.assert_allclose(at[12].link_pos, at[8].link_pos)  # clamped to the last horizon
     assert np.abs(at[8].link_pos - at[0].link_pos).max() > 1e-4  # the horizons differ
-
-
-def test_a_lead_reads_the_prediction_that_many_steps_further_ahead(tiny_ds):
-    model = tiny_predictor(horizons=(0, 4, 8))
-    ep = tiny_ds.episode(0, fields=list(SCENE_FRAME_FIELDS) + list(SCENE_ENTITY_FIELDS) + [
-        "rgb", "wrist_pos", "wrist_lin_vel"])  # fmt: skip
-    view = view_of_episode(ep, 0, 2, 0, "cut_bread")
-    later = dataclasses.replace(view, episode_start=np.array([False]))
-    refs = {}
-    for lead in (0.0, 3.0):
-        src = PredictedTargets(model, refresh_stride=8, lead_steps=lead, encoder=make_encoder("tiny_test"))
-        src.reset(np.array([0]), view)
-        src.reference(view)
-        refs[lead] = {h: src.reference(dataclasses.replace(later, target_frame=np.array([h]))) for h in (1, 4, 7, 8)}
-    np.testing.assert_allclose(refs[3.0][1].link_pos, refs[0.0][4].link_pos, atol=1e-9)
-    np.testing.assert_allclose(refs[3.0][4].link_pos, refs[0.0][7].link_pos, atol=1e-9)
-    np.testing.assert_allclose(refs[3.0][7].link_pos, refs[0.0][8].link_pos)  # clamped to h_max, no extrapolation
-    with pytest.raises(ValueError, match="lead_steps"):
-        PredictedTargets(model, lead_steps=-1, encoder=make_encoder("tiny_test"))
 
 
 def test_predictors_by_task_answer_only_their_tasks(tiny_ds):

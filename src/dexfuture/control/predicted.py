@@ -10,11 +10,6 @@ reference for the view's target frame is interpolated between the two neighbouri
 vectors, slerp for quaternions; clamped to [h_0, h_max]); the env builds the 900-D target from it against
 the live state, as for every source.
 
-``lead_steps`` L (default 0, the paper's execution) reads the prediction L control steps further ahead
-than the target frame: the predictor extrapolates from the *live* state, which a tracker follows a few
-steps late, so without a lead each refresh starts from a state that lags the last target and the lag
-compounds (a deviation from the paper, measured in docs/hierarchy.md; L is picked on validation demos).
-
 One predictor for every task, or a mapping task → predictor (the paper's protocol: each task answered
 by a predictor that never saw it). All predictors must read the same history length, horizons, frame
 size and encoder.
@@ -210,8 +205,8 @@ class DemoObservations:
 
 
 class PredictedTargets:
-    """``PredictedTargets(predictor, refresh_stride=S, lead_steps=L, observations=LiveObservations())``: see
-    the module docstring.
+    """``PredictedTargets(predictor, refresh_stride=S, observations=LiveObservations())``: see the module
+    docstring.
 
     ``predictor``: a :class:`FuturePredictor`, or {task: FuturePredictor} (every task the env runs must be
     a key). ``encoder`` / ``encoder_weights``: shorthands for ``LiveObservations(encoder, encoder_weights)``
@@ -226,7 +221,6 @@ class PredictedTargets:
         predictor: FuturePredictor | Mapping[str, FuturePredictor],
         *,
         refresh_stride: int = 4,
-        lead_steps: float = 0.0,
         observations: LiveObservations | DemoObservations | None = None,
         encoder: FrozenEncoder | None = None,
         encoder_weights: str | None = None,
@@ -249,9 +243,6 @@ class PredictedTargets:
         self.models = [m.eval() for m in models]
         self.config = c
         self.refresh_stride = int(refresh_stride)
-        if lead_steps < 0:
-            raise ValueError(f"lead_steps: expected ≥ 0 control steps, got {lead_steps}")
-        self.lead_steps = float(lead_steps)
         self.precision = precision = resolve_precision(precision)
         self.horizons = np.asarray(c.horizons, dtype=np.float64)
         self.observations = observations or LiveObservations(encoder, encoder_weights)
@@ -304,7 +295,7 @@ class PredictedTargets:
         due = ~self._has_pred | (view.frame - self._refresh_frame >= self.refresh_stride)
         if due.any():
             self._refresh(view, np.flatnonzero(due))
-        return self._interpolate(view.target_frame - self._refresh_frame + self.lead_steps)
+        return self._interpolate(view.target_frame - self._refresh_frame)
 
     @torch.no_grad()
     def _refresh(self, view: TargetView, ids: np.ndarray) -> None:
@@ -338,7 +329,7 @@ class PredictedTargets:
     def _interpolate(self, offset: np.ndarray) -> Reference:
         """Reference at ``offset (N,)`` control steps after each env's refresh, between neighbouring horizons."""
         h = self.horizons
-        x = np.clip(np.asarray(offset, dtype=np.float64), h[0], h[-1])
+        x = np.clip(offset.astype(np.float64), h[0], h[-1])
         if len(h) == 1:
             j, w = np.zeros(len(x), np.int64), np.zeros(len(x))
         else:

@@ -46,7 +46,6 @@ class Table1Row:
     target: str  # "demo" | "none" | "predicted"
     predictor: str | None = None  # with "predicted": "unseen" (never saw the task) or "seen"
     refresh_stride: int | None = None  # with "predicted": S for this row (None: the run's)
-    lead_steps: float | None = None  # with "predicted": L for this row (None: the run's)
 
     def __post_init__(self) -> None:
         if (self.target == "predicted") != (self.predictor in PREDICTOR_ROLES):
@@ -81,7 +80,6 @@ def run_table1(
     *,
     episodes_per_task: int,
     refresh_stride: int = 4,
-    lead_steps: float = 0.0,
     encoder=None,
     num_envs: int = 16,
     video_dir: str | Path | None = None,
@@ -106,10 +104,8 @@ def run_table1(
         if row.target == "predicted":
             by_task = route_predictors(folds, tasks, row.predictor)
             stride = row.refresh_stride or refresh_stride
-            lead = lead_steps if row.lead_steps is None else row.lead_steps
             observations = DemoObservations(*demo_observations) if demo_observations else None
-            source = PredictedTargets(by_task, refresh_stride=stride, lead_steps=lead, encoder=encoder,
-                                      observations=observations)  # fmt: skip
+            source = PredictedTargets(by_task, refresh_stride=stride, encoder=encoder, observations=observations)
         else:
             source = make_target_source(row.target)
         videos = None if video_dir is None else str(Path(video_dir) / _slug(row.name))

@@ -41,8 +41,9 @@ class FuturePredictor(nn.Module):
 
     def forward(self, inputs: dict[str, torch.Tensor]) -> dict[str, torch.Tensor | dict[str, torch.Tensor]]:
         """inputs: see :meth:`StructuredTokenizer.forward` plus ``wrist_quat``, ``wrist_ang_vel (B, T, 2, ·)``,
-        ``joint_pos (B, T, 2, 22)``, ``tip_entity_dist (B, T, 2, 5)``, optional ``frame_valid (B, T)`` and ``task_step (B,)`` (control steps
-        since the task began: the frame index of the current frame; needed by a model with a clock).
+        ``joint_pos (B, T, 2, 22)``, ``tip_entity_dist (B, T, 2, 5)``, optional ``frame_valid (B, T)`` and
+        ``task_step (B,)`` (control steps since the task began, the current frame's index; a model with a
+        clock needs it).
 
         Returns ``tokens`` Z (B, T, 58, d), ``z_hat`` Ẑ (B, M, 58, d) and ``pred``: {name: (B, M, ...)}
         float32 (:mod:`~dexfuture.models.predictor.heads`)."""
