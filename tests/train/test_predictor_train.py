@@ -8,6 +8,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 import torch
 
@@ -113,3 +114,20 @@ def test_torchrun_two_ranks_equal_one_process(tiny_data, tmp_path):
     single.train(progress=False)
     for k, v in params(single.model).items():
         assert torch.allclose(v, ddp[k], atol=1e-5, rtol=1e-4), k
+
+
+def test_start_windows_take_their_share_of_every_batch_and_the_draw_is_reproducible(tiny_data):
+    from dexfuture.data.io import DemoDataset
+    from dexfuture.train.predictor.data import PredictorWindows
+
+    ds = DemoDataset(tiny_data)
+    windows = PredictorWindows(ds, None, episodes=range(len(ds.episodes)), history=2, horizons=(0, 4))
+    frames = lambda ids: windows.index[ids, 1]  # noqa: E731
+    uniform = windows.sample(64, seed=1, step=5)
+    assert (frames(uniform) < 3).mean() < 0.5  # the tiny episodes are longer than 3 frames
+    ids = windows.sample(64, seed=1, step=5, start_frames=3, start_share=0.5)
+    assert len(ids) == 64 and (frames(ids[:32]) < 3).all()
+    np.testing.assert_array_equal(ids, windows.sample(64, seed=1, step=5, start_frames=3, start_share=0.5))
+    assert not np.array_equal(ids, windows.sample(64, seed=1, step=6, start_frames=3, start_share=0.5))
+    with pytest.raises(ValueError, match="--start-share"):
+        PredictorTrainer(config(tiny_data, tiny_data.parent / "bad", start_frames=3, start_share=1.5))

@@ -197,7 +197,8 @@ def train_predictor(cfg: TrainPredictorCommand) -> list[dict]:
         else str(cfg.encoder_weights), use_vision=not cfg.no_vision, horizons=cfg.horizons, history=cfg.history,
         steps=cfg.steps, batch_size=cfg.batch_size, lr=cfg.lr, warmup_steps=cfg.warmup_steps, seed=cfg.seed,
         checkpoint_every=cfg.checkpoint_every,
-        precision=cfg.precision, torch_threads=cfg.torch_threads,
+        precision=cfg.precision, torch_threads=cfg.torch_threads, start_frames=cfg.start_frames,
+        start_share=cfg.start_share,
         model={"hidden_dim": cfg.hidden_dim, "num_layers": cfg.num_layers, "vision_dropout": cfg.vision_dropout,
                "clock_steps": cfg.clock_steps},
     )  # fmt: skip

@@ -236,6 +236,9 @@ class TrainPredictorCommand(Command):
                                 at_least=0.0, at_most=0.9)
     horizons: Literal["h8", "h16", "h24"] = arg("h16", help="horizon schedule: h8 = 0..8, h16 = 0,2..16, h24 = 0,3..24")
     history: int = arg(8, help="K: past frames besides the current one", at_least=0)
+    start_frames: int = arg(0, help="with --start-share: windows below this frame are the episode starts", at_least=0)
+    start_share: float = arg(0.0, help="share of each batch drawn from the episode starts (0 = uniform)",
+                             at_least=0.0, at_most=0.9)
     clock_steps: int = arg(0, help="task clock: the model also reads the control steps since the task began, "
                            "saturating here (0 = none, the paper)", at_least=0)
     steps: int = arg(2000, help="train until this step (a resumed run continues up to it)", at_least=1)

@@ -48,10 +48,21 @@ class PredictorWindows:
     def __len__(self) -> int:
         return len(self.index)
 
-    def sample(self, batch_size: int, *, seed: int, step: int) -> np.ndarray:
-        """Window ids of the global batch of ``step`` (the same on every rank and after a resume)."""
+    def sample(
+        self, batch_size: int, *, seed: int, step: int, start_frames: int = 0, start_share: float = 0.0
+    ) -> np.ndarray:
+        """Window ids of the global batch of ``step`` (the same on every rank and after a resume).
+
+        With ``start_share > 0``, that share of the batch (rounded) is drawn from the windows whose frame is
+        below ``start_frames`` — the start of every episode, where the hands begin to move from rest and
+        which uniform sampling sees in well under 10 % of its draws — and the rest uniformly from all."""
         rng = np.random.default_rng([int(seed), int(step)])
-        return rng.integers(0, len(self.index), size=int(batch_size))
+        n_start = int(round(batch_size * start_share)) if start_frames > 0 else 0
+        ids = rng.integers(0, len(self.index), size=int(batch_size) - n_start)
+        if n_start:
+            early = np.flatnonzero(self.index[:, 1] < start_frames)
+            ids = np.concatenate([early[rng.integers(0, len(early), size=n_start)], ids])
+        return ids
 
     def batch(self, ids: np.ndarray) -> dict[str, torch.Tensor]:
         """Collated windows ``ids``: ``hist/<f>`` (B, K+1, ...), ``future/<f>`` (B, M, ...), episode fields,

@@ -67,6 +67,8 @@ class PredictorTrainConfig:
     warmup_steps: int = 100
     min_lr_ratio: float = 0.1
     grad_clip: float = 1.0
+    start_frames: int = 0  # with start_share > 0: windows below this frame are drawn start_share of each batch
+    start_share: float = 0.0
     precision: str = "auto"  # bf16 autocast | fp32 | auto: bf16 where the CPU runs it natively (AMX)
     seed: int = 0
     checkpoint_every: int = 500
@@ -107,6 +109,9 @@ class PredictorTrainer:
         if c.horizons not in HORIZON_SCHEDULES:
             raise ValueError(f"--horizons: expected one of {sorted(HORIZON_SCHEDULES)}, got {c.horizons!r}")
         c.precision = resolve_precision(c.precision)  # ValueError for an unknown one
+        if not 0.0 <= c.start_share < 1.0 or c.start_frames < 0:
+            raise ValueError(f"--start-share: expected [0, 1) and --start-frames ≥ 0, got {c.start_share}, "
+                             f"{c.start_frames}")  # fmt: skip
         self.rank, self.world = _dist_info()
         if c.batch_size % self.world:
             raise ValueError(f"--batch-size {c.batch_size} is not divisible by the {self.world} torchrun ranks")
@@ -226,7 +231,8 @@ class PredictorTrainer:
 
     def train_step(self) -> dict[str, float]:
         c = self.config
-        ids = self.windows.sample(c.batch_size, seed=c.seed, step=self.step)
+        ids = self.windows.sample(c.batch_size, seed=c.seed, step=self.step, start_frames=c.start_frames,
+                                  start_share=c.start_share)  # fmt: skip
         per_rank = c.batch_size // self.world
         ids = ids[self.rank * per_rank : (self.rank + 1) * per_rank]
         self.model.train()
