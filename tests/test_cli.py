@@ -172,7 +172,8 @@ FLAGS = {
                           "--init-policy"],  # these with the hierarchy (issue 14)
     ("train", "average"): ["--run", "--first", "--last", "--out"],
     ("train", "predictor"): ["--data", "--out", "--tasks", "--split", "--encoder", "--encoder-weights", "--no-vision",
-                             "--vision-dropout", "--horizons", "--history", "--steps", "--batch-size", "--lr",
+                             "--vision-dropout", "--horizons", "--history", "--start-frames", "--start-share",
+                             "--clock-steps", "--steps", "--batch-size", "--lr",
                              "--warmup-steps", "--seed", "--checkpoint-every", "--precision", "--hidden-dim",
                              "--num-layers", "--torch-threads", "--no-resume"],
     ("train", "export-predictor"): ["--predictor", "--out"],
@@ -204,7 +205,8 @@ REQUIRED = {"--out": {("demos", "generate"), ("demos", "video"), ("demos", "shee
 CHOICES = {"--split": ["train", "heldout", "all"], "--target": ["demo", "none"], "--arch": ["linktf", "mlp"],
            "--wrist-action": ["pose", "force"], "--action-base": ["target", "current"],
            "--thresholds": ["train", "test"], "--task-sampling": ["uniform", "failure"],
-           "--precision": ["fp32", "bf16"], "--critic": ["mlp", "token"],
+           "--precision": ["fp32", "bf16"], (("train", "predictor"), "--precision"): ["auto", "fp32", "bf16"],
+           "--critic": ["mlp", "token"],
            "--horizons": ["h8", "h16", "h24"], "--predictor-role": ["seen", "unseen"],
            "--predictor-inputs": ["demo", "live"], (("eval", "table1"), "--predictor-inputs"): ["live", "demo"],
            (("train", "policy"), "--target"): ["demo", "none", "predicted"], "--role": ["unseen", "seen"]}  # fmt: skip
