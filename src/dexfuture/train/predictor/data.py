@@ -60,9 +60,16 @@ class PredictorWindows:
         n_start = int(round(batch_size * start_share)) if start_frames > 0 else 0
         ids = rng.integers(0, len(self.index), size=int(batch_size) - n_start)
         if n_start:
-            early = np.flatnonzero(self.index[:, 1] < start_frames)
+            early = self._start_windows(start_frames)
             ids = np.concatenate([early[rng.integers(0, len(early), size=n_start)], ids])
         return ids
+
+    def _start_windows(self, start_frames: int) -> np.ndarray:
+        """Window ids whose frame is below ``start_frames`` (computed once per value, not every step)."""
+        cache = self.__dict__.setdefault("_starts", {})
+        if start_frames not in cache:
+            cache[start_frames] = np.flatnonzero(self.index[:, 1] < start_frames)
+        return cache[start_frames]
 
     def batch(self, ids: np.ndarray) -> dict[str, torch.Tensor]:
         """Collated windows ``ids``: ``hist/<f>`` (B, K+1, ...), ``future/<f>`` (B, M, ...), episode fields,
