@@ -4,8 +4,9 @@ natively, else fp32).
 bf16 pays only on hardware with bf16 matrix units (AMX, AVX512-BF16, GPUs): on a Xeon with AMX a
 4096×1024×1024 bf16 matmul ran 8× faster than fp32 (2,386 vs 291 GFLOP/s on 2 cores), while on an
 AVX2-only CPU (an AMD EPYC core without AVX512) PyTorch emulated a 2048×1024×1024 one at ~1 GFLOP/s
-against 166 in fp32 — the whole closed loop then ran 80× slower. ``auto`` measures once per process which is faster on this machine (a 256³ matmul in each,
-a few ms) and picks that one; ``fp32`` / ``bf16`` are taken as asked.
+against 166 in fp32 — the whole closed loop then ran 80× slower. ``auto`` measures once per process which
+is faster on this machine (a 256³ matmul in each, a few ms) and picks that one; ``fp32`` / ``bf16`` are
+taken as asked.
 """
 
 from __future__ import annotations
