@@ -165,7 +165,9 @@ FLAGS = {
                  "--min-episodes-per-task"],  # the last added with the evaluation protocol (issue 12)
     ("train", "policy"): ["--data", "--target", "--arch", "--tasks", "--out", "--iterations", "--num-envs",
                           "--horizon", "--minibatch", "--seed", "--checkpoint-every", "--no-resume", "--wrist-action",
-                          "--action-base", "--thresholds", "--first-frame-start", "--task-sampling", "--epochs",
+                          "--action-base", "--thresholds", "--first-frame-start", "--task-sampling",
+                          "--judge-timing",  # added with time-aligned judging (issue 14)
+                          "--epochs",
                           "--lr", "--kl-target", "--max-log-std", "--init-log-std", "--critic", "--torch-threads",
                           "--precision", "--retain-memory",  # the last two added with bf16 training
                           "--predictors", "--predictor-role", "--predictor-inputs", "--refresh-stride",
@@ -186,7 +188,7 @@ FLAGS = {
                           "--min-episodes-per-task", "--allow-train-seeds"],  # the last two: evaluation protocol
     ("eval", "table1"): ["--data", "--predictors", "--mlp", "--linktf", "--linktf-none", "--dexfuture", "--roles",
                          "--split", "--episodes", "--refresh-stride", "--predictor-inputs", "--out", "--video",
-                         "--min-episodes-per-task",
+                         "--timing", "--min-episodes-per-task",
                          "--allow-train-seeds"],
     ("eval", "refresh-strides"): ["--data", "--predictors", "--policy", "--role", "--strides", "--split",
                                   "--episodes", "--out", "--min-episodes-per-task", "--allow-train-seeds"],
@@ -209,7 +211,8 @@ CHOICES = {"--split": ["train", "heldout", "all"], "--target": ["demo", "none"],
            "--critic": ["mlp", "token"],
            "--horizons": ["h8", "h16", "h24"], "--predictor-role": ["seen", "unseen"],
            "--predictor-inputs": ["demo", "live"], (("eval", "table1"), "--predictor-inputs"): ["live", "demo"],
-           (("train", "policy"), "--target"): ["demo", "none", "predicted"], "--role": ["unseen", "seen"]}  # fmt: skip
+           (("train", "policy"), "--target"): ["demo", "none", "predicted"], "--role": ["unseen", "seen"],
+           "--timing": ["clock", "aligned"], "--judge-timing": ["clock", "aligned"]}  # fmt: skip
 
 
 def _leaf_parsers(parser, path=()):

@@ -61,23 +61,29 @@ def hierarchy_inputs(tmp_path_factory):
 
 
 @pytest.mark.slow
-def test_eval_table1_end_to_end(hierarchy_inputs, tmp_path):
-    """Every row runs on the same episodes and the files are written."""
+@pytest.mark.parametrize("timing", ["clock", "aligned"])
+def test_eval_table1_end_to_end(hierarchy_inputs, tmp_path, timing):
+    """Every row runs on the same episodes and the files are written; time-aligned, the PD floor row is the
+    PD drives in the env and every episode says which judge passed or failed it."""
     data, folds = hierarchy_inputs
     out = tmp_path / "table1"
     assert main(["eval", "table1", "--data", str(data), "--predictors", ",".join(folds), "--roles", "unseen",
-                 "--episodes", "1", "--min-episodes-per-task", "1", "--out", str(out)]) == 0  # fmt: skip
+                 "--episodes", "1", "--min-episodes-per-task", "1", "--timing", timing,
+                 "--out", str(out)]) == 0  # fmt: skip
     text = (out / "table1.md").read_text()
     for name in ("PD floor", "PD drives, demo target", "per-link transformer, demo target",
                  "PD drives, predicted target (unseen-task predictor)",
                  "demo-target transformer, predicted target (unseen-task predictor)"):  # fmt: skip
-        assert f"| {name} |" in text, name
+        assert (f"| {name} |" in text) == (name != "PD drives, demo target" or timing == "clock"), name
     with open(out / "episodes.csv") as f:
         episodes = list(csv.DictReader(f))
     by_row = {}
     for r in episodes:
         by_row.setdefault(r["row"], []).append((r["task"], r["seed"]))
-    assert len(by_row) == 7 and all(sorted(v) == sorted(by_row["PD floor"]) for v in by_row.values())
+    assert len(by_row) == (7 if timing == "clock" else 6)
+    assert all(sorted(v) == sorted(by_row["PD floor"]) for v in by_row.values())
+    assert ("PD drives, demo target" in by_row) == (timing == "clock")
+    assert all((r.get("judged") in ("clock", "aligned")) == (timing == "aligned") for r in episodes)
     assert (out / "table1_sr.png").stat().st_size > 0 and (out / "table1_per_task.md").is_file()
     steps = np.array([float(r["steps"]) for r in episodes])
     assert np.all(steps > 0)

@@ -13,11 +13,8 @@ import numpy as np
 import pytest
 
 from dexfuture.control.target_sources import make_target_source
-from dexfuture.data.demos.generate import iter_demos
-from dexfuture.data.io import DatasetWriter, DemoDataset
 from dexfuture.metrics import ERROR_SHAPES, GRACE_STEPS, SUCCESS_MARGIN_STEPS, EpisodeMetrics, FailureThresholds
-from dexfuture.sim.entities import NUM_ANCHORS
-from dexfuture.sim.env import EnvConfig, EpisodeData, TrackingEnv, load_episodes
+from dexfuture.sim.env import EnvConfig, EpisodeData, TrackingEnv
 from dexfuture.spec.layout import ACTION_DIM, PRIVILEGED, PROPRIO
 from dexfuture.targets import split_target
 
@@ -26,12 +23,8 @@ MAX_REWARD = 25.2  # 2 hands · Σ w of DESIGN §6
 
 
 @pytest.fixture(scope="module")
-def episodes(tmp_path_factory) -> list[EpisodeData]:
-    out = tmp_path_factory.mktemp("contract") / "demos"
-    with DatasetWriter(out, entity_slots=4, num_anchors=NUM_ANCHORS, task_names=[TASK]) as w:
-        for frames, episode, meta, _ in iter_demos([TASK], 1, seed=0, render=False):
-            w.add_episode(frames, episode, meta)
-    return load_episodes(DemoDataset(out))
+def episodes(cut_bread_episode) -> list[EpisodeData]:
+    return cut_bread_episode
 
 
 def make_env(episodes, num_envs: int = 1, source: str = "demo", **overrides) -> TrackingEnv:
@@ -281,8 +274,9 @@ def test_good_tracking_earns_more_than_bad(episodes):
     env.close()
 
 
-def test_get_state_set_state_replays_identically(episodes):
-    env = make_env(episodes, num_envs=2, random_start=True, seed=7)
+@pytest.mark.parametrize("timing", ["clock", "aligned"])
+def test_get_state_set_state_replays_identically(episodes, timing):
+    env = make_env(episodes, num_envs=2, random_start=True, seed=7, judge_timing=timing)
     env.reset()
     rng = np.random.default_rng(1)
     for _ in range(5):

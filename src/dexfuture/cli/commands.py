@@ -167,7 +167,8 @@ def train_policy(cfg: TrainPolicyCommand) -> list[dict]:
         ppo=PPOHyperParams(minibatch=cfg.minibatch, epochs=cfg.epochs, lr=cfg.lr, kl_target=cfg.kl_target,
                            max_log_std=cfg.max_log_std, precision=cfg.precision),
         env={"wrist_action": cfg.wrist_action, "action_base": cfg.action_base, "thresholds": cfg.thresholds,
-             "first_frame_start": cfg.first_frame_start, "task_sampling": cfg.task_sampling},
+             "first_frame_start": cfg.first_frame_start, "task_sampling": cfg.task_sampling,
+             "judge_timing": cfg.judge_timing},
         torch_threads=cfg.torch_threads, retain_memory=cfg.retain_memory,
         policy={"critic": cfg.critic, **({} if cfg.init_log_std is None else {"init_log_std": cfg.init_log_std})},
         target_options={} if cfg.target != "predicted" else {
@@ -545,7 +546,13 @@ def eval_table1(cfg: EvalTable1Command) -> dict[str, list[dict]]:
     notes.append(f"rows: {len(rows)} + the PD floor; predicted targets refreshed every {cfg.refresh_stride} "
                  "control steps (60 Hz), interpolated between horizons in between")  # fmt: skip
     shared = dict(data=cfg.data, split=cfg.split, min_episodes_per_task=cfg.min_episodes_per_task)
-    results = {BASELINE: floor(FloorCommand(**shared, max_episodes_per_task=cfg.episodes))}
+    results = {}
+    if cfg.timing == "clock":
+        results[BASELINE] = floor(FloorCommand(**shared, max_episodes_per_task=cfg.episodes))
+    else:  # the replay floor judges on the clock; its in-env twin (the PD drives on the demo target) is aligned
+        notes.append("judged time-aligned: each state against the demo frame its motion reached (a pointer "
+                     "advancing 0-30 frames a step; up to 1.5x the demo's length); the PD floor is the PD drives "
+                     "following the demo target in the env")  # fmt: skip
     episodes = [EpisodeData.from_dataset(ds, i) for i in indices]
     policies = {k: (c.policy, c.env_config) for k, c in checkpoints.items()}
     out = Path(cfg.out)
@@ -558,7 +565,9 @@ def eval_table1(cfg: EvalTable1Command) -> dict[str, list[dict]]:
                      "privileged), not the rollout")  # fmt: skip
     results |= run_table1(episodes, rows, policies, folds, episodes_per_task=cfg.episodes,
                           refresh_stride=cfg.refresh_stride, encoder=encoder, demo_observations=demo_obs,
-                          video_dir=out / "videos" if cfg.video else None)  # fmt: skip
+                          video_dir=out / "videos" if cfg.video else None, timing=cfg.timing)  # fmt: skip
+    if cfg.timing == "aligned":
+        results = {BASELINE: results.pop("PD drives, demo target"), **results}
     table = comparison_markdown(results, baseline=BASELINE, notes=notes)
     per_task = "\n\n".join(f"### {name}\n\n" + per_task_markdown(r) for name, r in results.items())
     records = summary_records(results, baseline=BASELINE)

@@ -174,6 +174,9 @@ class TrainPolicyCommand(Command):
     task_sampling: Literal["uniform", "failure"] = arg(
         "uniform", help="new training episodes: uniform over demos, or tasks weighted by recent failure rate"
     )
+    judge_timing: Literal["clock", "aligned"] = arg(
+        "clock", help="reward and failure against the demo frame of the same clock time, or the frame the motion "
+        "reached (aligned; for a policy whose targets keep their own pace: predicted)")
     epochs: int = arg(5, help="PPO epochs per iteration", at_least=1)
     lr: float = arg(3e-4, help="initial learning rate (KL-adaptive)", above=0.0)
     kl_target: float = arg(0.008, help="approx-KL the learning rate adapts to", above=0.0)
@@ -362,6 +365,10 @@ class EvalTable1Command(Command):
         "demo (open loop, privileged; --data needs RGB)")
     out: Path = arg(help="folder for table1.md, table1_per_task.md, summary.csv, the episodes' CSVs and the chart")
     video: bool = arg(False, help="also write one mp4 per task and row (slow)")
+    timing: Literal["clock", "aligned"] = arg(
+        "clock", help="what each state is judged against: the demo frame of the same clock time (the demo's own "
+        "phase durations), or the demo frame the motion reached (aligned: a pointer advancing 0-30 frames a step; "
+        "1.5x the demo's length to reach its end); the PD floor row is then the PD drives in the env")
     min_episodes_per_task: int = _min_episodes()
     allow_train_seeds: bool = _allow_train_seeds()
 

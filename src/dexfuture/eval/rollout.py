@@ -37,6 +37,7 @@ class EvalConfig:
     target: str = "demo"
     video_dir: str | None = None
     num_envs: int = 16
+    timing: str = "clock"  # EnvConfig.judge_timing: judge against the reference's own clock, or time-aligned
 
 
 def evaluate_policy(
@@ -71,7 +72,7 @@ def evaluate_policy(
     completion = TaskCompletion()
     for start in range(0, len(chosen), config.num_envs):
         group = chosen[start : start + config.num_envs]
-        cfg = replace(base, num_envs=len(group), random_start=False, thresholds="test")
+        cfg = replace(base, num_envs=len(group), random_start=False, thresholds="test", judge_timing=config.timing)
         env = TrackingEnv(group, cfg, source, completion=completion)
         obs = env.reset(episodes=np.arange(len(group)))  # one env per chosen episode
         done: list[dict] = []

@@ -85,6 +85,7 @@ def run_table1(
     video_dir: str | Path | None = None,
     timings: dict | None = None,
     demo_observations: tuple | None = None,
+    timing: str = "clock",
 ) -> dict[str, list[dict]]:
     """Every row on ``episodes`` (the first ``episodes_per_task`` of each task, frame 0, test thresholds) →
     {row name: metrics rows}. ``policies``: {key: (policy, the env config it trained with)}; FOLLOW may be
@@ -92,7 +93,9 @@ def run_table1(
     :class:`PredictedTargets` per row over ``folds`` (``encoder`` shared). ``timings``, if given, gets per row
     the wall seconds, the env steps evaluated and the source's encode / predict seconds.
     ``demo_observations`` = (dataset, feature store) of the evaluated demos: a diagnostic in which the
-    predictor reads the recorded demo instead of the rollout (open loop, privileged — not a deployable row)."""
+    predictor reads the recorded demo instead of the rollout (open loop, privileged — not a deployable row).
+    ``timing``: ``EnvConfig.judge_timing`` of every row ("aligned": judged against the reference frame the
+    motion reached, not the demo's clock)."""
     tasks = sorted({ep.task for ep in episodes})
     results: dict[str, list[dict]] = {}
     for row in rows:
@@ -110,7 +113,7 @@ def run_table1(
             source = make_target_source(row.target)
         videos = None if video_dir is None else str(Path(video_dir) / _slug(row.name))
         config = EvalConfig(episodes_per_task=episodes_per_task, target=row.target, num_envs=num_envs,
-                            video_dir=videos)  # fmt: skip
+                            video_dir=videos, timing=timing)  # fmt: skip
         t0 = time.perf_counter()
         rows_out = evaluate_policy(policy, episodes, config, target_source=source, env_config=env_config)
         if timings is not None:

@@ -34,6 +34,7 @@ from safetensors.torch import load_file, save_file
 from dexfuture.atomic import atomic_dir, file_sha256, write_text_atomic
 from dexfuture.models.policy.base import ActorCritic, PolicyConfig, make_policy
 from dexfuture.sim.env import EnvConfig
+from dexfuture.sim.env.config import SAME_AS_BEFORE_DEFAULTS
 from dexfuture.spec.layout import LAYOUT_VERSIONS
 from dexfuture.spec.target_layout import NO_REFERENCE_TARGET, NO_REFERENCE_TARGETS
 
@@ -340,6 +341,7 @@ def load_checkpoint(directory: str | Path) -> PolicyCheckpoint:
     if tracking["env"] is not None:
         try:
             env_config, defaulted = config_from_json(EnvConfig, tracking["env"], where="env")
+            defaulted = [d for d in defaulted if d.split(".")[-1] not in SAME_AS_BEFORE_DEFAULTS]
         except ValueError as e:
             raise ValueError(f"{tracking_path}: {e}") from None
     if defaulted:

@@ -4,9 +4,15 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field, replace
 
+import numpy as np
+
 from dexfuture.sim.physics import GRASP_SQUEEZE
 from dexfuture.sim.reward import RewardConfig
 from dexfuture.sim.scene import SceneConfig
+
+#: fields whose default is what the env did before they existed: absent from an older saved config, nothing
+#: changes (loading one says nothing about them)
+SAME_AS_BEFORE_DEFAULTS = ("judge_timing", "align_max_advance", "align_time_slack", "align_jump_m")
 
 
 @dataclass(frozen=True)
@@ -36,6 +42,16 @@ class EnvConfig:
     wrist_pos_scale: float = 0.03  # m of offset from the base wrist position at |a| = 1 (pose mode)
     wrist_rot_scale: float = 0.2  # rad of offset from the base wrist orientation at |a| = 1 (pose mode)
     thresholds: str = "train"  # failure thresholds: "train" (looser) or "test"
+    # which reference frame the state is judged against (errors, failure rule, reward, completion):
+    # "clock" = the frame of the reference's own timing (frame 0 + steps taken; the episode ends with the
+    # reference); "aligned" = a progress pointer that advances each step by 0 … align_max_advance frames to
+    # the reference frame nearest the live state, so an executor that does the demo's motion at its own pace
+    # is judged on the motion, not on the demo's random phase durations (the episode then has up to
+    # (1 + align_time_slack) × the reference's frames to reach its end)
+    judge_timing: str = "clock"
+    align_max_advance: int = 30
+    align_time_slack: float = 0.5
+    align_jump_m: float = 1e-4  # m of alignment cost per frame an advance differs from 1 (rate 1 wins ties)
     num_threads: int = 0  # 0 = all cores
     seed: int = 0
     reward: RewardConfig = field(default_factory=RewardConfig)
@@ -44,7 +60,7 @@ class EnvConfig:
     def __post_init__(self) -> None:
         choices = {"action_base": ("target", "current"), "wrist_action": ("pose", "force"),
                    "task_sampling": ("uniform", "failure"),
-                   "joint_action": ("delta", "absolute")}  # fmt: skip
+                   "joint_action": ("delta", "absolute"), "judge_timing": ("clock", "aligned")}  # fmt: skip
         for name, allowed in choices.items():
             if getattr(self, name) not in allowed:
                 raise ValueError(f"EnvConfig.{name} must be one of {allowed}, got {getattr(self, name)!r}")
@@ -53,6 +69,16 @@ class EnvConfig:
         if self.failure_floor <= 0.0 or not 0.0 < self.failure_ema <= 1.0:
             raise ValueError(f"EnvConfig.failure_floor must be > 0 and failure_ema in (0, 1], "
                              f"got {self.failure_floor}, {self.failure_ema}")  # fmt: skip
+
+        if self.align_max_advance < 1 or self.align_time_slack < 0.0 or self.align_jump_m < 0.0:
+            raise ValueError(f"EnvConfig: align_max_advance must be ≥ 1, align_time_slack and align_jump_m ≥ 0, "
+                             f"got {self.align_max_advance}, {self.align_time_slack}, {self.align_jump_m}")  # fmt: skip
+
+    def step_limit(self, reference_frames):
+        """Steps an episode may take to track ``reference_frames`` frames of reference (array or int)."""
+        if self.judge_timing == "clock":
+            return np.asarray(reference_frames)
+        return np.ceil(np.asarray(reference_frames) * (1.0 + self.align_time_slack)).astype(np.int64)
 
     @property
     def scene_config(self) -> SceneConfig:

@@ -11,6 +11,12 @@ target source gets a :class:`~dexfuture.target_source.TargetView`, never the env
   :mod:`dexfuture.spec.layout`).
 - Reward: the named terms of :mod:`dexfuture.sim.reward` against the *demo's* reference frame reached,
   whatever the target source; every term's mean is in ``info["reward_terms"]``.
+- Judged frame (``EnvConfig.judge_timing``): ``clock`` — the state after t steps is judged (errors,
+  failure rule, reward, completion) against reference frame start + t; ``aligned`` — against the frame a
+  progress pointer reached (:meth:`TrackingEnv._align`: the nearest in hand links and entity positions
+  within the next ``align_max_advance`` frames), with the clock's judge kept beside it: an episode
+  survives if either judge survives it to the end of the reference and fails when both failed it; its
+  row says which (``judged``). The clock (``frame``) is what the target sources read, in both modes.
 - ``terminated`` = failure (:mod:`dexfuture.metrics` rule, the missing-contact rule included) or
   instability; ``truncated`` = survival (the end of the reference minus ``SUCCESS_MARGIN_STEPS``) or
   time-out. No NaN leaves the env: an unstable episode (NaN, exploding velocities) is ended with zero
@@ -84,7 +90,11 @@ class TrackingEnv:
         self.observations = ObservationBuilder(self.builder, self.actions.lo, self.actions.hi)
         self.thresholds = FailureThresholds.test() if config.thresholds == "test" else FailureThresholds.train()
         self.metrics = EpisodeMetrics(n, self.thresholds)
-        self.frame = np.zeros(n, np.int64)  # reference frame the sim state corresponds to
+        # aligned judging keeps the clock's judge beside the aligned one: either may pass an episode, so an
+        # executor on the demo's clock is judged exactly as with clock judging, and a paced one by its motion
+        self._clock_metrics = EpisodeMetrics(n, self.thresholds) if config.judge_timing == "aligned" else None
+        self.frame = np.zeros(n, np.int64)  # the clock: start frame + steps taken (what the target sources read)
+        self.judged_frame = np.zeros(n, np.int64)  # reference frame the state is judged against (config.judge_timing)
         self.start_frame = np.zeros(n, np.int64)
         self.steps = np.zeros(n, np.int64)
         self._bps = np.stack([s.hand_bps for s in first])  # (N, 2, 128) BPS of each hand's entity
@@ -100,9 +110,10 @@ class TrackingEnv:
         # metrics and resets: a reader of ``sim.datas`` there sees the last step of an ending episode too
         self.after_physics: Callable[[TrackingEnv], None] | None = None
         self.tasks = self.sampler.tasks
-        t_max = int(self.bank.lengths.max())  # simulated tool/object poses of each step of the running episodes
-        self._entity_pos_track = np.zeros((n, t_max, 2, 3))
+        t_max = int(config.step_limit(int(self.bank.lengths.max())))  # per step of the running episodes: the
+        self._entity_pos_track = np.zeros((n, t_max, 2, 3))  # simulated tool/object poses and the frame judged
         self._entity_quat_track = np.zeros((n, t_max, 2, 4))
+        self._judged_track = np.zeros((n, t_max), np.int64)
 
     # ---- episodes and scenes ------------------------------------------------------------------
     def _scene(self, episode: int) -> Scene:
@@ -160,6 +171,7 @@ class TrackingEnv:
             starts[int(i)] = start = self.sampler.start_frame(e)
             self.actions.reset(int(i), self.episodes[e].frames["joint_pos"][start])
             self.frame[i] = start
+            self.judged_frame[i] = start
             self.start_frame[i] = start
             self.steps[i] = 0
 
@@ -170,6 +182,8 @@ class TrackingEnv:
 
         self.sim.map(settle, ids)
         self.metrics.reset(np.isin(np.arange(self.num_envs), ids))
+        if self._clock_metrics is not None:
+            self._clock_metrics.reset(np.isin(np.arange(self.num_envs), ids))
         self._episode_start[ids] = True
 
     @staticmethod
@@ -255,7 +269,7 @@ class TrackingEnv:
             self.target_source.reset(np.flatnonzero(view.episode_start), view)
         ref = self.target_source.reference(view)
         self._target_ref = ref
-        progress = self.frame / np.maximum(view.episode_length - 1, 1)
+        progress = np.minimum(self.frame / np.maximum(view.episode_length - 1, 1), 1.0)  # (the clock may run past)
         return self.observations.build(
             live=live, joint_pos=self.state.joint_pos(), joint_vel=self.state.joint_vel(),
             prev_action=self.actions.prev_action, entity_mass=self.state.entity_mass(),
@@ -286,10 +300,13 @@ class TrackingEnv:
         if self.after_physics is not None:  # before any episode ends: its last state is still in the physics
             self.after_physics(self)
         live = self.state.live_state()
+        lengths = self.episode_lengths()
+        self.judged_frame = self._align(live, lengths) if self.config.judge_timing == "aligned" else self.frame.copy()
         rows_n = np.arange(n)
         self._entity_pos_track[rows_n, self.steps - 1] = live.entity_pos
         self._entity_quat_track[rows_n, self.steps - 1] = live.entity_quat
-        ref = self.demo_reference(self.frame)  # reward and metrics always against the demo
+        self._judged_track[rows_n, self.steps - 1] = self.judged_frame
+        ref = self.demo_reference(self.judged_frame)  # reward and metrics always against the demo
         errors = tracking_errors(ref, live, self.hands)
         tip_dist = self.state.tip_entity_distances()
         wrench = wrist if force_mode else self.state.drive_wrench()
@@ -300,10 +317,19 @@ class TrackingEnv:
                              self.actions.prev_action)  # fmt: skip
         reward = sum(terms.values())
         failed = self.metrics.update(errors, tip_dist=(ref.tip_entity_dist, tip_dist)) | unstable
-        lengths = self.episode_lengths()
         # the success rule of the metrics: the end of the reference minus the margin reached without failing
-        succeeded = ~failed & (self.frame - self.start_frame >= lengths - self.start_frame - 1 - SUCCESS_MARGIN_STEPS)
-        timed_out = ~failed & ~succeeded & (self.frame >= lengths - 1)
+        reached = self.judged_frame - self.start_frame
+        to_reach = lengths - self.start_frame - 1 - SUCCESS_MARGIN_STEPS
+        succeeded = ~failed & (reached >= to_reach)
+        by_clock = np.zeros(n, bool)  # aligned judging: the episode passed by the clock's judge
+        if self._clock_metrics is not None:
+            clock_ref = self.demo_reference(self.frame)
+            self._clock_metrics.update(tracking_errors(clock_ref, live, self.hands),
+                                       tip_dist=(clock_ref.tip_entity_dist, tip_dist))  # fmt: skip
+            by_clock = ~unstable & ~self._clock_metrics.done & (self.frame - self.start_frame >= to_reach)
+            failed = unstable | (self.metrics.done & self._clock_metrics.done)  # both judges failed it
+            succeeded = ~failed & (by_clock | (~self.metrics.done & (reached >= to_reach)))
+        timed_out = ~failed & ~succeeded & (self.steps >= self.config.step_limit(lengths - 1 - self.start_frame))
         reward = np.where(unstable, 0.0, reward)
         terminated = failed
         truncated = succeeded | timed_out
@@ -317,11 +343,17 @@ class TrackingEnv:
         if np.any(done):
             ids = np.flatnonzero(done)
             info["final_obs"] = {k: v.copy() for k, v in obs.items()}
-            verdicts = {int(i): self._judge(int(i)) for i in ids} if self.completion is not None else {}
+            verdicts = ({int(i): self._judge(int(i), by_clock[i]) for i in ids} if self.completion is not None
+                        else {})  # fmt: skip
             completed = np.array([verdicts[i].completed if i in verdicts else True for i in range(n)])
             rows = self.metrics.rows(
-                reached_step=self.frame - self.start_frame, ref_length=lengths - self.start_frame, completed=completed
+                reached_step=reached, ref_length=lengths - self.start_frame, completed=completed
             )
+            if self._clock_metrics is not None:
+                clock_rows = self._clock_metrics.rows(reached_step=self.frame - self.start_frame,
+                                                      ref_length=lengths - self.start_frame, completed=completed)
+                rows = [dict(c if by_clock[i] else r, judged="clock" if by_clock[i] else "aligned")
+                        for i, (r, c) in enumerate(zip(rows, clock_rows))]  # fmt: skip
             for i in ids:
                 e = int(self.episode_of_env[i])
                 ep = self.episodes[e]
@@ -340,12 +372,28 @@ class TrackingEnv:
         info["log"] = self._log()  # after the finished episodes moved the running success rates
         return obs, reward.astype(np.float32), terminated, truncated, info
 
-    def _judge(self, i: int):
-        """The completion verdict on env ``i``'s episode, from the poses of its tracked steps."""
+    def _judge(self, i: int, by_clock: bool = False):
+        """The completion verdict on env ``i``'s episode, from the poses of its tracked steps and the reference
+        frames they were judged against (the clock's with ``by_clock``)."""
         k = int(self.steps[i])
-        frames = self.start_frame[i] + 1 + np.arange(k)
         ep = self.episodes[int(self.episode_of_env[i])]
+        frames = self.start_frame[i] + 1 + np.arange(k) if by_clock else self._judged_track[i, :k]
         return self.completion.judge(ep, frames, self._entity_pos_track[i, :k], self._entity_quat_track[i, :k])
+
+    def _align(self, live: LiveState, lengths: np.ndarray) -> np.ndarray:
+        """``judge_timing="aligned"``: advance each env's judged frame by 0 … ``align_max_advance`` to the
+        reference frame whose hand links and entities are nearest the live state (mean position errors, m,
+        plus ``align_jump_m`` per frame the advance differs from 1: the reference's own pace wins ties, in
+        still stretches too). A window, not one step: an executor whose strokes fall short of the demo's
+        turns back before the reference does, and the frames that match it then lie a stroke's half ahead."""
+        c, n = self.config, self.num_envs
+        advance = np.arange(c.align_max_advance + 1)
+        frames = np.minimum(self.judged_frame[:, None] + advance, lengths[:, None] - 1)  # (N, W)
+        rows = self.bank.offsets[self.episode_of_env][:, None] + frames
+        link = np.linalg.norm(self.bank.fields["link_pos"][rows] - live.link_pos[:, None], axis=-1).mean((-2, -1))
+        entity = np.linalg.norm(self.bank.fields["entity_pos"][rows] - live.entity_pos[:, None], axis=-1).mean(-1)
+        cost = link + entity + c.align_jump_m * np.abs(advance - 1)
+        return frames[np.arange(n), np.argmin(cost, axis=1)]
 
     # ---- exact save / restore (for resumable training) -----------------------------------------
     _STATE_SPEC = mujoco.mjtState.mjSTATE_INTEGRATION
@@ -361,11 +409,14 @@ class TrackingEnv:
         state = {
             "rng": self.rng.bit_generator.state,
             "episode_of_env": self.episode_of_env.copy(), "frame": self.frame.copy(),
+            "judged_frame": self.judged_frame.copy(),
             "start_frame": self.start_frame.copy(), "steps": self.steps.copy(),
             **self.actions.get_state(), "task_success": self.sampler.task_success.copy(),
             "metrics": m.get_state(), "physics": physics,
+            **({"clock_metrics": self._clock_metrics.get_state()} if self._clock_metrics is not None else {}),
             "entity_track": [(self._entity_pos_track[i, :k].copy(), self._entity_quat_track[i, :k].copy())
                              for i, k in enumerate(self.steps.tolist())],
+            "judged_track": [self._judged_track[i, :k].copy() for i, k in enumerate(self.steps.tolist())],
         }  # fmt: skip
         if self._history is not None:
             state["state_history"] = self._history.to_dict()
@@ -383,15 +434,22 @@ class TrackingEnv:
         self.rng.bit_generator.state = state["rng"]
         for name in ("episode_of_env", "frame", "start_frame", "steps"):
             setattr(self, name, np.array(state[name], copy=True))
+        self.judged_frame = np.array(state.get("judged_frame", self.frame), copy=True)  # (absent: clock judging)
         self.actions.set_state(state)
         if "task_success" in state:  # absent from checkpoints written before failure-weighted sampling
             self.sampler.task_success[:] = state["task_success"]
         self.metrics.set_state(state["metrics"])
+        if self._clock_metrics is not None:
+            self._clock_metrics.set_state(state.get("clock_metrics", state["metrics"]))
         self._entity_pos_track[:] = 0.0
         self._entity_quat_track[:] = 0.0
         for i, (pos, quat) in enumerate(state.get("entity_track", ())):  # absent before completion criteria
             self._entity_pos_track[i, : len(pos)] = pos
             self._entity_quat_track[i, : len(quat)] = quat
+        self._judged_track[:] = 0
+        for i, k in enumerate(self.steps.tolist()):
+            self._judged_track[i, :k] = (state["judged_track"][i] if "judged_track" in state
+                                         else self.start_frame[i] + 1 + np.arange(k))  # fmt: skip
         for i, buf in enumerate(state["physics"]):
             scene = self._scene(int(self.episode_of_env[i]))
             data = self.sim.replace(i, scene)
