@@ -181,9 +181,10 @@ class TrackingEnv:
             self.state.capture(i, data)
 
         self.sim.map(settle, ids)
-        self.metrics.reset(np.isin(np.arange(self.num_envs), ids))
+        restarted = np.isin(np.arange(self.num_envs), ids)
+        self.metrics.reset(restarted)
         if self._clock_metrics is not None:
-            self._clock_metrics.reset(np.isin(np.arange(self.num_envs), ids))
+            self._clock_metrics.reset(restarted)
         self._episode_start[ids] = True
 
     @staticmethod
