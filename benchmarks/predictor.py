@@ -1,7 +1,7 @@
 """Speed of the future-state predictor on this machine: encoder ms/frame (fp32, bf16), predictor forward ms
 at batch 1 with and without the encoder (one receding-horizon refresh), and training windows/s.
 
-    python benchmarks/predictor.py [--batch 32] [--repeats 5] [--hidden 384] [--layers 4]
+    python benchmarks/predictor.py [--batch 32] [--repeats 5] [--hidden 384] [--layers 4] [--train-horizons 3]
 
 It uses random inputs of the real shapes (9 frames, 2 × 28 links, 4 entity slots of 16
 anchors, 224 px frames). Numbers are medians over --repeats after one warm-up; run nothing else beside it.
@@ -16,6 +16,7 @@ import time
 import torch
 
 from dexfuture.models.encoders import make_encoder
+from dexfuture.models.precision import resolve_precision
 from dexfuture.models.predictor.config import PredictorConfig
 from dexfuture.models.predictor.loss import predictor_loss
 from dexfuture.models.predictor.model import FuturePredictor
@@ -56,7 +57,11 @@ def main() -> None:
     ap.add_argument("--repeats", type=int, default=5)
     ap.add_argument("--layers", type=int, default=4)
     ap.add_argument("--hidden", type=int, default=384)
+    ap.add_argument("--train-horizons", type=int, default=3, help="a training step on this many of the horizons")
+    ap.add_argument("--precision", default="auto", help="auto | fp32 | bf16 (auto: bf16 only on native bf16 units)")
     args = ap.parse_args()
+    precision = resolve_precision(args.precision)
+    bf16 = precision == "bf16"
     torch.manual_seed(0)
     print(f"torch {torch.__version__}, {torch.get_num_threads()} threads")
 
@@ -77,11 +82,11 @@ def main() -> None:
     inp1 = random_inputs(c, 1)
 
     def forward(inputs):
-        with torch.no_grad(), torch.autocast("cpu", dtype=torch.bfloat16):
+        with torch.no_grad(), torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
             return model(inputs)
 
     fwd = _median_ms(lambda: forward(inp1), args.repeats)
-    enc = encoders["bf16"]
+    enc = encoders[precision]
 
     def refresh():  # a receding-horizon refresh: encode the newest frame (the other 8 are cached), predict
         feats = enc(rgb1)
@@ -90,8 +95,8 @@ def main() -> None:
         return forward(inputs)
 
     full = _median_ms(refresh, args.repeats)
-    print(f"predictor forward, batch 1, bf16: {fwd:.1f} ms without the encoder, {full:.1f} ms with one new frame "
-          f"encoded ({1e3 / full:.1f} refreshes/s)")  # fmt: skip
+    print(f"predictor forward, batch 1, {precision}: {fwd:.1f} ms without the encoder, {full:.1f} ms with one new "
+          f"frame encoded ({1e3 / full:.1f} refreshes/s)")  # fmt: skip
 
     model.train()
     opt = torch.optim.AdamW(model.parameters(), lr=1e-4)
@@ -102,17 +107,20 @@ def main() -> None:
     targets["wrist_pos"], targets["wrist_lin_vel"] = targets["link_pos"][..., 0, :], targets["link_vel"][..., 0, :]
     targets["future_mask"] = torch.ones(args.batch, len(c.horizons), dtype=torch.bool)
 
-    def step():
-        with torch.autocast("cpu", dtype=torch.bfloat16):
-            out = model(inp)
+    def step(horizon_ids=None):
+        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
+            out = model(inp if horizon_ids is None else {**inp, "horizon_ids": horizon_ids})
         loss, _ = predictor_loss(out, targets, model.heads, c)
         opt.zero_grad()
         loss.backward()
         opt.step()
 
     ms = _median_ms(step, args.repeats)
-    print(f"training step, batch {args.batch}, bf16 autocast: {ms:.0f} ms = {args.batch / ms * 1e3:.1f} windows/s "
-          "(model only, random inputs)")  # fmt: skip
+    subset = torch.arange(0, len(c.horizons), max(1, len(c.horizons) // args.train_horizons))[: args.train_horizons]
+    ms_sub = _median_ms(lambda: step(subset), args.repeats)
+    print(f"training step, batch {args.batch}, {precision}: {ms:.0f} ms = {args.batch / ms * 1e3:.1f} windows/s on "
+          f"all {len(c.horizons)} horizons, {ms_sub:.0f} ms = {args.batch / ms_sub * 1e3:.1f} windows/s on "
+          f"{len(subset)} (--train-horizons; model only, random inputs)")  # fmt: skip
 
 
 if __name__ == "__main__":

@@ -11,6 +11,7 @@ import torch
 from dexfuture.geometry.rotations_torch import quat_normalize
 from dexfuture.models.predictor.checkpoint import PredictorCheckpointError, load_predictor, save_predictor
 from dexfuture.models.predictor.config import NUM_TOKENS, PredictorConfig
+from dexfuture.models.predictor.heads import SCALE_NAMES
 from dexfuture.models.predictor.loss import predictor_loss, quat_difference
 from dexfuture.models.predictor.model import FuturePredictor
 from dexfuture.models.predictor.tokenizer import masked_type_pool, window_indices
@@ -415,3 +416,52 @@ def test_the_task_clock_starts_silent_then_tells_the_start_from_later_and_satura
     torch.testing.assert_close(out(32), out(500))
     with pytest.raises(ValueError, match="task clock.*lack task_step"):
         clocked(inputs)
+
+
+# ----------------------------------------------------------------------------------------- horizon subsets
+
+
+def test_a_horizon_subset_equals_those_horizons_of_the_full_pass():
+    c = small_config(horizons=(0, 2, 4, 6))
+    model = FuturePredictor(c).eval()
+    for block in model.transformer.blocks:  # open the gates so every sub-layer matters
+        torch.nn.init.normal_(block.modulation[-1].weight, std=0.5)
+    for head in (model.heads.link, model.heads.scene, model.heads.hand, model.heads.wrist):
+        torch.nn.init.normal_(head[-1].weight, std=0.1)
+    model.heads.set_scales({n: torch.tensor([0.01, 0.02, 0.03, 0.04]) for n in SCALE_NAMES})
+    inputs = random_inputs(c)
+    with torch.no_grad():
+        full = model(inputs)
+        tg = targets_from(full["pred"], noise=0.01)
+        for ids in (torch.tensor([1, 3]), torch.tensor([0, 2])):
+            part = model({**inputs, "horizon_ids": ids})
+            assert torch.equal(full["horizon_ids"], torch.arange(4)) and torch.equal(part["horizon_ids"], ids)
+            assert torch.allclose(part["z_hat"], full["z_hat"][:, ids], atol=1e-5)
+            for k, v in part["pred"].items():
+                assert v.shape[1] == 2 and torch.allclose(v, full["pred"][k][:, ids], atol=1e-5), k
+            # the subset's loss (targets over the whole schedule) = the loss of a model whose schedule is
+            # just those horizons, with those horizons' scales
+            sub_c = dataclasses.replace(c, horizons=tuple(c.horizons[int(i)] for i in ids))
+            sub_heads = FuturePredictor(sub_c).heads
+            sub_heads.set_scales({n: model.heads.scale(n)[ids] for n in SCALE_NAMES})
+            _, logs = predictor_loss(part, tg, model.heads, c)
+            sub_out = {**part, "horizon_ids": None}
+            _, ref = predictor_loss(sub_out, {k: v[:, ids] for k, v in tg.items()}, sub_heads, sub_c)
+            assert logs.keys() == ref.keys() and ("loss/latent" in logs) == (0 in ids.tolist())
+            for k in ref:
+                assert logs[k] == pytest.approx(ref[k], rel=1e-5), k
+
+
+def test_fp32_attention_kernel_equals_the_matmul_form():
+    from dexfuture.models.predictor.transformer import _attention
+
+    g = torch.Generator().manual_seed(0)
+    q, k, v = (torch.randn(2, n, 16, generator=g) for n in (7, 11, 11))
+    mask = torch.ones(2, 11, dtype=torch.bool)
+    mask[0, :4] = False
+    fast = _attention(q, k, v, 4, mask)  # fp32: scaled_dot_product_attention
+    ref = _attention(q.double(), k.double(), v.double(), 4, mask)  # other dtypes: the explicit matmuls
+    assert torch.allclose(fast.double(), ref, atol=1e-5)
+    k2 = k.clone()
+    k2[0, :4] += 100.0  # masked keys change nothing
+    assert torch.allclose(_attention(q, k2, v, 4, mask)[0], fast[0], atol=1e-5)

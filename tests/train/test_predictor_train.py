@@ -82,6 +82,26 @@ def test_bad_options_are_one_line(tiny_data, tmp_path):
         PredictorTrainer(config(tiny_data, tmp_path / "x", horizons="h99"))
     with pytest.raises(ValueError, match="not in the dataset"):
         PredictorTrainer(config(tiny_data, tmp_path / "x", tasks=("stir_bowl",)))
+    with pytest.raises(ValueError, match="--train-horizons"):
+        PredictorTrainer(config(tiny_data, tmp_path / "x", train_horizons=10))  # h8 has 9
+
+
+def test_horizon_subsets_are_drawn_per_step_and_resume_exactly(tiny_data, tmp_path):
+    straight = PredictorTrainer(config(tiny_data, tmp_path / "a", train_horizons=3, steps=4, checkpoint_every=2))
+    draws = [straight.horizon_ids(s) for s in range(4)]
+    assert all(len(d) == 3 and torch.equal(d, d.sort().values) and d.max() < 9 for d in draws)
+    assert len({tuple(d.tolist()) for d in draws}) > 1  # a new subset each step
+    rows = straight.train(progress=False)
+    assert all("loss/latent" in r for r, d in zip(rows, draws) if 0 in d.tolist())
+    first = PredictorTrainer(config(tiny_data, tmp_path / "b", train_horizons=3, steps=2, checkpoint_every=2))
+    first.train(progress=False)
+    resumed = PredictorTrainer(config(tiny_data, tmp_path / "b", train_horizons=3, steps=4, checkpoint_every=2))
+    assert [resumed.horizon_ids(s).tolist() for s in range(4)] == [d.tolist() for d in draws]
+    resumed.train(progress=False)
+    a, b = params(straight.model), params(resumed.model)
+    for k in a:
+        assert torch.equal(a[k], b[k]), k
+    assert PredictorTrainer(config(tiny_data, tmp_path / "c")).horizon_ids(0) is None  # default: all
 
 
 WORKER = """

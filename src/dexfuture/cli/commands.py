@@ -28,9 +28,11 @@ from dexfuture.cli.configs import (
     SheetCommand,
     TasksCommand,
     TrainAverageCommand,
+    TrainDaggerCommand,
     TrainPolicyCommand,
     TrainPredictorCommand,
     VideoCommand,
+    comma_list,
 )
 
 
@@ -199,7 +201,8 @@ def train_predictor(cfg: TrainPredictorCommand) -> list[dict]:
         steps=cfg.steps, batch_size=cfg.batch_size, lr=cfg.lr, warmup_steps=cfg.warmup_steps, seed=cfg.seed,
         checkpoint_every=cfg.checkpoint_every,
         precision=cfg.precision, torch_threads=cfg.torch_threads, start_frames=cfg.start_frames,
-        start_share=cfg.start_share,
+        start_share=cfg.start_share, train_horizons=cfg.train_horizons, closed_loop=comma_list(cfg.closed_loop),
+        closed_loop_share=cfg.closed_loop_share,
         model={"hidden_dim": cfg.hidden_dim, "num_layers": cfg.num_layers, "vision_dropout": cfg.vision_dropout,
                "clock_steps": cfg.clock_steps},
     )  # fmt: skip
@@ -208,6 +211,26 @@ def train_predictor(cfg: TrainPredictorCommand) -> list[dict]:
         last = rows[-1]
         print(f"step {last['step']}: loss {last['loss/total']:.4f}, {last['samples_per_s']:.1f} windows/s")
         print(f"checkpoints in {cfg.out}/checkpoints (latest: {(Path(cfg.out) / 'latest').read_text().strip()})")
+    return rows
+
+
+def train_dagger(cfg: TrainDaggerCommand) -> list[dict]:
+    """DAgger rounds on a predictor run (``dexfuture.train.predictor.dagger``)."""
+    from dataclasses import replace
+
+    from dexfuture.train.predictor.dagger import run_dagger
+
+    # the env settings: the driving policy's own (its observations), or --env-from's for the PD drives
+    ckpt, _ = _load_policy_for_eval(cfg.env_from if cfg.driver == "pd" else cfg.driver)
+    policy = None if cfg.driver == "pd" else ckpt.policy
+    rows = run_dagger(cfg.run, rounds=cfg.rounds, steps_per_round=cfg.steps_per_round, share=cfg.share,
+                      env_config=replace(ckpt.env_config, thresholds=cfg.thresholds), policy=policy,
+                      driver=cfg.driver, refresh_stride=cfg.refresh_stride, max_steps=cfg.max_steps or None,
+                      progress=True)  # fmt: skip
+    for row in rows:
+        print(f"round {row['round']}: {row['windows']} closed-loop windows, trained to step {row['step']}, "
+              f"loss {row['loss']:.4f}")  # fmt: skip
+    print(f"{cfg.run}: latest {(Path(cfg.run) / 'latest').read_text().strip()}")
     return rows
 
 
@@ -662,6 +685,7 @@ COMMANDS: dict[tuple[str, ...], tuple[type[Command], Callable]] = {
     ("train", "average"): (TrainAverageCommand, train_average),
     ("train", "predictor"): (TrainPredictorCommand, train_predictor),
     ("train", "export-predictor"): (ExportPredictorCommand, export_predictor),
+    ("train", "dagger"): (TrainDaggerCommand, train_dagger),
     ("eval", "policy"): (EvalPolicyCommand, eval_policy),
     ("eval", "compare"): (EvalCompareCommand, eval_compare),
     ("eval", "predictor"): (EvalPredictorCommand, eval_predictor),

@@ -244,6 +244,12 @@ class TrainPredictorCommand(Command):
                              at_least=0.0, at_most=0.9)
     clock_steps: int = arg(0, help="task clock: the model also reads the control steps since the task began, "
                            "saturating here (0 = none, the paper)", at_least=0)
+    train_horizons: int = arg(0, help="horizons computed per training step, drawn each step (0 = all; "
+                              "3 of h16's 9 costs about half)", at_least=0)
+    closed_loop: str = arg("", help="comma-separated closed-loop window .npz files (DAgger rounds, rolled out "
+                           "on --data) to mix into every batch")
+    closed_loop_share: float = arg(0.0, help="share of each batch drawn from --closed-loop", at_least=0.0,
+                                   at_most=0.9)
     steps: int = arg(2000, help="train until this step (a resumed run continues up to it)", at_least=1)
     batch_size: int = arg(32, help="windows per step (split across torchrun ranks)", at_least=1)
     lr: float = arg(3e-4, help="peak learning rate (warm-up, then cosine)", above=0.0)
@@ -256,6 +262,25 @@ class TrainPredictorCommand(Command):
     num_layers: int = arg(4, help="horizon-conditioned blocks", at_least=1)
     torch_threads: int = arg(0, help="0 = torch default", at_least=0)
     no_resume: bool = arg(False, help="start fresh even if --out has a checkpoint")
+
+
+@dataclass(frozen=True, kw_only=True)
+class TrainDaggerCommand(Command):
+    """DAgger rounds on a predictor run: roll the hierarchy with its latest predictor on its training demos,
+    label the visited states with the demo's future at the time-aligned frame, train on (resumes)"""
+
+    run: Path = arg(help="predictor run folder (dexfuture train predictor --out); rounds go to <run>/closed_loop")
+    rounds: int = arg(2, help="bring the run to this many rounds", at_least=1)
+    steps_per_round: int = arg(150, help="training steps after each round's rollouts", at_least=1)
+    share: float = arg(0.5, help="share of each batch drawn from the closed-loop windows", above=0.0, at_most=0.9)
+    driver: str = arg("pd", help="low level following the predicted targets: pd (the PD drives, action 0) or a "
+                      "policy spec (bundled:linktf_demo, a run or policy folder)")
+    env_from: str = arg("bundled:linktf_demo", help="with --driver pd: policy spec whose env settings the "
+                        "rollouts use")
+    thresholds: Literal["train", "test"] = arg("train", help="failure thresholds that end a rollout")
+    refresh_stride: int = arg(4, help="S: control steps between predictor refreshes", at_least=1)
+    max_steps: int = arg(0, help="stop each round's rollouts after this many steps (0 = until all ended)",
+                         at_least=0)
 
 
 @dataclass(frozen=True, kw_only=True)

@@ -23,7 +23,7 @@ env's frame (stage 1: "offline demo RGB"; nothing rendered or encoded).
 from __future__ import annotations
 
 import time
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 
 import numpy as np
 import torch
@@ -212,7 +212,8 @@ class PredictedTargets:
     a key). ``encoder`` / ``encoder_weights``: shorthands for ``LiveObservations(encoder, encoder_weights)``
     (the encoder is built from the predictors' config when None; a no-vision predictor needs none).
     ``timings`` holds the seconds spent encoding and predicting, and ``refreshes`` the number of env
-    refreshes, since construction."""
+    refreshes, since construction. ``on_window``, when set, is called with (env ids, collated input window)
+    at every refresh — what the predictor saw (closed-loop training windows record it)."""
 
     name = "predicted"
 
@@ -249,6 +250,7 @@ class PredictedTargets:
         self.needs = self.observations.bind(c, precision)
         self.predict_s = 0.0
         self.refreshes = 0
+        self.on_window: Callable[[np.ndarray, dict[str, torch.Tensor]], None] | None = None
         self._n = 0
 
     @property
@@ -299,7 +301,10 @@ class PredictedTargets:
 
     @torch.no_grad()
     def _refresh(self, view: TargetView, ids: np.ndarray) -> None:
-        inputs = model_inputs(self.observations.window(view, ids))
+        window = self.observations.window(view, ids)
+        if self.on_window is not None:
+            self.on_window(ids, window)
+        inputs = model_inputs(window)
         t0 = time.perf_counter()
         for model, members in self._groups(view, ids):
             sub = {k: v[members] for k, v in inputs.items()}

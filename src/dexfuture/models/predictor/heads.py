@@ -58,8 +58,10 @@ class PredictionHeads(nn.Module):
         self.hand = _mlp(2 * d, NUM_JOINTS + NUM_TIPS, d)
         self.scene = _mlp(d, 3 + 2 + 3 + 3 + 3, d)
 
-    def scale(self, name: str) -> torch.Tensor:
-        return getattr(self, f"scale_{name}")
+    def scale(self, name: str, horizon_ids: torch.Tensor | None = None) -> torch.Tensor:
+        """Change scale (M,) of ``name``, or (M',) at the schedule's indices ``horizon_ids``."""
+        value = getattr(self, f"scale_{name}")
+        return value if horizon_ids is None else value[horizon_ids]
 
     def set_scales(self, scales: dict[str, torch.Tensor]) -> None:
         """Per-horizon change scales (M,) per quantity; floored at :data:`SCALE_FLOORS`."""
@@ -67,16 +69,19 @@ class PredictionHeads(nn.Module):
             value = torch.as_tensor(scales[name], dtype=torch.float32).clamp_min(SCALE_FLOORS[name])
             self.scale(name).copy_(value)
 
-    def forward(self, z_hat: torch.Tensor, now: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+    def forward(
+        self, z_hat: torch.Tensor, now: dict[str, torch.Tensor], horizon_ids: torch.Tensor | None = None
+    ) -> dict[str, torch.Tensor]:
         """z_hat (B, M, 58, d); ``now``: the current frame's state (B, ...) — ``link_pos``, ``link_uv``,
         ``link_vel``, ``wrist_quat``, ``wrist_ang_vel``, ``joint_pos``, ``tip_entity_dist`` per hand and
         ``entity_pos``/``entity_uv``/``entity_lin_vel``/``entity_quat``/``entity_ang_vel`` per hand's
-        entity (B, 2, ...). Returns the same names with a horizon axis (B, M, ...), float32."""
+        entity (B, 2, ...); ``horizon_ids`` (M,): the schedule's indices of z_hat's horizons (default all).
+        Returns the same names with a horizon axis (B, M, ...), float32."""
         z_hat = z_hat.float()
         b, m = z_hat.shape[:2]
 
         def s(name: str, extra_dims: int) -> torch.Tensor:  # (M,) → (1, M, 1, ...)
-            return self.scale(name).reshape((1, m) + (1,) * extra_dims)
+            return self.scale(name, horizon_ids).reshape((1, m) + (1,) * extra_dims)
 
         out: dict[str, torch.Tensor] = {}
         links = z_hat[:, :, :NUM_LINK_TOKENS].reshape(b, m, 2, NUM_HAND_LINKS, -1)

@@ -73,19 +73,28 @@ def _masked_smooth_l1(diff: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
 def predictor_loss(
     out: dict, targets: dict[str, torch.Tensor], heads: PredictionHeads, config: PredictorConfig
 ) -> tuple[torch.Tensor, dict[str, float]]:
-    """``out``: :meth:`FuturePredictor.forward`'s dict; ``targets``: :func:`~.batch.model_targets`.
-    Returns the scalar loss and its terms (floats, for logging)."""
-    pred, mask = out["pred"], targets["future_mask"]
+    """``out``: :meth:`FuturePredictor.forward`'s dict; ``targets``: :func:`~.batch.model_targets` over the
+    whole horizon schedule (when ``out`` holds a subset of the horizons, ``out["horizon_ids"]``, the targets
+    are taken at those). Returns the scalar loss and its terms (floats, for logging)."""
+    pred = out["pred"]
+    ids = out.get("horizon_ids")
+    m_all = targets["future_mask"].shape[1]
+    if ids is not None and len(ids) != m_all:
+        targets = {k: v.index_select(1, ids) for k, v in targets.items()}
+    else:
+        ids = None
+    mask = targets["future_mask"]
     m = mask.shape[1]
     logs: dict[str, float] = {}
 
     def scaled(name: str, diff: torch.Tensor) -> torch.Tensor:
-        return diff / heads.scale(name).reshape((1, m) + (1,) * (diff.dim() - 2))
+        return diff / heads.scale(name, ids).reshape((1, m) + (1,) * (diff.dim() - 2))
 
     total = torch.zeros((), dtype=torch.float32, device=mask.device)
     # latent consistency
-    if 0 in config.horizons and config.loss_latent > 0:
-        j = config.horizons.index(0)
+    chosen = list(config.horizons) if ids is None else [config.horizons[int(i)] for i in ids]
+    if 0 in chosen and config.loss_latent > 0:
+        j = chosen.index(0)
         l_z = F.smooth_l1_loss(out["z_hat"][:, j].float(), out["tokens"][:, -1].detach().float())
         total = total + config.loss_latent * l_z
         logs["loss/latent"] = float(l_z.detach())

@@ -43,18 +43,23 @@ class FuturePredictor(nn.Module):
         """inputs: see :meth:`StructuredTokenizer.forward` plus ``wrist_quat``, ``wrist_ang_vel (B, T, 2, ·)``,
         ``joint_pos (B, T, 2, 22)``, ``tip_entity_dist (B, T, 2, 5)``, optional ``frame_valid (B, T)`` and
         ``task_step (B,)`` (control steps since the task began, the current frame's index; a model with a
-        clock needs it).
+        clock needs it) and ``horizon_ids (M',)`` (indices into the horizon schedule: only those horizons
+        are computed — training draws a few per step; default every horizon).
 
-        Returns ``tokens`` Z (B, T, 58, d), ``z_hat`` Ẑ (B, M, 58, d) and ``pred``: {name: (B, M, ...)}
-        float32 (:mod:`~dexfuture.models.predictor.heads`)."""
+        Returns ``tokens`` Z (B, T, 58, d), ``z_hat`` Ẑ (B, M, 58, d), ``pred``: {name: (B, M, ...)}
+        float32 (:mod:`~dexfuture.models.predictor.heads`) and ``horizon_ids`` (M,) (the schedule's
+        indices of the M horizons returned)."""
         t = self.config.num_frames
         if inputs["link_pos"].shape[1] != t:
             raise ValueError(f"inputs: expected {t} frames (history {self.config.history}), "
                              f"got {inputs['link_pos'].shape[1]}")  # fmt: skip
+        ids = inputs.get("horizon_ids")
+        if ids is None:
+            ids = torch.arange(len(self.config.horizons))
         tokens = self.tokenizer(inputs)
-        z_hat = self.transformer(tokens, inputs.get("frame_valid"), inputs.get("task_step"))
-        pred = self.heads(z_hat, self.current_state(inputs))
-        return {"tokens": tokens, "z_hat": z_hat, "pred": pred}
+        z_hat = self.transformer(tokens, inputs.get("frame_valid"), inputs.get("task_step"), ids)
+        pred = self.heads(z_hat, self.current_state(inputs), ids)
+        return {"tokens": tokens, "z_hat": z_hat, "pred": pred, "horizon_ids": ids}
 
     @staticmethod
     def reference(pred: dict[str, torch.Tensor]) -> Reference:

@@ -14,6 +14,7 @@ flattening over time would lose which frame a token came from.
 from __future__ import annotations
 
 import torch
+import torch.nn.functional as F
 from torch import nn
 
 from dexfuture.models.predictor.config import NUM_TOKENS, PredictorConfig
@@ -23,15 +24,22 @@ from dexfuture.models.predictor.embeddings import HorizonEmbedding
 def _attention(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, heads: int, mask: torch.Tensor | None):
     """q (B, Nq, D), k/v (B, Nk, D), optional boolean key mask (B, Nk) (True = attend) → (B, Nq, D).
 
-    Written as two batched matmuls around a softmax instead of ``F.scaled_dot_product_attention``: on this
-    CPU build SDPA's flash kernel was ~6× slower in the backward pass at these sizes (58- and 522-token
-    sequences, 8 heads of 48) — the same finding as ``dexfuture.models.layers.blocks``."""
+    The kernel depends on the compute dtype. fp32: ``F.scaled_dot_product_attention``, which never holds
+    the (B, H, Nq, Nk) scores for the backward pass — on the 2-core AVX2 CPU (fp32 only) one fwd+bwd of
+    the cross-attention (B 32, 522 × 522 tokens, d 128, 8 heads) took 440 ms against 1,424 for the
+    matmuls, the self-attention (288 × 58 tokens) 125 against 217. bf16 (autocast on AMX CPUs): two
+    batched matmuls around a softmax, because SDPA's bf16 flash kernel there was ~6× slower in the
+    backward pass at these sizes (the same finding as ``dexfuture.models.layers.blocks``)."""
     b, nq, d = q.shape
     nk = k.shape[1]
     dh = d // heads
     qh = q.reshape(b, nq, heads, dh).transpose(1, 2)  # (B, H, Nq, dh)
-    kh = k.reshape(b, nk, heads, dh).permute(0, 2, 3, 1)  # (B, H, dh, Nk)
     vh = v.reshape(b, nk, heads, dh).transpose(1, 2)  # (B, H, Nk, dh)
+    if q.dtype == torch.float32:
+        kh = k.reshape(b, nk, heads, dh).transpose(1, 2)
+        out = F.scaled_dot_product_attention(qh, kh, vh, attn_mask=None if mask is None else mask[:, None, None, :])
+        return out.transpose(1, 2).reshape(b, nq, d)
+    kh = k.reshape(b, nk, heads, dh).permute(0, 2, 3, 1)  # (B, H, dh, Nk)
     scores = torch.matmul(qh, kh) * (dh**-0.5)
     if mask is not None:
         scores = scores.masked_fill(~mask[:, None, None, :], float("-inf"))
@@ -110,11 +118,18 @@ class HorizonTransformer(nn.Module):
         self.register_buffer("horizon_steps", torch.tensor(c.horizons, dtype=torch.float32), persistent=False)
 
     def forward(
-        self, tokens: torch.Tensor, frame_valid: torch.Tensor | None = None, task_step: torch.Tensor | None = None
+        self,
+        tokens: torch.Tensor,
+        frame_valid: torch.Tensor | None = None,
+        task_step: torch.Tensor | None = None,
+        horizon_ids: torch.Tensor | None = None,
     ) -> torch.Tensor:
         """tokens Z (B, T, 58, d) oldest first, the last frame = now; frame_valid (B, T) bool (False = a
         frame before the episode start, left out of the memory); task_step (B,) control steps since the task
-        began (read with ``clock_steps > 0`` only) → Ẑ (B, M, 58, d), one per horizon."""
+        began (read with ``clock_steps > 0`` only); horizon_ids (M',) indices into the schedule (default:
+        every horizon) → Ẑ (B, M', 58, d), one per horizon asked for. The horizons' queries never see each
+        other (self-attention runs within one horizon's 58 tokens), so a subset's outputs equal those
+        horizons' outputs of the full pass."""
         b, t, n, _ = tokens.shape
         x = self.input(tokens)  # (B, T, N, D)
         memory = (x + self.slot + self.memory_age[-t:, None, :]).reshape(b, t * n, -1)
@@ -123,14 +138,17 @@ class HorizonTransformer(nn.Module):
             valid = frame_valid.bool().clone()
             valid[:, -1] = True  # the current frame always exists
             mask = valid[:, :, None].expand(b, t, n).reshape(b, t * n)
-        y = x[:, -1][:, None] + self.slot + self.frame[:, None, :]  # (B, M, N, D)
+        frame, steps = self.frame, self.horizon_steps
+        if horizon_ids is not None:
+            frame, steps = frame[horizon_ids], steps[horizon_ids]
+        y = x[:, -1][:, None] + self.slot + frame[:, None, :]  # (B, M, N, D)
         if self.clock is not None:
             if task_step is None:
                 raise ValueError("predictor: this model reads the task clock (clock_steps "
                                  f"{self.clock_steps}); the inputs lack task_step")  # fmt: skip
             step = task_step.float().clamp(0.0, float(self.clock_steps))
             y = y + self.clock(step)[:, None, None, :]
-        cond = self.horizon(self.horizon_steps)
+        cond = self.horizon(steps)
         for block in self.blocks:
             y = block(y, memory, cond, mask)
         return self.output(y)

@@ -42,6 +42,7 @@ from dexfuture.models.predictor.config import HORIZON_SCHEDULES, PredictorConfig
 from dexfuture.models.predictor.loss import predictor_loss
 from dexfuture.models.predictor.model import FuturePredictor
 from dexfuture.train.logging import RunLogger, commit_checkpoint, git_commit, training_state_path
+from dexfuture.train.predictor.closed_loop import ClosedLoopWindows, MixedWindows
 from dexfuture.train.predictor.data import PredictorWindows, change_scales
 
 log = logging.getLogger(__name__)
@@ -69,6 +70,15 @@ class PredictorTrainConfig:
     grad_clip: float = 1.0
     start_frames: int = 0  # with start_share > 0: windows below this frame are drawn start_share of each batch
     start_share: float = 0.0
+    # horizons computed per step (0 = the whole schedule): each step draws this many of the schedule's
+    # horizons (from the (seed, step) generator) and runs the transformer's queries for those only. The
+    # queries of different horizons never interact, so this is the full loss's unbiased estimate at
+    # about train_horizons / M of the compute; validation always scores every horizon
+    train_horizons: int = 0
+    # closed-loop windows (DAgger rounds, .npz of train/predictor/closed_loop.py, rolled out on ``data``):
+    # closed_loop_share of every batch is drawn from them
+    closed_loop: tuple = ()
+    closed_loop_share: float = 0.0
     precision: str = "auto"  # bf16 autocast | fp32 | auto: bf16 where the CPU runs it natively (AMX)
     seed: int = 0
     checkpoint_every: int = 500
@@ -109,6 +119,9 @@ class PredictorTrainer:
         if c.horizons not in HORIZON_SCHEDULES:
             raise ValueError(f"--horizons: expected one of {sorted(HORIZON_SCHEDULES)}, got {c.horizons!r}")
         c.precision = resolve_precision(c.precision)  # ValueError for an unknown one
+        if not 0 <= c.train_horizons <= len(HORIZON_SCHEDULES[c.horizons]):
+            raise ValueError(f"--train-horizons: expected 0 (all) to {len(HORIZON_SCHEDULES[c.horizons])} "
+                             f"(the {c.horizons} schedule's horizons), got {c.train_horizons}")  # fmt: skip
         if not 0.0 <= c.start_share < 1.0 or c.start_frames < 0:
             raise ValueError(f"--start-share: expected [0, 1) and --start-frames ≥ 0, got {c.start_share}, "
                              f"{c.start_frames}")  # fmt: skip
@@ -148,6 +161,12 @@ class PredictorTrainer:
         )  # fmt: skip
         self.windows = PredictorWindows(self.dataset, store, episodes=self.train_episodes, history=c.history,
                                         horizons=horizons)  # fmt: skip
+        if c.closed_loop and c.closed_loop_share > 0:
+            closed = ClosedLoopWindows(self.dataset, list(c.closed_loop), history=c.history, horizons=horizons,
+                                       with_features=store is not None)  # fmt: skip
+            self.windows = MixedWindows(self.windows, closed, c.closed_loop_share)
+        elif c.closed_loop_share > 0:
+            raise ValueError("--closed-loop-share: no --closed-loop windows given")
         self.val_windows = (
             PredictorWindows(self.dataset, store, episodes=self.val_episodes, history=c.history, horizons=horizons)
             if self.val_episodes else None
@@ -163,7 +182,8 @@ class PredictorTrainer:
                     f.write(json.dumps({"step": self.step, "git_commit": git_commit(), "config": asdict(c)},
                                        default=list) + "\n")  # fmt: skip
         else:
-            scales = change_scales(self.windows, entity_of_hand=model_cfg.entity_of_hand, seed=c.seed)
+            demo_windows = getattr(self.windows, "demo", self.windows)  # the scales: the demos' own changes
+            scales = change_scales(demo_windows, entity_of_hand=model_cfg.entity_of_hand, seed=c.seed)
             self.model.heads.set_scales({k: torch.from_numpy(v) for k, v in scales.items()})
             self.optimizer = self._make_optimizer()
             if self.rank == 0:
@@ -222,10 +242,24 @@ class PredictorTrainer:
         self.step = int(state["step"])
         log.info("resumed from %s (step %d)", ckpt, self.step)
 
-    def _loss(self, batch: dict[str, torch.Tensor]) -> tuple[torch.Tensor, dict[str, float]]:
+    def horizon_ids(self, step: int) -> torch.Tensor | None:
+        """The schedule's horizons step ``step`` trains (sorted; None = all); the same on every rank and
+        after a resume."""
+        k, m = self.config.train_horizons, len(self.model.config.horizons)
+        if k == 0 or k == m:
+            return None
+        rng = np.random.default_rng([int(self.config.seed), int(step), 1])
+        return torch.from_numpy(np.sort(rng.choice(m, size=k, replace=False)))
+
+    def _loss(
+        self, batch: dict[str, torch.Tensor], horizon_ids: torch.Tensor | None = None
+    ) -> tuple[torch.Tensor, dict[str, float]]:
         module = self.ddp if self.ddp is not None else self.model
+        inputs = model_inputs(batch)
+        if horizon_ids is not None:
+            inputs["horizon_ids"] = horizon_ids
         with torch.autocast("cpu", dtype=torch.bfloat16, enabled=self.config.precision == "bf16"):
-            out = module(model_inputs(batch))
+            out = module(inputs)
         targets = model_targets(batch, self.model.config.entity_of_hand)
         return predictor_loss(out, targets, self.model.heads, self.model.config)
 
@@ -238,7 +272,7 @@ class PredictorTrainer:
         self.model.train()
         for group in self.optimizer.param_groups:
             group["lr"] = lr_at(self.step, c)
-        loss, logs = self._loss(self.windows.batch(ids))
+        loss, logs = self._loss(self.windows.batch(ids), self.horizon_ids(self.step))
         self.optimizer.zero_grad(set_to_none=True)
         loss.backward()
         grad_norm = torch.nn.utils.clip_grad_norm_(self.model.parameters(), c.grad_clip)
