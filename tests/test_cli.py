@@ -211,7 +211,8 @@ CHOICES = {"--split": ["train", "heldout", "all"], "--target": ["demo", "none"],
            "--critic": ["mlp", "token"],
            "--horizons": ["h8", "h16", "h24"], "--predictor-role": ["seen", "unseen"],
            "--predictor-inputs": ["demo", "live"], (("eval", "table1"), "--predictor-inputs"): ["live", "demo"],
-           (("train", "policy"), "--target"): ["demo", "none", "predicted"], "--role": ["unseen", "seen"],
+           (("train", "policy"), "--target"): ["demo", "none", "predicted", "demo_reanchored"],
+           "--role": ["unseen", "seen"],
            "--timing": ["clock", "aligned"], "--judge-timing": ["clock", "aligned"]}  # fmt: skip
 
 

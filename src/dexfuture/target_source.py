@@ -89,6 +89,8 @@ class TargetView:
       episode since the last view (its histories hold only that episode).
     - ``demo_reference(frames (N,)) -> Reference``: the demo's reference at per-env frames (clamped to the
       episode) — present only for a source whose needs say ``demo_reference``.
+    - ``judged_frame (N,)``: the reference frame the state is judged against — the env's progress pointer
+      under time-aligned judging, ``frame`` under the clock's — present with ``demo_reference``.
     - ``demo_episode (N,)``: dataset index of the demo each env replays — present only when asked for.
     - ``state_history``: :class:`LiveState` with batch ``(N, K + 1)``, oldest first, the last entry is
       ``live`` (at an episode start the first state repeated) — present when asked for.
@@ -109,6 +111,7 @@ class TargetView:
     task: tuple[str, ...]
     episode_start: np.ndarray
     demo_reference: Callable[[np.ndarray], Reference] | None = None
+    judged_frame: np.ndarray | None = None
     demo_episode: np.ndarray | None = None
     state_history: LiveState | None = None
     scene_frames: dict[str, np.ndarray] | None = None

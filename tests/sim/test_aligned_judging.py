@@ -93,3 +93,44 @@ def test_judge_timing_is_checked():
         EnvConfig(judge_timing="warped")
     with pytest.raises(ValueError, match="align_max_advance"):
         EnvConfig(judge_timing="aligned", align_max_advance=0)
+
+
+class Recording:
+    """Wraps a source; keeps each step's (clock frame, judged frame the view carried, reference link_pos)."""
+
+    def __init__(self, inner):
+        self.inner, self.name, self.needs, self.seen = inner, inner.name, inner.needs, []
+
+    def reset(self, env_ids, view) -> None:
+        self.inner.reset(env_ids, view)
+
+    def reference(self, view):
+        ref = self.inner.reference(view)
+        self.seen.append((int(view.frame[0]), int(view.judged_frame[0]), ref.link_pos[0].copy()))
+        return ref
+
+
+@pytest.mark.parametrize("timing", ["clock", "aligned"])
+def test_the_reanchored_demo_is_the_demo_from_the_judged_frame_every_s_steps(episodes, timing):
+    from dexfuture.control.target_sources import make_target_source
+
+    stride = 4
+    src = Recording(make_target_source("demo_reanchored", refresh_stride=stride))
+    env = TrackingEnv(episodes, EnvConfig(num_envs=1, num_threads=1, thresholds="test", judge_timing=timing), src)
+    env.reset()
+    for _ in range(24):
+        _, _, term, trunc, _ = env.step(np.zeros((1, ACTION_DIM)))
+        assert not (term[0] or trunc[0])
+    env.close()
+    demo = episodes[0].frames["link_pos"]
+    for k, (frame, judged, link_pos) in enumerate(src.seen):
+        anchor_step = k - k % stride  # refreshed at the episode start and every 4 steps after
+        anchor_frame, anchor_judged = src.seen[anchor_step][0], src.seen[anchor_step][1]
+        want = anchor_judged + (frame + 1 - anchor_frame)  # lookahead 1
+        assert np.allclose(link_pos, demo[want].reshape(link_pos.shape)), (k, want)
+        if timing == "clock":
+            assert judged == frame  # on the clock: the demo target itself
+    if timing == "aligned":  # the PD drives lag, so the pointer falls behind and the anchors with it
+        assert any(j < f for f, j, _ in src.seen)
+    with pytest.raises(ValueError, match="refresh_stride"):
+        make_target_source("demo_reanchored", refresh_stride=0)

@@ -143,6 +143,9 @@ def test_dagger_rounds_extend_the_run_and_resume(demos, tmp_path):
     assert [(r["round"], r["step"]) for r in rows] == [(0, 4)] and rows[0]["windows"] > 0
     meta = json.loads((run / "closed_loop" / "round_00.json").read_text())
     assert meta["predictor_step"] == 2 and meta["driver"] == "pd" and meta["episodes"] == [0, 1]
+    # each round's learning rate: its own warm-up from the round's first step, then the cosine to the floor
+    lrs = [json.loads(line)["lr"] for line in (run / "metrics.jsonl").read_text().splitlines()]
+    assert lrs[2] == pytest.approx(1e-3 * 1 / 10) and lrs[3] == pytest.approx(1e-3 * 2 / 10)  # warm-up of 10
     first = (run / "closed_loop" / "round_00.npz").stat().st_mtime_ns
     # a second call brings the run to two rounds: round 0 is not rolled out again; round 1 uses step 4
     rows = run_dagger(run, rounds=2, steps_per_round=2, env_config=env, max_steps=10, share=0.5)

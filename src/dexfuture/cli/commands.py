@@ -173,7 +173,8 @@ def train_policy(cfg: TrainPolicyCommand) -> list[dict]:
              "judge_timing": cfg.judge_timing},
         torch_threads=cfg.torch_threads, retain_memory=cfg.retain_memory,
         policy={"critic": cfg.critic, **({} if cfg.init_log_std is None else {"init_log_std": cfg.init_log_std})},
-        target_options={} if cfg.target != "predicted" else {
+        target_options={"refresh_stride": cfg.refresh_stride} if cfg.target == "demo_reanchored" else {} if cfg.target
+        != "predicted" else {
             "predictors": list(cfg.predictors), "role": cfg.predictor_role, "observations": cfg.predictor_inputs,
             "refresh_stride": cfg.refresh_stride},
         init_policy=cfg.init_policy,
@@ -226,7 +227,7 @@ def train_dagger(cfg: TrainDaggerCommand) -> list[dict]:
     rows = run_dagger(cfg.run, rounds=cfg.rounds, steps_per_round=cfg.steps_per_round, share=cfg.share,
                       env_config=replace(ckpt.env_config, thresholds=cfg.thresholds), policy=policy,
                       driver=cfg.driver, refresh_stride=cfg.refresh_stride, max_steps=cfg.max_steps or None,
-                      progress=True)  # fmt: skip
+                      lr=cfg.lr or None, progress=True)  # fmt: skip
     for row in rows:
         print(f"round {row['round']}: {row['windows']} closed-loop windows, trained to step {row['step']}, "
               f"loss {row['loss']:.4f}")  # fmt: skip
@@ -565,7 +566,7 @@ def eval_table1(cfg: EvalTable1Command) -> dict[str, list[dict]]:
     if cfg.dexfuture:
         specs["dexfuture"] = cfg.dexfuture
     ds, indices, checkpoints, folds, encoder, notes = _hierarchy_inputs(cfg, specs)
-    rows = default_rows(list(specs), cfg.roles.split(","))
+    rows = default_rows(list(specs), cfg.roles.split(","), reanchored=cfg.timing == "aligned")
     notes.append(f"rows: {len(rows)} + the PD floor; predicted targets refreshed every {cfg.refresh_stride} "
                  "control steps (60 Hz), interpolated between horizons in between")  # fmt: skip
     shared = dict(data=cfg.data, split=cfg.split, min_episodes_per_task=cfg.min_episodes_per_task)

@@ -19,7 +19,7 @@ from typing import Any, Literal
 
 Split = Literal["train", "heldout", "all"]
 Target = Literal["demo", "none"]
-TrainTarget = Literal["demo", "none", "predicted"]
+TrainTarget = Literal["demo", "none", "predicted", "demo_reanchored"]
 PROTOCOL_EPISODES_PER_TASK = 24  # = dexfuture.eval.protocol's (a test keeps them equal; this module imports nothing)
 
 
@@ -147,7 +147,9 @@ class TrainPolicyCommand(Command):
     """PPO on the tracking env (resumes from --out if a checkpoint exists)"""
 
     data: Path = arg(help="dataset of demos (references)")
-    target: TrainTarget = arg("demo", help="target source the policy sees (predicted: the frozen predictors')")
+    target: TrainTarget = arg("demo", help="target source the policy sees (predicted: the frozen predictors'; "
+                              "demo_reanchored: the demo re-anchored at the judged frame every --refresh-stride "
+                              "steps, a perfect predictor)")
     arch: Literal["linktf", "mlp"] = arg("linktf", help="actor-critic: per-link transformer or MLP")
     tasks: str = arg("all", help=_TASKS_HELP)
     out: Path = arg(help="run folder")
@@ -277,10 +279,13 @@ class TrainDaggerCommand(Command):
                       "policy spec (bundled:linktf_demo, a run or policy folder)")
     env_from: str = arg("bundled:linktf_demo", help="with --driver pd: policy spec whose env settings the "
                         "rollouts use")
-    thresholds: Literal["train", "test"] = arg("train", help="failure thresholds that end a rollout")
+    thresholds: Literal["train", "test"] = arg("test", help="failure thresholds that end a rollout (test: only "
+                                               "states from which the task can still pass are labelled)")
     refresh_stride: int = arg(4, help="S: control steps between predictor refreshes", at_least=1)
     max_steps: int = arg(0, help="stop each round's rollouts after this many steps (0 = until all ended)",
                          at_least=0)
+    lr: float = arg(0.0, help="peak learning rate of each round's schedule (warm-up, cosine to the run's floor; "
+                    "0 = the run's peak)", at_least=0.0)
 
 
 @dataclass(frozen=True, kw_only=True)

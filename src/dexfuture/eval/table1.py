@@ -43,7 +43,7 @@ class FollowTarget:
 class Table1Row:
     name: str
     policy: str  # key of ``policies`` (FOLLOW: :class:`FollowTarget`)
-    target: str  # "demo" | "none" | "predicted"
+    target: str  # "demo" | "none" | "predicted" | "demo_reanchored" (privileged: a perfect receding-horizon predictor)
     predictor: str | None = None  # with "predicted": "unseen" (never saw the task) or "seen"
     refresh_stride: int | None = None  # with "predicted": S for this row (None: the run's)
 
@@ -52,9 +52,13 @@ class Table1Row:
             raise ValueError(f"{self.name}: a predicted target needs predictor 'unseen' or 'seen', others none")
 
 
-def default_rows(policies: Sequence[str], roles: Sequence[str] = PREDICTOR_ROLES) -> list[Table1Row]:
+def default_rows(
+    policies: Sequence[str], roles: Sequence[str] = PREDICTOR_ROLES, *, reanchored: bool = False
+) -> list[Table1Row]:
     """The table's rows for the policies there are (keys ``mlp_demo``, ``linktf_demo``, ``linktf_none``,
-    ``dexfuture``) and the predictor roles asked for, in the paper's order."""
+    ``dexfuture``) and the predictor roles asked for, in the paper's order; with ``reanchored`` (meaningful
+    under time-aligned judging only) also the PD drives on the demo re-anchored at the pointer every S steps
+    (:class:`~dexfuture.control.target_sources.ReanchoredDemoTargets`): what a perfect predictor would give."""
     have = set(policies) | {FOLLOW}
     rows = [
         Table1Row("PD drives, demo target", FOLLOW, "demo"),
@@ -62,6 +66,8 @@ def default_rows(policies: Sequence[str], roles: Sequence[str] = PREDICTOR_ROLES
         Table1Row("per-link transformer, demo target", "linktf_demo", "demo"),
         Table1Row("per-link transformer, no target", "linktf_none", "none"),
     ]
+    if reanchored:
+        rows.append(Table1Row("PD drives, demo re-anchored every S (a perfect predictor)", FOLLOW, "demo_reanchored"))
     for role in roles:
         label = "unseen-task predictor" if role == "unseen" else "same-task predictor"
         rows += [
@@ -109,6 +115,8 @@ def run_table1(
             stride = row.refresh_stride or refresh_stride
             observations = DemoObservations(*demo_observations) if demo_observations else None
             source = PredictedTargets(by_task, refresh_stride=stride, encoder=encoder, observations=observations)
+        elif row.target == "demo_reanchored":
+            source = make_target_source(row.target, refresh_stride=row.refresh_stride or refresh_stride)
         else:
             source = make_target_source(row.target)
         videos = None if video_dir is None else str(Path(video_dir) / _slug(row.name))

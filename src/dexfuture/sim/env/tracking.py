@@ -224,6 +224,7 @@ class TrackingEnv:
         if needs.demo_reference:
             episode_of_env = self.episode_of_env.copy()
             view["demo_reference"] = lambda frames: self.bank.gather(episode_of_env, frames)
+            view["judged_frame"] = self.judged_frame.copy()
         if needs.demo_episode:
             view["demo_episode"] = np.array([self.episodes[int(e)].index for e in self.episode_of_env], np.int64)
         if needs.state_history:

@@ -1,7 +1,8 @@
 """The target source a PPO run trains against, from its config (``TrainConfig.target`` + ``target_options``).
 
-``demo`` and ``none`` take no options. ``predicted`` is the hierarchy's low-level training (the paper's two
-stages with a frozen predictor):
+``demo`` and ``none`` take no options; ``demo_reanchored`` (privileged: the demo re-anchored at the
+judged frame every S steps, a perfect receding-horizon predictor) takes ``refresh_stride``.
+``predicted`` is the hierarchy's low-level training (the paper's two stages with a frozen predictor):
 
 - ``predictors``: fold predictor folders (``bundled:NAME``, predictor / checkpoint / run folders);
 - ``role``: ``seen`` (default: each training task answered by a fold that trained on other demos of it) or
@@ -30,6 +31,11 @@ def make_training_source(
 ) -> TargetSource:
     """The source of ``target`` for a run on ``dataset``'s episodes of ``tasks``; one-line errors."""
     options = dict(options)
+    if target == "demo_reanchored":  # privileged diagnostic: a perfect receding-horizon predictor
+        unknown = sorted(set(options) - {"refresh_stride"})
+        if unknown:
+            raise ValueError(f"target_options: target 'demo_reanchored' takes refresh_stride only, got {unknown}")
+        return make_target_source(target, refresh_stride=int(options.get("refresh_stride", 4)))
     if target != "predicted":
         if options:
             raise ValueError(f"target_options: target {target!r} takes none, got {sorted(options)}")

@@ -20,6 +20,7 @@ demos made them.
 from __future__ import annotations
 
 import json
+import logging
 import zipfile
 from collections.abc import Mapping, Sequence
 from dataclasses import replace
@@ -35,6 +36,8 @@ from dexfuture.models.predictor.batch import EPISODE_FIELDS, FUTURE_FIELDS, HIST
 from dexfuture.sim.env import EnvConfig, EpisodeData, TrackingEnv
 from dexfuture.spec.layout import ACTION_DIM
 from dexfuture.train.predictor.data import PredictorWindows
+
+log = logging.getLogger(__name__)
 
 #: keys of a recorded window (the predictor's input window, dataset key names) besides ``features``
 RECORD_KEYS = tuple(f"hist/{f}" for f in HISTORY_FIELDS) + EPISODE_FIELDS + ("hist_mask", "t")
@@ -92,6 +95,9 @@ def collect_closed_loop_windows(
             obs, _, terminated, truncated, _ = env.step(action)
             active &= ~(terminated | truncated)
             steps += 1
+            if steps % 50 == 0:
+                log.info("closed-loop windows: step %d, %d of %d episodes running, %d windows", steps,
+                         int(active.sum()), n, sum(len(p["t"]) for p in parts))  # fmt: skip
     finally:
         source.on_window = saved
         env.close()

@@ -5,7 +5,8 @@ windows, train on, repeat (see :mod:`dexfuture.train.predictor.closed_loop`).
 
 Every round rolls out on the run's own training demos (its tasks, its split of its dataset) and continues
 the run ``steps_per_round`` steps on all rounds' windows so far (DAgger aggregates them), with its optimiser
-state and seeded batch draws; the learning-rate schedule is the run's cosine stretched to the new total.
+state and seeded batch draws, on a schedule of its own: a short warm-up to ``lr`` (default: the run's
+peak), then the cosine down to the run's floor at the round's end.
 Interrupted, it resumes: a round whose windows exist is not rolled out again, and training continues from
 the latest checkpoint.
 """
@@ -51,6 +52,8 @@ def run_dagger(
     share: float = 0.5,
     refresh_stride: int = 4,
     max_steps: int | None = None,
+    lr: float | None = None,
+    warmup_steps: int = 10,
     progress: bool = False,
 ) -> list[dict]:
     """Bring ``run`` to ``rounds`` DAgger rounds; returns one row per round run now (windows, steps, loss).
@@ -62,8 +65,10 @@ def run_dagger(
     rows = []
     for r in range(rounds):
         path = folder / f"round_{r:02d}.npz"
+        start = base.steps + r * steps_per_round
         trainer_cfg = replace(base, closed_loop=tuple(str(folder / f"round_{j:02d}.npz") for j in range(r + 1)),
-                              closed_loop_share=share, steps=base.steps + (r + 1) * steps_per_round)  # fmt: skip
+                              closed_loop_share=share, steps=start + steps_per_round, schedule_from=start,
+                              lr=base.lr if lr is None else lr, warmup_steps=warmup_steps)  # fmt: skip
         if not path.exists():
             latest = run / (run / "latest").read_text().strip()
             model, meta = load_predictor(latest / "predictor")
@@ -74,7 +79,8 @@ def run_dagger(
                                                   max_steps=max_steps)  # fmt: skip
             save_closed_loop_windows(path, windows, {
                 "round": r, "predictor_step": int(meta["step"]), "run": str(run), "data": base.data,
-                "driver": driver, "refresh_stride": refresh_stride, "episodes": [int(e) for e in episodes],
+                "driver": driver, "refresh_stride": refresh_stride, "lr": trainer_cfg.lr, "share": share,
+                "episodes": [int(e) for e in episodes],
                 "env": {"thresholds": env_config.thresholds, "judge_timing": "aligned"},
             })  # fmt: skip
             log.info("round %d: %d closed-loop windows from %d episodes", r, len(windows["episode"]), len(episodes))

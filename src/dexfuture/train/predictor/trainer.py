@@ -67,6 +67,7 @@ class PredictorTrainConfig:
     weight_decay: float = 0.05
     warmup_steps: int = 100
     min_lr_ratio: float = 0.1
+    schedule_from: int = 0  # the step the warm-up + cosine start at (a continued run's own schedule, e.g. DAgger)
     grad_clip: float = 1.0
     start_frames: int = 0  # with start_share > 0: windows below this frame are drawn start_share of each batch
     start_share: float = 0.0
@@ -103,10 +104,11 @@ def init_distributed() -> tuple[int, int]:
 
 
 def lr_at(step: int, cfg: PredictorTrainConfig) -> float:
-    """Linear warm-up, then cosine decay to ``min_lr_ratio · lr`` at ``steps``."""
+    """Linear warm-up from ``schedule_from``, then cosine decay to ``min_lr_ratio · lr`` at ``steps``."""
+    step, steps = step - cfg.schedule_from, cfg.steps - cfg.schedule_from
     if step < cfg.warmup_steps:
         return cfg.lr * (step + 1) / cfg.warmup_steps
-    span = max(1, cfg.steps - cfg.warmup_steps)
+    span = max(1, steps - cfg.warmup_steps)
     progress = min(1.0, (step - cfg.warmup_steps) / span)
     return cfg.lr * (cfg.min_lr_ratio + (1 - cfg.min_lr_ratio) * 0.5 * (1 + math.cos(math.pi * progress)))
 
