@@ -175,10 +175,14 @@ FLAGS = {
     ("train", "average"): ["--run", "--first", "--last", "--out"],
     ("train", "predictor"): ["--data", "--out", "--tasks", "--split", "--encoder", "--encoder-weights", "--no-vision",
                              "--vision-dropout", "--horizons", "--history", "--start-frames", "--start-share",
-                             "--clock-steps", "--steps", "--batch-size", "--lr",
+                             "--clock-steps",
+                             "--train-horizons", "--closed-loop", "--closed-loop-share",  # session 16 (issue 14)
+                             "--steps", "--batch-size", "--lr",
                              "--warmup-steps", "--seed", "--checkpoint-every", "--precision", "--hidden-dim",
                              "--num-layers", "--torch-threads", "--no-resume"],
     ("train", "export-predictor"): ["--predictor", "--out"],
+    ("train", "dagger"): ["--run", "--rounds", "--steps-per-round", "--share", "--driver", "--env-from", "--thresholds",
+                          "--refresh-stride", "--max-steps", "--lr"],  # closed-loop predictor training (issue 14)
     ("eval", "predictor"): ["--data", "--predictors", "--ablations", "--train-data", "--tasks", "--stride", "--out",
                             "--allow-train-seeds"],
     ("eval", "predictor-horizons"): ["--data", "--predictors", "--stride", "--out", "--allow-train-seeds"],
@@ -202,7 +206,8 @@ REQUIRED = {"--out": {("demos", "generate"), ("demos", "video"), ("demos", "shee
                              ("eval", "refresh-strides")},
             "--predictor": {("train", "export-predictor")},
             "--data": {k for k in FLAGS if "--data" in FLAGS[k]}, "--ckpt": {("eval", "policy")},
-            "--policies": {("eval", "compare")}, "--run": {("train", "average")}, "--first": {("train", "average")},
+            "--policies": {("eval", "compare")}, "--run": {("train", "average"), ("train", "dagger")},
+            "--first": {("train", "average")},
             "--last": {("train", "average")}}  # fmt: skip
 CHOICES = {"--split": ["train", "heldout", "all"], "--target": ["demo", "none"], "--arch": ["linktf", "mlp"],
            "--wrist-action": ["pose", "force"], "--action-base": ["target", "current"],

@@ -64,7 +64,8 @@ def hierarchy_inputs(tmp_path_factory):
 @pytest.mark.parametrize("timing", ["clock", "aligned"])
 def test_eval_table1_end_to_end(hierarchy_inputs, tmp_path, timing):
     """Every row runs on the same episodes and the files are written; time-aligned, the PD floor row is the
-    PD drives in the env and every episode says which judge passed or failed it."""
+    PD drives in the env, the perfect-predictor row (the demo re-anchored every S steps) is added, and every
+    episode says which judge passed or failed it."""
     data, folds = hierarchy_inputs
     out = tmp_path / "table1"
     assert main(["eval", "table1", "--data", str(data), "--predictors", ",".join(folds), "--roles", "unseen",
@@ -80,7 +81,9 @@ def test_eval_table1_end_to_end(hierarchy_inputs, tmp_path, timing):
     by_row = {}
     for r in episodes:
         by_row.setdefault(r["row"], []).append((r["task"], r["seed"]))
-    assert len(by_row) == (7 if timing == "clock" else 6)
+    assert len(by_row) == 7  # aligned: the PD floor row is the in-env one, and the re-anchored row is added
+    reanchored = "PD drives, demo re-anchored every S (a perfect predictor)"
+    assert (reanchored in by_row) == (timing == "aligned") and (f"| {reanchored} |" in text) == (timing == "aligned")
     assert all(sorted(v) == sorted(by_row["PD floor"]) for v in by_row.values())
     assert ("PD drives, demo target" in by_row) == (timing == "clock")
     assert all((r.get("judged") in ("clock", "aligned")) == (timing == "aligned") for r in episodes)

@@ -134,3 +134,13 @@ def test_the_reanchored_demo_is_the_demo_from_the_judged_frame_every_s_steps(epi
         assert any(j < f for f, j, _ in src.seen)
     with pytest.raises(ValueError, match="refresh_stride"):
         make_target_source("demo_reanchored", refresh_stride=0)
+
+
+def test_a_ppo_run_can_train_on_the_reanchored_demo():
+    from dexfuture.control.target_sources import ReanchoredDemoTargets
+    from dexfuture.train.ppo.targets import make_training_source
+
+    src = make_training_source("demo_reanchored", {"refresh_stride": 2}, None, ["cut_bread"])
+    assert isinstance(src, ReanchoredDemoTargets) and src.refresh_stride == 2 and src.needs.demo_reference
+    with pytest.raises(ValueError, match="takes refresh_stride only"):
+        make_training_source("demo_reanchored", {"predictors": ["x"]}, None, ["cut_bread"])
