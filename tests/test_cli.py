@@ -167,6 +167,7 @@ FLAGS = {
                           "--horizon", "--minibatch", "--seed", "--checkpoint-every", "--no-resume", "--wrist-action",
                           "--action-base", "--thresholds", "--first-frame-start", "--task-sampling",
                           "--judge-timing",  # added with time-aligned judging (issue 14)
+                          "--pace-reward",  # session 16
                           "--epochs",
                           "--lr", "--kl-target", "--max-log-std", "--init-log-std", "--critic", "--torch-threads",
                           "--precision", "--retain-memory",  # the last two added with bf16 training

@@ -144,3 +144,33 @@ def test_a_ppo_run_can_train_on_the_reanchored_demo():
     assert isinstance(src, ReanchoredDemoTargets) and src.refresh_stride == 2 and src.needs.demo_reference
     with pytest.raises(ValueError, match="takes refresh_stride only"):
         make_training_source("demo_reanchored", {"predictors": ["x"]}, None, ["cut_bread"])
+
+
+def test_the_pace_term_pays_for_the_judged_frames_advance(episodes):
+    from dataclasses import replace
+
+    from dexfuture.sim.reward import RewardConfig
+
+    def run(pace: float, scale: float):
+        cfg = EnvConfig(num_envs=1, num_threads=1, thresholds="test", judge_timing="aligned",
+                        reward=replace(RewardConfig(), pace=pace))  # fmt: skip
+        env = TrackingEnv(episodes, cfg, TimeScaledDemo(scale))
+        env.reset()
+        terms, advances = [], []
+        try:
+            for _ in range(30):
+                before = int(env.judged_frame[0])
+                _, _, term, trunc, info = env.step(np.zeros((1, ACTION_DIM)))
+                assert not (term[0] or trunc[0])
+                terms.append(info["reward_terms"].get("pace"))
+                advances.append(int(env.judged_frame[0]) - before)
+        finally:
+            env.close()
+        return terms, np.array(advances)
+
+    off, _ = run(0.0, 1.0)
+    assert all(t is None for t in off)  # weight 0: no term (every shipped policy's reward unchanged)
+    on, adv = run(2.0, 1.0)
+    assert np.allclose(on, 2.0 * np.clip(adv, 0, 1))
+    held, adv_held = run(2.0, 0.0)  # the demo's frame 0 held: the pointer barely moves, the term pays little
+    assert np.mean(held) < np.mean(on) and np.mean(adv_held) < np.mean(adv)

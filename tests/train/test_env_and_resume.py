@@ -167,3 +167,15 @@ def test_target_base_zero_action_commands_the_next_reference(suite_dataset):
     before = blind.actions.joint_targets.copy()
     blind.step(np.zeros((2, ACTION_DIM)))
     np.testing.assert_array_equal(blind.actions.joint_targets, before)
+
+
+def test_reward_overrides_reach_the_env(suite_dataset, tmp_path):
+    from dexfuture.train.ppo.runner import make_env
+
+    env = make_env(TrainConfig(data=str(suite_dataset), out=str(tmp_path / "r"), num_envs=2,
+                               env={"judge_timing": "aligned", "reward": {"pace": 1.5}}))  # fmt: skip
+    try:
+        assert env.config.reward.pace == 1.5 and env.config.judge_timing == "aligned"
+        assert env.config.reward.entity_pos == EnvConfig().reward.entity_pos  # the rest stays default
+    finally:
+        env.close()

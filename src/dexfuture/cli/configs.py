@@ -179,6 +179,9 @@ class TrainPolicyCommand(Command):
     judge_timing: Literal["clock", "aligned"] = arg(
         "clock", help="reward and failure against the demo frame of the same clock time, or the frame the motion "
         "reached (aligned; for a policy whose targets keep their own pace: predicted)")
+    pace_reward: float = arg(0.0, help="with --judge-timing aligned: reward per step for the judged frame's advance "
+                             "(clipped to 1 frame), which the tracking terms alone do not pay for (0 = off)",
+                             at_least=0.0)
     epochs: int = arg(5, help="PPO epochs per iteration", at_least=1)
     lr: float = arg(3e-4, help="initial learning rate (KL-adaptive)", above=0.0)
     kl_target: float = arg(0.008, help="approx-KL the learning rate adapts to", above=0.0)

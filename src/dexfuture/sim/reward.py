@@ -44,6 +44,10 @@ class RewardConfig:
     finger_power: tuple[float, float] = (0.5, 10.0)
     wrist_power: tuple[float, float] = (0.5, 2.0)
     action_l2: float = 0.1  # β_E of −β_E ‖a‖² over the whole (56,) action in [-1, 1] (trained policies: ‖a‖² ≈ 0.55)
+    # pace: w · clip(advance of the judged frame, 0, 1) per step. Under time-aligned judging every other term
+    # compares the live state with the demo at the pointer's frame, so a hand that stalls scores like one
+    # that keeps the demo's pace; this term pays for the pace (0 = off, as every shipped policy trained)
+    pace: float = 0.0
 
     @property
     def max_per_step(self) -> float:
@@ -64,11 +68,13 @@ def reward_terms(
     finger_power: np.ndarray,
     wrist_power: np.ndarray,
     action: np.ndarray | None = None,
+    judged_advance: np.ndarray | None = None,
 ) -> dict[str, np.ndarray]:
     """Named reward terms, each ``(N,)``. ``errors`` from :func:`dexfuture.metrics.tracking_errors`;
     ``finger_power`` / ``wrist_power`` ``(N, 2)`` in W (|τ·q̇| summed over a hand's joints / wrist);
     ``action`` ``(N, A)`` the policy's action as the env applies it (clipped to [-1, 1]), for the
-    ``action_l2`` term (left out without it)."""
+    ``action_l2`` term (left out without it); ``judged_advance`` ``(N,)`` the frames the judged reference
+    frame advanced this step, for the ``pace`` term (left out without it or at weight 0)."""
 
     def mae(name: str) -> np.ndarray:
         d = np.abs(np.asarray(getattr(reference, name)) - np.asarray(getattr(live, name)))
@@ -93,4 +99,6 @@ def reward_terms(
     if action is not None:
         a = np.asarray(action, dtype=np.float64)
         terms["action_l2"] = -config.action_l2 * (a * a).sum(axis=-1)
+    if judged_advance is not None and config.pace:
+        terms["pace"] = config.pace * np.clip(np.asarray(judged_advance, dtype=np.float64), 0.0, 1.0)
     return terms

@@ -12,7 +12,7 @@ from dexfuture.sim.scene import SceneConfig
 
 #: fields whose default is what the env did before they existed: absent from an older saved config, nothing
 #: changes (loading one says nothing about them)
-SAME_AS_BEFORE_DEFAULTS = ("judge_timing", "align_max_advance", "align_time_slack", "align_jump_m")
+SAME_AS_BEFORE_DEFAULTS = ("judge_timing", "align_max_advance", "align_time_slack", "align_jump_m", "pace")
 
 
 @dataclass(frozen=True)

@@ -303,6 +303,7 @@ class TrackingEnv:
             self.after_physics(self)
         live = self.state.live_state()
         lengths = self.episode_lengths()
+        judged_before = self.judged_frame
         self.judged_frame = self._align(live, lengths) if self.config.judge_timing == "aligned" else self.frame.copy()
         rows_n = np.arange(n)
         self._entity_pos_track[rows_n, self.steps - 1] = live.entity_pos
@@ -316,7 +317,7 @@ class TrackingEnv:
             wrench[..., 3:] * live.wrist_ang_vel
         ).sum(-1)
         terms = reward_terms(self.config.reward, ref, live, errors, self.state.finger_power(), wrist_power,
-                             self.actions.prev_action)  # fmt: skip
+                             self.actions.prev_action, judged_advance=self.judged_frame - judged_before)  # fmt: skip
         reward = sum(terms.values())
         failed = self.metrics.update(errors, tip_dist=(ref.tip_entity_dist, tip_dist)) | unstable
         # the success rule of the metrics: the end of the reference minus the margin reached without failing

@@ -19,7 +19,7 @@ import json
 import logging
 import shutil
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -67,7 +67,7 @@ class TrainConfig:
     random_start: bool = True
     ppo: PPOHyperParams = field(default_factory=PPOHyperParams)
     policy: dict = field(default_factory=dict)  # PolicyConfig overrides (e.g. ff_dim)
-    env: dict = field(default_factory=dict)  # EnvConfig overrides (e.g. wrist_action="pose")
+    env: dict = field(default_factory=dict)  # EnvConfig overrides (e.g. wrist_action="pose"; reward={"pace": 1})
     torch_threads: int = 0
     retain_memory: bool = False  # keep freed heap memory for reuse (dexfuture.train.memory; faster, more RSS)
 
@@ -82,7 +82,11 @@ def make_env(config: TrainConfig) -> TrackingEnv:
     episodes = load_episodes(
         dataset, split=None if config.split in (None, "all") else config.split, tasks=config.tasks or None
     )
-    env_cfg = EnvConfig(num_envs=config.num_envs, random_start=config.random_start, seed=config.seed, **config.env)
+    overrides = dict(config.env)
+    reward = overrides.pop("reward", None)  # {RewardConfig field: value} over the defaults (e.g. pace)
+    env_cfg = EnvConfig(num_envs=config.num_envs, random_start=config.random_start, seed=config.seed, **overrides)
+    if reward:
+        env_cfg = replace(env_cfg, reward=replace(env_cfg.reward, **reward))
     source = make_training_source(config.target, config.target_options, dataset, [ep.task for ep in episodes])
     return TrackingEnv(episodes, env_cfg, source, completion=TaskCompletion())
 
