@@ -3,7 +3,7 @@ itself produces, labelled with the demo's future.
 
 Demo windows only hold histories that the demo's own motion made. In closed loop the tracker lags the
 forecast, the hands reach states no demo shows, and from there a predictor trained on demos alone forecasts
-ever less motion until the hands stop (docs/hierarchy.md, "The stall"). A round of
+ever less motion until the hands stop (docs/hierarchy.md, session 15's trace). A round of
 :func:`collect_closed_loop_windows` rolls the hierarchy — a low level (the PD drives, or a policy) following
 the current predictor's targets, judged time-aligned — on training demos and records the predictor's input
 window at every refresh, exactly as the predictor saw it. :class:`ClosedLoopWindows` labels each with the
@@ -180,8 +180,6 @@ class MixedWindows:
         if closed_loop.horizons != demo.horizons:
             raise ValueError(f"closed-loop windows at horizons {closed_loop.horizons}, the demo's {demo.horizons}")
         self.demo, self.closed_loop, self.share = demo, closed_loop, float(share)
-        self.dataset, self.features = demo.dataset, demo.features
-        self.history, self.horizons, self.episodes, self.index = demo.history, demo.horizons, demo.episodes, demo.index
 
     def __len__(self) -> int:
         return len(self.demo) + len(self.closed_loop)
