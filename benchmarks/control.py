@@ -1,6 +1,7 @@
 """The whole DexFuture closed loop on this machine: per-component latency and the control rate.
 
-    python benchmarks/control.py [--envs 1] [--steps 64] [--strides 1,4,16] [--tasks cut_apple,stir_bowl]
+    python benchmarks/control.py [--envs 1] [--steps 64] [--strides 1,4,16] [--async-strides 4,16]
+                                 [--tasks cut_apple,stir_bowl]
 
 One control step of the hierarchy = render the egocentric frame + encode the frames a refresh reads
 (each once) + the predictor's refresh (every S steps, amortised) + the tracking policy's forward +
@@ -10,8 +11,11 @@ physics and the env's bookkeeping (observations, target, reward, metrics). Each 
 task. The ``demo`` row (privileged demo target: no pixels, no predictor) is the same loop without the
 high level, measured in the same run, so the ratio says what the hierarchy costs. Times are ms per
 control step of one env (the batch's time over ``--envs``); the control rate is the steps/s every env of
-the batch makes (with ``--envs 1``: the real-time rate of one robot), env steps/s the batch's. Run
-nothing else beside it.
+the batch makes (with ``--envs 1``: the real-time rate of one robot), env steps/s the batch's. The
+``asynchronous`` rows run the predictor (encode + predict) in its own thread: the control step waits for
+neither, so their total is the control thread's wall time, the encode / predict columns are the worker's
+time per step (not on the control path) and "forecast delay" the control steps a forecast arrived after its
+window. Run nothing else beside it.
 """
 
 from __future__ import annotations
@@ -86,11 +90,19 @@ def run_loop(policy, episodes, env_config, source, steps: int, warmup: int) -> d
     timings = getattr(source, "timings", {})
     encode = timings.get("encode_s", 0.0) - marks.get("encode_s", 0.0)
     predict = timings.get("predict_s", 0.0) - marks.get("predict_s", 0.0)
+    off_thread = getattr(source, "asynchronous", False)
     per_step = {
         "render": render_s[0], "encode": encode, "predict": predict, "policy": totals["policy"],
-        "physics + env": totals["env"] - render_s[0] - encode - predict,
+        "physics + env": totals["env"] - render_s[0] - (0.0 if off_thread else encode + predict),
+        "wall": totals["policy"] + totals["env"],
     }  # fmt: skip
-    return {k: v / steps for k, v in per_step.items()}
+    out = {k: v / steps for k, v in per_step.items()}
+    stale = getattr(source, "staleness", {})
+    if off_thread and stale.get("refreshes"):
+        out["forecast delay (steps)"] = stale["steps_sum"] / stale["refreshes"]
+    if hasattr(source, "close"):
+        source.close()
+    return out
 
 
 def main() -> None:
@@ -99,6 +111,8 @@ def main() -> None:
     ap.add_argument("--steps", type=int, default=64)
     ap.add_argument("--warmup", type=int, default=8)
     ap.add_argument("--strides", default="1,4,16")
+    ap.add_argument("--async-strides", default="4,16",
+                    help="strides also run with the asynchronous predictor ('' for none)")
     ap.add_argument("--tasks", default="cut_apple,stir_bowl")
     ap.add_argument("--policy", default="linktf_demo")
     ap.add_argument("--json", help="also write the figures here")
@@ -116,17 +130,23 @@ def main() -> None:
     for s in (int(x) for x in args.strides.split(",")):
         source = PredictedTargets(predictors, refresh_stride=s, encoder=encoder)
         rows[f"predicted, S = {s}"] = run_loop(policy, episodes, ckpt.env_config, source, args.steps, args.warmup)
-    base = sum(rows["demo target (no high level)"].values())
-    parts = list(next(iter(rows.values())))
+    for s in (int(x) for x in args.async_strides.split(",") if x):
+        source = PredictedTargets(predictors, refresh_stride=s, encoder=encoder, asynchronous=True)
+        rows[f"predicted, S = {s}, asynchronous"] = run_loop(policy, episodes, ckpt.env_config, source, args.steps,
+                                                             args.warmup)  # fmt: skip
+    base = rows["demo target (no high level)"]["wall"]
+    parts = ["render", "encode", "predict", "policy", "physics + env"]
     print(f"closed loop, {args.envs} env(s), {args.steps} timed steps, tasks {', '.join(tasks)}; "
           f"torch threads {torch.get_num_threads()}; ms per control step of one env")  # fmt: skip
-    print("| row | " + " | ".join(parts) + " | total | control rate per env (Hz) | env steps/s | × demo-target step |")
-    print("|---|" + "---:|" * (len(parts) + 4))
+    print("| row | " + " | ".join(parts) + " | total | control rate per env (Hz) | env steps/s | × demo-target step "
+          "| forecast delay (steps) |")  # fmt: skip
+    print("|---|" + "---:|" * (len(parts) + 5))
     for name, r in rows.items():
-        total = sum(r.values())
+        total = r["wall"]
         cells = " | ".join(f"{1e3 * r[p] / args.envs:.2f}" for p in parts)
+        delay = f"{r['forecast delay (steps)']:.2f}" if "forecast delay (steps)" in r else "–"
         print(f"| {name} | {cells} | {1e3 * total / args.envs:.2f} | {1 / total:.1f} | {args.envs / total:.1f} "
-              f"| {total / base:.2f} |")  # fmt: skip
+              f"| {total / base:.2f} | {delay} |")  # fmt: skip
     if args.json:
         with open(args.json, "w") as f:
             json.dump({"envs": args.envs, "steps": args.steps, "rows": rows}, f, indent=2)

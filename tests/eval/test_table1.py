@@ -28,6 +28,11 @@ def test_rows_in_the_papers_order_for_the_policies_there_are():
     assert [r.name for r in both if r.policy == "dexfuture"] == ["DexFuture (unseen-task predictor)",
                                                                   "DexFuture (same-task predictor)"]  # fmt: skip
     assert all(r.policy in {FOLLOW, "linktf_demo", "dexfuture"} for r in both)
+    with_async = default_rows(["linktf_demo", "dexfuture"], ["seen"], asynchronous=True)
+    assert [(r.name, r.asynchronous) for r in with_async if r.policy == "dexfuture"] == [
+        ("DexFuture (same-task predictor)", False), ("DexFuture (same-task predictor, asynchronous predictor)", True)]
+    with pytest.raises(ValueError, match="only a predicted target has an asynchronous mode"):
+        Table1Row("x", "linktf_demo", "demo", asynchronous=True)
     with pytest.raises(ValueError, match="predicted target needs"):
         Table1Row("x", "linktf_demo", "predicted")
     obs = {"proprio": torch.zeros(3, 166)}
@@ -65,12 +70,14 @@ def hierarchy_inputs(tmp_path_factory):
 def test_eval_table1_end_to_end(hierarchy_inputs, tmp_path, timing):
     """Every row runs on the same episodes and the files are written; time-aligned, the PD floor row is the
     PD drives in the env, the perfect-predictor row (the demo re-anchored every S steps) is added, and every
-    episode says which judge passed or failed it."""
+    episode says which judge passed or failed it. (Aligned, a DexFuture policy also runs with the predictor
+    synchronous and asynchronous, the latter's forecast delay in the notes.)"""
     data, folds = hierarchy_inputs
     out = tmp_path / "table1"
+    extra = ["--dexfuture", "bundled:linktf_demo", "--async-predictor"] if timing == "aligned" else []
     assert main(["eval", "table1", "--data", str(data), "--predictors", ",".join(folds), "--roles", "unseen",
                  "--episodes", "1", "--min-episodes-per-task", "1", "--timing", timing,
-                 "--out", str(out)]) == 0  # fmt: skip
+                 "--out", str(out), *extra]) == 0  # fmt: skip
     text = (out / "table1.md").read_text()
     for name in ("PD floor", "PD drives, demo target", "per-link transformer, demo target",
                  "PD drives, predicted target (unseen-task predictor)",
@@ -81,7 +88,11 @@ def test_eval_table1_end_to_end(hierarchy_inputs, tmp_path, timing):
     by_row = {}
     for r in episodes:
         by_row.setdefault(r["row"], []).append((r["task"], r["seed"]))
-    assert len(by_row) == 7  # aligned: the PD floor row is the in-env one, and the re-anchored row is added
+    # aligned: the PD floor row is the in-env one, the re-anchored row and the two DexFuture rows are added
+    assert len(by_row) == (9 if timing == "aligned" else 7)
+    if timing == "aligned":
+        assert "| DexFuture (unseen-task predictor, asynchronous predictor) |" in text
+        assert "(unseen-task predictor, asynchronous predictor): forecasts arrived" in text
     reanchored = "PD drives, demo re-anchored every S (a perfect predictor)"
     assert (reanchored in by_row) == (timing == "aligned") and (f"| {reanchored} |" in text) == (timing == "aligned")
     assert all(sorted(v) == sorted(by_row["PD floor"]) for v in by_row.values())

@@ -566,7 +566,8 @@ def eval_table1(cfg: EvalTable1Command) -> dict[str, list[dict]]:
     if cfg.dexfuture:
         specs["dexfuture"] = cfg.dexfuture
     ds, indices, checkpoints, folds, encoder, notes = _hierarchy_inputs(cfg, specs)
-    rows = default_rows(list(specs), cfg.roles.split(","), reanchored=cfg.timing == "aligned")
+    rows = default_rows(list(specs), cfg.roles.split(","), reanchored=cfg.timing == "aligned",
+                        asynchronous=cfg.async_predictor)  # fmt: skip
     notes.append(f"rows: {len(rows)} + the PD floor; predicted targets refreshed every {cfg.refresh_stride} "
                  "control steps (60 Hz), interpolated between horizons in between")  # fmt: skip
     shared = dict(data=cfg.data, split=cfg.split, min_episodes_per_task=cfg.min_episodes_per_task)
@@ -587,9 +588,17 @@ def eval_table1(cfg: EvalTable1Command) -> dict[str, list[dict]]:
         demo_obs = (ds, ensure_features(ds, encoder) if encoder is not None else None)
         notes.append("DIAGNOSTIC: the predicted rows' predictor reads the recorded test demo (open loop, "
                      "privileged), not the rollout")  # fmt: skip
+    timings: dict[str, dict] = {}
     results |= run_table1(episodes, rows, policies, folds, episodes_per_task=cfg.episodes,
                           refresh_stride=cfg.refresh_stride, encoder=encoder, demo_observations=demo_obs,
-                          video_dir=out / "videos" if cfg.video else None, timing=cfg.timing)  # fmt: skip
+                          video_dir=out / "videos" if cfg.video else None, timing=cfg.timing,
+                          timings=timings)  # fmt: skip
+    for name, t in timings.items():
+        if "staleness" in t and t["staleness"]["refreshes"]:
+            s = t["staleness"]
+            notes.append(f"{name}: forecasts arrived {s['steps_sum'] / s['refreshes']:.2f} control steps after "
+                         f"their window on average (max {s['steps_max']}), {t['env_steps'] / t['seconds']:.0f} env "
+                         "steps/s")  # fmt: skip
     if cfg.timing == "aligned":
         results = {BASELINE: results.pop("PD drives, demo target"), **results}
     table = comparison_markdown(results, baseline=BASELINE, notes=notes)

@@ -402,6 +402,9 @@ class EvalTable1Command(Command):
         "clock", help="what each state is judged against: the demo frame of the same clock time (the demo's own "
         "phase durations), or the demo frame the motion reached (aligned: a pointer advancing 0-30 frames a step; "
         "1.5x the demo's length to reach its end); the PD floor row is then the PD drives in the env")
+    async_predictor: bool = arg(False, help="also each DexFuture row with the predictor in its own thread (the "
+                                "policy never waits for it; the target follows the last forecast until the next "
+                                "arrives), next to the synchronous row")  # fmt: skip
     min_episodes_per_task: int = _min_episodes()
     allow_train_seeds: bool = _allow_train_seeds()
 

@@ -24,6 +24,8 @@ from __future__ import annotations
 
 import time
 from collections.abc import Callable, Mapping, Sequence
+from concurrent.futures import Future, ThreadPoolExecutor
+from dataclasses import dataclass
 
 import numpy as np
 import torch
@@ -60,6 +62,34 @@ def route_predictors(
     return out
 
 
+@dataclass
+class _PendingFeatures:
+    """A window's visual features before encoding (:meth:`LiveObservations.gather`): the ring's features of
+    envs ``ids`` (B, K + 1, C, h, w), and the ring slots ``(rows, slots)`` still to encode with their RGB, the
+    frame index each holds and its env's episode count (to put each back where it belongs, or drop it)."""
+
+    ids: np.ndarray
+    rows: np.ndarray
+    slots: np.ndarray
+    frames: np.ndarray
+    episodes: np.ndarray
+    rgb: np.ndarray | None
+    feats: np.ndarray
+    first: np.ndarray
+    encoded: np.ndarray | None = None
+
+
+@dataclass
+class _Refresh:
+    """A refresh in flight (asynchronous mode): the worker's future and what its result is for."""
+
+    future: Future
+    ids: np.ndarray
+    frames: np.ndarray
+    episodes: np.ndarray
+    pending: _PendingFeatures | None
+
+
 class LiveObservations:
     """The predictor's inputs from the env's view: the structured scene frames and the rendered RGB of the
     last K + 1 control steps. Keeps a ring of encoder features aligned with the env's frame ring; a frame
@@ -88,17 +118,18 @@ class LiveObservations:
         self._n = n
         self._last_frame = np.full(n, -(10**9), np.int64)  # frame of each env's newest ring entry
         self._age = np.zeros(n, np.int64)  # frames seen since the episode started (0 at the start)
+        self._episode = np.zeros(n, np.int64)  # episodes each env started (a frame's key with its frame index)
         self._encoded = np.zeros((n, k1), bool)
         self._feats = np.zeros((n, k1, c.feature_dim, *c.feature_grid), np.float16) if c.use_vision else None
 
-    _STATE = ("_last_frame", "_age", "_encoded", "_feats")
+    _STATE = ("_last_frame", "_age", "_episode", "_encoded", "_feats")
 
     def get_state(self) -> dict:
         return {k: np.copy(getattr(self, k)) for k in self._STATE if getattr(self, k, None) is not None}
 
     def set_state(self, state: dict) -> None:
         self._allocate(len(state["_last_frame"]))
-        for k, v in state.items():
+        for k, v in state.items():  # (a state saved before ``_episode`` existed keeps zeros: every env in episode 0)
             setattr(self, k, np.array(v, copy=True))
 
     def advance(self, view: TargetView) -> np.ndarray:
@@ -117,6 +148,7 @@ class LiveObservations:
             if self._feats is not None:
                 self._feats[ids] = np.roll(self._feats[ids], -d, axis=1)
         self._age = np.where(fresh, 0, self._age + moved)
+        self._episode += fresh
         self._encoded[fresh] = False
         self._last_frame = view.frame.copy()
         return fresh
@@ -126,34 +158,62 @@ class LiveObservations:
         k1 = self.config.history + 1
         return np.arange(k1)[None] >= (k1 - 1 - np.minimum(self._age[ids], k1 - 1))[:, None]
 
-    def _features(self, view: TargetView, ids: np.ndarray, valid: np.ndarray) -> torch.Tensor:
-        """(B, K + 1, C, h, w) features of the envs ``ids``, encoding the frames not encoded yet (once each)."""
+    def _gather(self, view: TargetView, ids: np.ndarray, valid: np.ndarray) -> _PendingFeatures:
+        """What the features of the envs ``ids`` need (main thread: reads the view and the ring): the ring's
+        encoded features and the RGB of the frames not encoded yet."""
         k1 = self.config.history + 1
-        first = k1 - valid.sum(1)  # slot of each env's oldest frame of its episode
         rows, slots = np.nonzero(valid & ~self._encoded[ids])
-        if len(rows):
+        frames = self._last_frame[ids[rows]] - (k1 - 1 - slots)  # the frame each missing slot holds
+        rgb = np.ascontiguousarray(view.rgb[ids[rows], slots]) if len(rows) else None
+        return _PendingFeatures(ids=ids, rows=rows, slots=slots, frames=frames, episodes=self._episode[ids[rows]],
+                                rgb=rgb, feats=self._feats[ids].copy(), first=k1 - valid.sum(1))  # fmt: skip
+
+    def encode(self, pending: _PendingFeatures) -> torch.Tensor:
+        """(B, K + 1, C, h, w) features of a gathered window, encoding its missing frames (any thread; touches
+        nothing but ``pending``)."""
+        out = pending.feats
+        if len(pending.rows):
             t0 = time.perf_counter()
-            rgb = torch.from_numpy(np.ascontiguousarray(view.rgb[ids[rows], slots]))
-            feats = self.encoder(rgb).to(torch.float16).numpy()  # float16, as the training cache stores them
-            self._feats[ids[rows], slots] = feats
-            self._encoded[ids[rows], slots] = True
+            feats = self.encoder(torch.from_numpy(pending.rgb))
+            pending.encoded = feats.to(torch.float16).numpy()  # float16, as the training cache stores them
+            out[pending.rows, pending.slots] = pending.encoded
             self.timings["encode_s"] += time.perf_counter() - t0
-        out = self._feats[ids].copy()
-        for b, f in enumerate(first):  # slots before the episode hold its first frame, as the env's ring does
+        out = out.copy()
+        for b, f in enumerate(pending.first):  # slots before the episode hold its first frame, as the env's ring does
             out[b, :f] = out[b, f]
         return torch.from_numpy(out)
 
+    def store(self, pending: _PendingFeatures) -> None:
+        """Keep the frames ``encode`` encoded in the ring (main thread), each where its frame sits now — the
+        ring may have moved on since ``_gather`` — unless its episode has ended."""
+        if pending.encoded is None:
+            return
+        k1 = self.config.history + 1
+        env = pending.ids[pending.rows]
+        slot = k1 - 1 - (self._last_frame[env] - pending.frames)
+        keep = (slot >= 0) & (slot < k1) & (self._episode[env] == pending.episodes)
+        self._feats[env[keep], slot[keep]] = pending.encoded[keep]
+        self._encoded[env[keep], slot[keep]] = True
+
     def window(self, view: TargetView, ids: np.ndarray) -> dict[str, torch.Tensor]:
-        """The collated window batch (dataset key names) of the envs ``ids`` at their current frame."""
+        """The collated window batch (dataset key names) of the envs ``ids`` at their current frame, its
+        frames encoded (once each)."""
+        batch, pending = self.gather(view, ids)
+        if pending is not None:
+            batch["features"] = self.encode(pending)
+            self.store(pending)
+        return batch
+
+    def gather(self, view: TargetView, ids: np.ndarray) -> tuple[dict[str, torch.Tensor], _PendingFeatures | None]:
+        """The window batch of the envs ``ids`` without its ``features``, and what they need (None without
+        vision): ``encode`` then gives them, in whichever thread runs the predictor."""
         valid = self._valid_slots(ids)
         batch = {f"hist/{f}": torch.from_numpy(np.ascontiguousarray(view.scene_frames[f][ids])) for f in HISTORY_FIELDS}
         for f in EPISODE_FIELDS:
             batch[f] = torch.from_numpy(np.ascontiguousarray(view.scene_entities[f][ids]))
         batch["hist_mask"] = torch.from_numpy(valid)
         batch["t"] = torch.from_numpy(view.frame[ids].astype(np.int64))  # the task clock (frame of the state)
-        if self.config.use_vision:
-            batch["features"] = self._features(view, ids, valid)
-        return batch
+        return batch, (self._gather(view, ids, valid) if self.config.use_vision else None)
 
 
 class DemoObservations:
@@ -213,7 +273,19 @@ class PredictedTargets:
     (the encoder is built from the predictors' config when None; a no-vision predictor needs none).
     ``timings`` holds the seconds spent encoding and predicting, and ``refreshes`` the number of env
     refreshes, since construction. ``on_window``, when set, is called with (env ids, collated input window)
-    at every refresh — what the predictor saw (closed-loop training windows record it)."""
+    at every refresh — what the predictor saw (closed-loop training windows record it; without the visual
+    ``features`` in the asynchronous mode, where they are encoded in the worker).
+
+    ``asynchronous=True`` (live observations only; going beyond the paper): a refresh never makes the
+    control step wait. The due envs' window is taken from the view and handed to a worker thread that
+    encodes its new frames and runs the predictor; meanwhile every env keeps following its previous
+    prediction (clamped at the last horizon), and an env with none yet (an episode's first steps) holds its
+    current state. A finished prediction is put in place at the next step, counted from the frame its
+    window was taken at, so the target carries on along the forecast from where it was made. One refresh
+    is in flight at a time; envs that fall due meanwhile go in the next. ``staleness`` counts the refreshes
+    put in place and the control steps they arrived after their window (sum, max). Call :meth:`close` when
+    done (it also happens at interpreter exit); saving the source's state waits for the refresh in flight.
+    """
 
     name = "predicted"
 
@@ -226,6 +298,7 @@ class PredictedTargets:
         encoder: FrozenEncoder | None = None,
         encoder_weights: str | None = None,
         precision: str = "auto",
+        asynchronous: bool = False,
     ) -> None:
         if refresh_stride < 1:
             raise ValueError(f"refresh_stride: expected ≥ 1 control steps, got {refresh_stride}")
@@ -247,10 +320,17 @@ class PredictedTargets:
         self.precision = precision = resolve_precision(precision)
         self.horizons = np.asarray(c.horizons, dtype=np.float64)
         self.observations = observations or LiveObservations(encoder, encoder_weights)
+        if asynchronous and not isinstance(self.observations, LiveObservations):
+            raise ValueError("predicted: the asynchronous mode runs on live observations (a recorded demo's "
+                             "frames cost nothing to wait for)")  # fmt: skip
         self.needs = self.observations.bind(c, precision)
+        self.asynchronous = bool(asynchronous)
         self.predict_s = 0.0
         self.refreshes = 0
+        self.staleness = {"refreshes": 0, "steps_sum": 0, "steps_max": 0}
         self.on_window: Callable[[np.ndarray, dict[str, torch.Tensor]], None] | None = None
+        self._worker: ThreadPoolExecutor | None = None
+        self._job: _Refresh | None = None
         self._n = 0
 
     @property
@@ -258,15 +338,19 @@ class PredictedTargets:
         return {"encode_s": self.observations.timings.get("encode_s", 0.0), "predict_s": self.predict_s}
 
     def _allocate(self, n: int) -> None:
+        self._drop_job()
         self._n = n
         self._refresh_frame = np.zeros(n, np.int64)  # frame the stored prediction was made at
         self._has_pred = np.zeros(n, bool)
+        self._episode = np.zeros(n, np.int64)  # episodes each env started (a late refresh of an ended one: dropped)
         self._pred: dict[str, np.ndarray] | None = None  # Reference fields (N, M, ...)
 
     def reset(self, env_ids: np.ndarray, view: TargetView) -> None:
         if self._n != view.num_envs:
             self._allocate(view.num_envs)
-        self._has_pred[np.asarray(env_ids, dtype=np.int64)] = False
+        env_ids = np.asarray(env_ids, dtype=np.int64)
+        self._has_pred[env_ids] = False
+        self._episode[env_ids] += 1
 
     def forecast(self, env: int) -> np.ndarray | None:
         """World positions (M, 2, 28, 3) of the hand links at the horizons of env ``env``'s latest refresh (for
@@ -277,10 +361,13 @@ class PredictedTargets:
 
     def get_state(self) -> dict:
         """Everything the next references depend on (for an env's exact save / restore): the stored
-        predictions, their refresh frames, the observation ring."""
+        predictions, their refresh frames, the observation ring (a refresh in flight is waited for and put in
+        place first)."""
+        self._collect(wait=True)
         pred = None if self._pred is None else {k: v.copy() for k, v in self._pred.items()}
         return {"refresh_frame": self._refresh_frame.copy(), "has_pred": self._has_pred.copy(), "pred": pred,
-                "observations": self.observations.get_state(), "refreshes": self.refreshes}  # fmt: skip
+                "observations": self.observations.get_state(), "refreshes": self.refreshes,
+                "episode": self._episode.copy()}  # fmt: skip
 
     def set_state(self, state: dict) -> None:
         self._allocate(len(state["refresh_frame"]))
@@ -289,36 +376,119 @@ class PredictedTargets:
         self._pred = None if state["pred"] is None else {k: np.array(v, copy=True) for k, v in state["pred"].items()}
         self.observations.set_state(state["observations"])
         self.refreshes = int(state["refreshes"])
+        if "episode" in state:
+            self._episode = np.array(state["episode"], copy=True)
 
     def reference(self, view: TargetView) -> Reference:
         if self._n != view.num_envs:
             self._allocate(view.num_envs)
-        self._has_pred[self.observations.advance(view)] = False
+        fresh = self.observations.advance(view)
+        self._has_pred[fresh] = False
+        self._episode += fresh
+        if self.asynchronous:
+            self._collect(wait=False, frame=view.frame)
         due = ~self._has_pred | (view.frame - self._refresh_frame >= self.refresh_stride)
-        if due.any():
-            self._refresh(view, np.flatnonzero(due))
-        return self._interpolate(view.target_frame - self._refresh_frame)
+        if not due.any():
+            pass
+        elif not self.asynchronous:
+            ids = np.flatnonzero(due)
+            window = self.observations.window(view, ids)
+            if self.on_window is not None:
+                self.on_window(ids, window)
+            self._install(ids, view.frame[ids], self._predict(window, None, self._groups(view, ids)))
+        elif self._job is None:
+            self._submit(view, np.flatnonzero(due))
+        if self._pred is None:
+            return self._hold(view)
+        ref = self._interpolate(view.target_frame - self._refresh_frame)
+        if self._has_pred.all():
+            return ref
+        hold, has = self._hold(view).to_dict(), self._has_pred
+        return Reference(**{k: np.where(has.reshape(-1, *([1] * (v.ndim - 1))), v, hold[k])
+                            for k, v in ref.to_dict().items()})  # fmt: skip
+
+    # -- refreshes --------------------------------------------------------------------------------------
 
     @torch.no_grad()
-    def _refresh(self, view: TargetView, ids: np.ndarray) -> None:
-        window = self.observations.window(view, ids)
-        if self.on_window is not None:
-            self.on_window(ids, window)
+    def _predict(self, window: dict[str, torch.Tensor], pending: _PendingFeatures | None,
+                 groups: list[tuple[FuturePredictor, np.ndarray]]) -> dict[str, np.ndarray]:  # fmt: skip
+        """Decoded references (B, M, ...) of a window batch (any thread: touches neither the view nor the
+        source's stored predictions)."""
+        if pending is not None:
+            window["features"] = self.observations.encode(pending)
         inputs = model_inputs(window)
         t0 = time.perf_counter()
-        for model, members in self._groups(view, ids):
+        out: dict[str, np.ndarray] = {}
+        for model, members in groups:
             sub = {k: v[members] for k, v in inputs.items()}
             with torch.autocast("cpu", dtype=torch.bfloat16, enabled=self.precision == "bf16"):
                 pred = model(sub)["pred"]
-            ref = FuturePredictor.reference(pred).to_dict()
-            if self._pred is None:
-                self._pred = {k: np.zeros((self._n, *v.shape[1:])) for k, v in ref.items()}
-            for k, v in ref.items():
-                self._pred[k][ids[members]] = v
+            for k, v in FuturePredictor.reference(pred).to_dict().items():
+                out.setdefault(k, np.zeros((len(window["t"]), *v.shape[1:])))[members] = v
         self.predict_s += time.perf_counter() - t0
-        self._refresh_frame[ids] = view.frame[ids]
+        return out
+
+    def _install(self, ids: np.ndarray, frames: np.ndarray, ref: dict[str, np.ndarray]) -> None:
+        if self._pred is None:
+            self._pred = {k: np.zeros((self._n, *v.shape[1:])) for k, v in ref.items()}
+        for k, v in ref.items():
+            self._pred[k][ids] = v
+        self._refresh_frame[ids] = frames
         self._has_pred[ids] = True
         self.refreshes += len(ids)
+
+    def _submit(self, view: TargetView, ids: np.ndarray) -> None:
+        """Hand the window of envs ``ids`` to the worker (asynchronous mode)."""
+        window, pending = self.observations.gather(view, ids)
+        if self.on_window is not None:
+            self.on_window(ids, window)
+        if self._worker is None:
+            self._worker = ThreadPoolExecutor(max_workers=1, thread_name_prefix="dexfuture-predictor")
+        future = self._worker.submit(self._predict, window, pending, self._groups(view, ids))
+        self._job = _Refresh(future, ids, view.frame[ids].copy(), self._episode[ids].copy(), pending)
+
+    def _collect(self, *, wait: bool, frame: np.ndarray | None = None) -> None:
+        """Put the refresh in flight in place if it is done (or ``wait``): for the envs still in the episode
+        it was made for, counted from the frame its window was taken at."""
+        job = self._job
+        if job is None or not (wait or job.future.done()):
+            return
+        self._job = None
+        ref = job.future.result()
+        if job.pending is not None:
+            self.observations.store(job.pending)
+        keep = self._episode[job.ids] == job.episodes
+        self._install(job.ids[keep], job.frames[keep], {k: v[keep] for k, v in ref.items()})
+        if frame is not None and keep.any():
+            late = frame[job.ids[keep]] - job.frames[keep]
+            s = self.staleness
+            s["refreshes"] += int(keep.sum())
+            s["steps_sum"] += int(late.sum())
+            s["steps_max"] = max(s["steps_max"], int(late.max()))
+
+    def _drop_job(self) -> None:
+        if getattr(self, "_job", None) is not None:
+            self._job.future.cancel()
+            try:
+                self._job.future.result()
+            except Exception:  # noqa: BLE001  (a dropped refresh's failure is of no consequence)
+                pass
+            self._job = None
+
+    def close(self) -> None:
+        """Wait for the refresh in flight, stop the worker thread."""
+        self._drop_job()
+        if self._worker is not None:
+            self._worker.shutdown(wait=True)
+            self._worker = None
+
+    def _hold(self, view: TargetView) -> Reference:
+        """Every env's current state, at rest: the target of an env the asynchronous mode has no forecast for."""
+        live = view.live.to_dict()
+        for k in ("wrist_lin_vel", "wrist_ang_vel", "link_vel", "entity_lin_vel", "entity_ang_vel"):
+            live[k] = np.zeros_like(live[k])
+        now = {k: view.scene_frames[k][:, -1] for k in ("tip_entity_dist", "joint_pos")}
+        return Reference(**live, **now)
 
     def _groups(self, view: TargetView, ids: np.ndarray) -> list[tuple[FuturePredictor, np.ndarray]]:
         """(predictor, positions in ``ids``) of the envs each predictor answers."""

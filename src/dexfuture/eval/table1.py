@@ -46,19 +46,25 @@ class Table1Row:
     target: str  # "demo" | "none" | "predicted" | "demo_reanchored" (privileged: a perfect receding-horizon predictor)
     predictor: str | None = None  # with "predicted": "unseen" (never saw the task) or "seen"
     refresh_stride: int | None = None  # with "predicted": S for this row (None: the run's)
+    asynchronous: bool = False  # with "predicted": the predictor in its own thread, the policy never waiting
 
     def __post_init__(self) -> None:
         if (self.target == "predicted") != (self.predictor in PREDICTOR_ROLES):
             raise ValueError(f"{self.name}: a predicted target needs predictor 'unseen' or 'seen', others none")
+        if self.asynchronous and self.target != "predicted":
+            raise ValueError(f"{self.name}: only a predicted target has an asynchronous mode")
 
 
 def default_rows(
-    policies: Sequence[str], roles: Sequence[str] = PREDICTOR_ROLES, *, reanchored: bool = False
+    policies: Sequence[str], roles: Sequence[str] = PREDICTOR_ROLES, *, reanchored: bool = False,
+    asynchronous: bool = False,
 ) -> list[Table1Row]:
     """The table's rows for the policies there are (keys ``mlp_demo``, ``linktf_demo``, ``linktf_none``,
     ``dexfuture``) and the predictor roles asked for, in the paper's order; with ``reanchored`` (meaningful
     under time-aligned judging only) also the PD drives on the demo re-anchored at the pointer every S steps
-    (:class:`~dexfuture.control.target_sources.ReanchoredDemoTargets`): what a perfect predictor would give."""
+    (:class:`~dexfuture.control.target_sources.ReanchoredDemoTargets`): what a perfect predictor would give;
+    with ``asynchronous`` each DexFuture row also with the predictor in its own thread (the policy never
+    waiting; ``PredictedTargets(asynchronous=True)``), next to the synchronous one."""
     have = set(policies) | {FOLLOW}
     rows = [
         Table1Row("PD drives, demo target", FOLLOW, "demo"),
@@ -70,8 +76,11 @@ def default_rows(
         rows.append(Table1Row("PD drives, demo re-anchored every S (a perfect predictor)", FOLLOW, "demo_reanchored"))
     for role in roles:
         label = "unseen-task predictor" if role == "unseen" else "same-task predictor"
+        rows.append(Table1Row(f"DexFuture ({label})", "dexfuture", "predicted", role))
+        if asynchronous:
+            rows.append(Table1Row(f"DexFuture ({label}, asynchronous predictor)", "dexfuture", "predicted", role,
+                                  asynchronous=True))  # fmt: skip
         rows += [
-            Table1Row(f"DexFuture ({label})", "dexfuture", "predicted", role),
             Table1Row(f"PD drives, predicted target ({label})", FOLLOW, "predicted", role),
             Table1Row(f"demo-target transformer, predicted target ({label})", "linktf_demo", "predicted", role),
         ]
@@ -114,7 +123,8 @@ def run_table1(
             by_task = route_predictors(folds, tasks, row.predictor)
             stride = row.refresh_stride or refresh_stride
             observations = DemoObservations(*demo_observations) if demo_observations else None
-            source = PredictedTargets(by_task, refresh_stride=stride, encoder=encoder, observations=observations)
+            source = PredictedTargets(by_task, refresh_stride=stride, encoder=encoder, observations=observations,
+                                      asynchronous=row.asynchronous)  # fmt: skip
         elif row.target == "demo_reanchored":
             source = make_target_source(row.target, refresh_stride=row.refresh_stride or refresh_stride)
         else:
@@ -123,11 +133,17 @@ def run_table1(
         config = EvalConfig(episodes_per_task=episodes_per_task, target=row.target, num_envs=num_envs,
                             video_dir=videos, timing=timing)  # fmt: skip
         t0 = time.perf_counter()
-        rows_out = evaluate_policy(policy, episodes, config, target_source=source, env_config=env_config)
+        try:
+            rows_out = evaluate_policy(policy, episodes, config, target_source=source, env_config=env_config)
+        finally:
+            if hasattr(source, "close"):
+                source.close()
         if timings is not None:
             steps = sum(int(r["steps"]) for r in rows_out)
             timings[row.name] = {"seconds": time.perf_counter() - t0, "env_steps": steps,
                                  **getattr(source, "timings", {})}  # fmt: skip
+            if row.asynchronous:
+                timings[row.name]["staleness"] = dict(source.staleness)
         results[row.name] = rows_out
     return results
 
