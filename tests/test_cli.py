@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 import torch
 
-from dexfuture.assets import bundled_policies, bundled_policy
+from dexfuture.assets import bundled_policies, bundled_policy, bundled_predictors
 from dexfuture.cli import commands, main
 from dexfuture.data.demos.base import record_demo
 from dexfuture.data.demos.generate import make_demo, scene_config
@@ -369,18 +369,22 @@ def test_run_calls_each_step_with_its_config(tmp_path, monkeypatch):
     from dexfuture.cli import RunCommand, run_main_job
 
     calls = []
-    for name in ("generate", "sheet", "video", "floor", "eval_compare"):
+    for name in ("generate", "sheet", "video", "floor", "eval_table1"):
         monkeypatch.setattr(commands, name, lambda cfg, name=name: calls.append((name, cfg)))
     assert run_main_job(RunCommand(out=tmp_path, per_task=3, image_size=64, eval_per_task=2)) == tmp_path
     names = [name for name, _ in calls]
-    assert names == ["generate", "sheet", "video", "floor", "generate", "eval_compare"]
-    demos, _, _, floor_cfg, fresh, compare = (cfg for _, cfg in calls)
+    assert names == ["generate", "sheet", "video", "floor", "generate", "eval_table1"]
+    demos, _, _, floor_cfg, fresh, table1 = (cfg for _, cfg in calls)
     assert (demos.per_task, demos.image_size, demos.out, demos.no_rgb) == (3, 64, tmp_path / "demos", False)
     assert (floor_cfg.split, floor_cfg.csv) == ("all", tmp_path / "floor.csv")
     # the policies' demos: seeds no shipped policy trained or was picked on (they trained on 0–39), all of them
     assert (fresh.per_task, fresh.seed, fresh.no_rgb, fresh.out) == (2, 2000, True, tmp_path / "eval_demos")
-    assert compare.policies == tuple(f"bundled:{n}" for n in bundled_policies()) and compare.episodes == 2
-    assert compare.split == "all" and compare.data == fresh.out
+    # Table 1 of the bundled models on them: every task by the fold predictor that never saw it
+    assert (table1.mlp, table1.linktf, table1.linktf_none) == ("bundled:mlp_demo", "bundled:linktf_demo",
+                                                               "bundled:linktf_none")  # fmt: skip
+    assert table1.predictors == tuple(f"bundled:{n}" for n in bundled_predictors()) and table1.roles == "unseen"
+    assert table1.episodes == 2 and table1.split == "all" and table1.data == fresh.out
+    assert table1.dexfuture == ("bundled:dexfuture" if "dexfuture" in bundled_policies() else None)
     calls.clear()
     run_main_job(RunCommand(out=tmp_path, eval_per_task=0))
     assert [name for name, _ in calls] == ["generate", "sheet", "video", "floor"]

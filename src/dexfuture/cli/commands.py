@@ -1,6 +1,6 @@
 """One plain function per ``dexfuture`` command, each taking its typed config (``configs.py``).
 
-The functions call each other with configs (``run_main_job`` → ``generate``, ``floor``, ``eval_compare``),
+The functions call each other with configs (``run_main_job`` → ``generate``, ``floor``, ``eval_table1``),
 never with parsed argv. Library modules are imported inside the functions: ``--help`` imports no MuJoCo
 or torch, and a module that moves needs its import changed on one line here.
 """
@@ -643,8 +643,8 @@ def eval_strides(cfg: EvalStridesCommand) -> dict[str, list[dict]]:
 
 
 def run_main_job(cfg: RunCommand) -> Path:
-    """Demos of every task, contact sheet, episode video, tracking floor, and the bundled policies on
-    held-out demos (unless ``eval_per_task`` is 0) → the output directory."""
+    """Demos of every task, contact sheet, episode video, tracking floor, and Table 1 of the bundled policies
+    and predictors on fresh demos (unless ``eval_per_task`` is 0) → the output directory."""
     out = Path(cfg.out)
     data = out / "demos"
     workers = os.cpu_count() or 1
@@ -654,31 +654,34 @@ def run_main_job(cfg: RunCommand) -> Path:
     video(VideoCommand(data=data, episode=0, out=out / "episode0.mp4"))
     floor(FloorCommand(data=data, split="all", csv=out / "floor.csv", markdown=out / "tracking_floor.md"))
     made = "contact_sheet.png, episode0.mp4, tracking_floor.md, floor.csv"
-    if cfg.eval_per_task > 0 and _run_bundled_policies(out, cfg.eval_per_task, workers):
-        made += ", policies.md, policies/<name>/eval.csv + videos"
+    if cfg.eval_per_task > 0 and _run_bundled_table1(out, cfg.eval_per_task, workers):
+        made += ", table1/ (table1.md, table1_per_task.md, summary.csv, episodes.csv, table1_sr.png)"
     print(f"main job done: {out}/ ({made})")
     return out
 
 
-MAIN_JOB_EVAL_SEED = 2000  # the main job's policy demos: seeds no shipped policy trained or was picked on
+MAIN_JOB_EVAL_SEED = 2000  # the main job's Table 1 demos: seeds no shipped policy or predictor trained or was picked on
 
 
-def _run_bundled_policies(out: Path, per_task: int, workers: int) -> bool:
+def _run_bundled_table1(out: Path, per_task: int, workers: int) -> bool:
     """Fresh demos of every task (seeds from ``MAIN_JOB_EVAL_SEED``: the shipped policies trained on seeds
-    0–39 and were picked on the held-out ones among them), then the PD floor and every bundled policy on
-    them; False if this install ships no policies."""
-    from dexfuture.assets import bundled_policies
+    0–39 and were picked on the held-out ones among them, the predictors on fewer), then Table 1 on them:
+    the PD floor, every bundled policy with its target, and the bundled fold predictors' predicted targets
+    (each task by the fold that never saw it) followed by the PD drives, the demo-target transformer and,
+    when one is bundled, the DexFuture policy; False if this install ships no policies or predictors."""
+    from dexfuture.assets import bundled_policies, bundled_predictors
 
-    names = bundled_policies()
-    if not names:
-        print("no bundled policies in this install: skipping the policy evaluation")
+    policies, predictors = bundled_policies(), bundled_predictors()
+    if not {"mlp_demo", "linktf_demo", "linktf_none"} <= set(policies) or not predictors:
+        print("this install lacks the bundled policies or predictors: skipping Table 1")
         return False
     fresh = out / "eval_demos"
     generate(GenerateCommand(per_task=per_task, seed=MAIN_JOB_EVAL_SEED, out=fresh, no_rgb=True, image_size=64,
                              overwrite=True, workers=workers))  # fmt: skip
-    eval_compare(EvalCompareCommand(
-        data=fresh, policies=tuple(f"bundled:{n}" for n in names), split="all", episodes=per_task,
-        out=out / "policies", markdown=out / "policies.md",
+    eval_table1(EvalTable1Command(
+        data=fresh, predictors=tuple(f"bundled:{n}" for n in predictors), roles="unseen", split="all",
+        episodes=per_task, out=out / "table1",
+        dexfuture="bundled:dexfuture" if "dexfuture" in policies else None,
     ))  # fmt: skip
     return True
 

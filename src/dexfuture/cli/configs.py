@@ -439,11 +439,11 @@ class EvalStridesCommand(Command):
 
 @dataclass(frozen=True, kw_only=True)
 class RunCommand(Command):
-    """main job: demos of every task, contact sheet, video, tracking floor"""
+    """main job: demos of every task, contact sheet, video, tracking floor, Table 1 of the bundled models"""
 
     out: Path = arg(Path("runs/main"), help="output directory")
     per_task: int = arg(2, help="demos per task", at_least=1)
     image_size: int = arg(224, help="egocentric camera width = height, px", at_least=32, at_most=1024)
     eval_per_task: int = arg(
-        2, help="held-out demos per task the bundled policies are evaluated on (0 = skip)", at_least=0
+        2, help="fresh demos per task Table 1 evaluates the bundled policies and predictors on (0 = skip)", at_least=0
     )
