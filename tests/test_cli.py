@@ -193,7 +193,7 @@ FLAGS = {
                           "--min-episodes-per-task", "--allow-train-seeds"],  # the last two: evaluation protocol
     ("eval", "table1"): ["--data", "--predictors", "--mlp", "--linktf", "--linktf-none", "--dexfuture", "--roles",
                          "--split", "--episodes", "--refresh-stride", "--predictor-inputs", "--out", "--video",
-                         "--timing", "--async-predictor", "--min-episodes-per-task",
+                         "--timing", "--async-predictor", "--forecast-delay", "--min-episodes-per-task",
                          "--allow-train-seeds"],
     ("eval", "refresh-strides"): ["--data", "--predictors", "--policy", "--role", "--strides", "--split",
                                   "--episodes", "--out", "--min-episodes-per-task", "--allow-train-seeds"],

@@ -39,6 +39,6 @@ def test_every_command_of_the_retrain_script_parses():
     assert tested_on and all(demos[p][0] == 1000 for p in tested_on) and all(demos[p][0] == 0 for p in trained_on)
     # every model Table 1 evaluates comes out of an earlier step of the script
     table1 = configs[kinds.index(("eval", "table1"))]
-    made = {str(getattr(c, "out")) for c in configs[: kinds.index(("eval", "table1"))]}
+    made = {str(c.out) for c in configs[: kinds.index(("eval", "table1"))]}
     for spec in (table1.mlp, table1.linktf, table1.linktf_none, table1.dexfuture, *table1.predictors):
         assert any(spec == m or spec.startswith(m + "/") for m in made), spec

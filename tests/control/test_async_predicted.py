@@ -160,8 +160,10 @@ def test_a_refresh_for_an_ended_episode_is_dropped(tiny_ds):
 def test_the_asynchronous_mode_needs_live_observations(tiny_ds):
     from dexfuture.control.predicted import DemoObservations
 
-    with pytest.raises(ValueError, match="asynchronous mode runs on live observations"):
+    with pytest.raises(ValueError, match="asynchronous mode and forecast delays run on live observations"):
         PredictedTargets(tiny_predictor(use_vision=False), observations=DemoObservations(tiny_ds), asynchronous=True)
+    with pytest.raises(ValueError, match="forecast delays run on live observations"):
+        PredictedTargets(tiny_predictor(use_vision=False), observations=DemoObservations(tiny_ds), forecast_delay=2)
 
 
 def test_the_env_runs_the_asynchronous_source(episodes):  # noqa: F811
@@ -178,3 +180,40 @@ def test_the_env_runs_the_asynchronous_source(episodes):  # noqa: F811
     env.set_state(state)
     env.close()
     src.close()
+
+
+@pytest.mark.parametrize("delay", [1, 3])
+def test_a_forecast_delay_puts_each_forecast_in_place_d_steps_after_its_window(tiny_ds, delay):
+    """The deterministic twin of the thread: a window at a due frame r becomes the target at r + D (counted
+    from r), the env holds until its first forecast arrives and no refresh is due while one waits."""
+    model = tiny_predictor(clock_steps=6)
+    k = model.config.history
+    ep = tiny_ds.episode(0, fields=FIELDS)
+    stride = 2
+    delayed = PredictedTargets(model, refresh_stride=stride, encoder=make_encoder("tiny_test"), precision="fp32",
+                               forecast_delay=delay)  # fmt: skip
+    at_once = PredictedTargets(model, refresh_stride=1, encoder=make_encoder("tiny_test"), precision="fp32")
+    forecasts, last_window = {}, None
+    for t in range(12):
+        view = view_of_episode(ep, t, k, 1, "cut_bread")
+        if t == 0:
+            delayed.reset(np.array([0]), view)
+            at_once.reset(np.array([0]), view)
+        at_once.reference(view)
+        forecasts[t] = {f: v.copy() for f, v in at_once._pred.items()}  # the forecast made at frame t
+        before = delayed.refreshes
+        ref = delayed.reference(view)
+        if t < delay:
+            np.testing.assert_allclose(ref.link_pos, view.live.link_pos)  # nothing arrived yet: hold
+            continue
+        if delayed.refreshes > before:
+            last_window = int(delayed._refresh_frame[0])
+            assert last_window == t - delay  # arrived D steps after its window
+        h = min(t + 1 - last_window, model.config.horizons[-1])
+        np.testing.assert_allclose(ref.link_pos[0], forecasts[last_window]["link_pos"][0, h], atol=1e-6)
+    # windows every max(S, D) steps: none is due while a forecast waits
+    assert delayed.staleness["steps_max"] == delay and delayed.staleness["refreshes"] >= 2
+    state = delayed.get_state()
+    assert all(set(d) == {"ids", "frames", "episodes", "ref"} for d in state["delayed"])
+    with pytest.raises(ValueError, match="forecast_delay"):
+        PredictedTargets(model, forecast_delay=2, asynchronous=True, encoder=make_encoder("tiny_test"))

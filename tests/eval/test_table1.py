@@ -28,9 +28,11 @@ def test_rows_in_the_papers_order_for_the_policies_there_are():
     assert [r.name for r in both if r.policy == "dexfuture"] == ["DexFuture (unseen-task predictor)",
                                                                   "DexFuture (same-task predictor)"]  # fmt: skip
     assert all(r.policy in {FOLLOW, "linktf_demo", "dexfuture"} for r in both)
-    with_async = default_rows(["linktf_demo", "dexfuture"], ["seen"], asynchronous=True)
-    assert [(r.name, r.asynchronous) for r in with_async if r.policy == "dexfuture"] == [
-        ("DexFuture (same-task predictor)", False), ("DexFuture (same-task predictor, asynchronous predictor)", True)]
+    with_async = default_rows(["linktf_demo", "dexfuture"], ["seen"], asynchronous=True, forecast_delay=6)
+    assert [(r.name, r.asynchronous, r.forecast_delay) for r in with_async if r.policy == "dexfuture"] == [
+        ("DexFuture (same-task predictor)", False, 0),
+        ("DexFuture (same-task predictor, asynchronous predictor)", True, 0),
+        ("DexFuture (same-task predictor, forecasts 6 steps late)", False, 6)]  # fmt: skip
     with pytest.raises(ValueError, match="only a predicted target has an asynchronous mode"):
         Table1Row("x", "linktf_demo", "demo", asynchronous=True)
     with pytest.raises(ValueError, match="predicted target needs"):
@@ -71,10 +73,11 @@ def test_eval_table1_end_to_end(hierarchy_inputs, tmp_path, timing):
     """Every row runs on the same episodes and the files are written; time-aligned, the PD floor row is the
     PD drives in the env, the perfect-predictor row (the demo re-anchored every S steps) is added, and every
     episode says which judge passed or failed it. (Aligned, a DexFuture policy also runs with the predictor
-    synchronous and asynchronous, the latter's forecast delay in the notes.)"""
+    synchronous, asynchronous and with forecasts 3 steps late, the delays in the notes.)"""
     data, folds = hierarchy_inputs
     out = tmp_path / "table1"
-    extra = ["--dexfuture", "bundled:linktf_demo", "--async-predictor"] if timing == "aligned" else []
+    extra = ["--dexfuture", "bundled:linktf_demo", "--async-predictor", "--forecast-delay", "3"]
+    extra = extra if timing == "aligned" else []
     assert main(["eval", "table1", "--data", str(data), "--predictors", ",".join(folds), "--roles", "unseen",
                  "--episodes", "1", "--min-episodes-per-task", "1", "--timing", timing,
                  "--out", str(out), *extra]) == 0  # fmt: skip
@@ -88,11 +91,12 @@ def test_eval_table1_end_to_end(hierarchy_inputs, tmp_path, timing):
     by_row = {}
     for r in episodes:
         by_row.setdefault(r["row"], []).append((r["task"], r["seed"]))
-    # aligned: the PD floor row is the in-env one, the re-anchored row and the two DexFuture rows are added
-    assert len(by_row) == (9 if timing == "aligned" else 7)
+    # aligned: the PD floor row is the in-env one, the re-anchored row and the three DexFuture rows are added
+    assert len(by_row) == (10 if timing == "aligned" else 7)
     if timing == "aligned":
         assert "| DexFuture (unseen-task predictor, asynchronous predictor) |" in text
         assert "(unseen-task predictor, asynchronous predictor): forecasts arrived" in text
+        assert "(unseen-task predictor, forecasts 3 steps late): forecasts arrived 3.00 control steps" in text
     reanchored = "PD drives, demo re-anchored every S (a perfect predictor)"
     assert (reanchored in by_row) == (timing == "aligned") and (f"| {reanchored} |" in text) == (timing == "aligned")
     assert all(sorted(v) == sorted(by_row["PD floor"]) for v in by_row.values())

@@ -567,7 +567,7 @@ def eval_table1(cfg: EvalTable1Command) -> dict[str, list[dict]]:
         specs["dexfuture"] = cfg.dexfuture
     ds, indices, checkpoints, folds, encoder, notes = _hierarchy_inputs(cfg, specs)
     rows = default_rows(list(specs), cfg.roles.split(","), reanchored=cfg.timing == "aligned",
-                        asynchronous=cfg.async_predictor)  # fmt: skip
+                        asynchronous=cfg.async_predictor, forecast_delay=cfg.forecast_delay)  # fmt: skip
     notes.append(f"rows: {len(rows)} + the PD floor; predicted targets refreshed every {cfg.refresh_stride} "
                  "control steps (60 Hz), interpolated between horizons in between")  # fmt: skip
     shared = dict(data=cfg.data, split=cfg.split, min_episodes_per_task=cfg.min_episodes_per_task)

@@ -405,6 +405,9 @@ class EvalTable1Command(Command):
     async_predictor: bool = arg(False, help="also each DexFuture row with the predictor in its own thread (the "
                                 "policy never waits for it; the target follows the last forecast until the next "
                                 "arrives), next to the synchronous row")  # fmt: skip
+    forecast_delay: int = arg(0, help="also each DexFuture row with every forecast put in place this many control "
+                              "steps after its window (deterministic; the delay benchmarks/control.py measures for "
+                              "one robot with the asynchronous predictor)", at_least=0)  # fmt: skip
     min_episodes_per_task: int = _min_episodes()
     allow_train_seeds: bool = _allow_train_seeds()
 

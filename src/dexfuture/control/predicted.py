@@ -264,6 +264,12 @@ class DemoObservations:
         return batch
 
 
+def _copy_delayed(d: dict) -> dict:
+    """A deep copy of a waiting forecast (``forecast_delay``): ids, frames, episodes and its reference arrays."""
+    return {k: ({f: a.copy() for f, a in v.items()} if isinstance(v, dict) else np.array(v, copy=True))
+            for k, v in d.items()}  # fmt: skip
+
+
 class PredictedTargets:
     """``PredictedTargets(predictor, refresh_stride=S, observations=LiveObservations())``: see the module
     docstring.
@@ -285,6 +291,12 @@ class PredictedTargets:
     is in flight at a time; envs that fall due meanwhile go in the next. ``staleness`` counts the refreshes
     put in place and the control steps they arrived after their window (sum, max). Call :meth:`close` when
     done (it also happens at interpreter exit); saving the source's state waits for the refresh in flight.
+
+    ``forecast_delay=D`` (live observations, synchronous): the deterministic twin of the asynchronous mode
+    for evaluation — each forecast is computed at once but put in place D control steps after its window
+    (an env keeps its previous forecast, or holds, meanwhile; none of its refreshes is due while one
+    waits). In a batched evaluation the thread's delay depends on the batch, not on the robot; D set to the
+    delay ``benchmarks/control.py`` measures for one env gives the SR a real-time deployment would see.
     """
 
     name = "predicted"
@@ -299,6 +311,7 @@ class PredictedTargets:
         encoder_weights: str | None = None,
         precision: str = "auto",
         asynchronous: bool = False,
+        forecast_delay: int = 0,
     ) -> None:
         if refresh_stride < 1:
             raise ValueError(f"refresh_stride: expected ≥ 1 control steps, got {refresh_stride}")
@@ -320,9 +333,13 @@ class PredictedTargets:
         self.precision = precision = resolve_precision(precision)
         self.horizons = np.asarray(c.horizons, dtype=np.float64)
         self.observations = observations or LiveObservations(encoder, encoder_weights)
-        if asynchronous and not isinstance(self.observations, LiveObservations):
-            raise ValueError("predicted: the asynchronous mode runs on live observations (a recorded demo's "
-                             "frames cost nothing to wait for)")  # fmt: skip
+        if (asynchronous or forecast_delay) and not isinstance(self.observations, LiveObservations):
+            raise ValueError("predicted: the asynchronous mode and forecast delays run on live observations (a "
+                             "recorded demo's frames cost nothing to wait for)")  # fmt: skip
+        if forecast_delay < 0 or (forecast_delay and asynchronous):
+            raise ValueError(f"forecast_delay: expected ≥ 0 control steps, and 0 with asynchronous=True (the "
+                             f"thread's own delay), got {forecast_delay}")  # fmt: skip
+        self.forecast_delay = int(forecast_delay)
         self.needs = self.observations.bind(c, precision)
         self.asynchronous = bool(asynchronous)
         self.predict_s = 0.0
@@ -344,6 +361,7 @@ class PredictedTargets:
         self._has_pred = np.zeros(n, bool)
         self._episode = np.zeros(n, np.int64)  # episodes each env started (a late refresh of an ended one: dropped)
         self._pred: dict[str, np.ndarray] | None = None  # Reference fields (N, M, ...)
+        self._delayed: list[dict] = []  # forecast_delay: computed forecasts waiting to be put in place
 
     def reset(self, env_ids: np.ndarray, view: TargetView) -> None:
         if self._n != view.num_envs:
@@ -367,7 +385,8 @@ class PredictedTargets:
         pred = None if self._pred is None else {k: v.copy() for k, v in self._pred.items()}
         return {"refresh_frame": self._refresh_frame.copy(), "has_pred": self._has_pred.copy(), "pred": pred,
                 "observations": self.observations.get_state(), "refreshes": self.refreshes,
-                "episode": self._episode.copy()}  # fmt: skip
+                "episode": self._episode.copy(),
+                "delayed": [_copy_delayed(d) for d in self._delayed]}  # fmt: skip
 
     def set_state(self, state: dict) -> None:
         self._allocate(len(state["refresh_frame"]))
@@ -378,6 +397,7 @@ class PredictedTargets:
         self.refreshes = int(state["refreshes"])
         if "episode" in state:
             self._episode = np.array(state["episode"], copy=True)
+        self._delayed = [_copy_delayed(d) for d in state.get("delayed", [])]
 
     def reference(self, view: TargetView) -> Reference:
         if self._n != view.num_envs:
@@ -387,7 +407,8 @@ class PredictedTargets:
         self._episode += fresh
         if self.asynchronous:
             self._collect(wait=False, frame=view.frame)
-        due = ~self._has_pred | (view.frame - self._refresh_frame >= self.refresh_stride)
+        waiting = self._release_delayed(view.frame) if self.forecast_delay else np.zeros(self._n, bool)
+        due = (~self._has_pred | (view.frame - self._refresh_frame >= self.refresh_stride)) & ~waiting
         if not due.any():
             pass
         elif not self.asynchronous:
@@ -395,7 +416,12 @@ class PredictedTargets:
             window = self.observations.window(view, ids)
             if self.on_window is not None:
                 self.on_window(ids, window)
-            self._install(ids, view.frame[ids], self._predict(window, None, self._groups(view, ids)))
+            ref = self._predict(window, None, self._groups(view, ids))
+            if self.forecast_delay:
+                self._delayed.append({"ids": ids, "frames": view.frame[ids].copy(),
+                                      "episodes": self._episode[ids].copy(), "ref": ref})  # fmt: skip
+            else:
+                self._install(ids, view.frame[ids], ref)
         elif self._job is None:
             self._submit(view, np.flatnonzero(due))
         if self._pred is None:
@@ -465,6 +491,29 @@ class PredictedTargets:
             s["refreshes"] += int(keep.sum())
             s["steps_sum"] += int(late.sum())
             s["steps_max"] = max(s["steps_max"], int(late.max()))
+
+    def _release_delayed(self, frame: np.ndarray) -> np.ndarray:
+        """``forecast_delay``: put in place the waiting forecasts made ``forecast_delay`` steps ago (for envs still
+        in their episode) → (N,) bool: envs whose forecast still waits."""
+        waiting = np.zeros(self._n, bool)
+        keep = []
+        for d in self._delayed:
+            same = self._episode[d["ids"]] == d["episodes"]
+            if not same.any():
+                continue
+            late = frame[d["ids"]] - d["frames"]
+            if late[same].min() >= self.forecast_delay:
+                ids = d["ids"][same]
+                self._install(ids, d["frames"][same], {k: v[same] for k, v in d["ref"].items()})
+                st = self.staleness
+                st["refreshes"] += len(ids)
+                st["steps_sum"] += int(late[same].sum())
+                st["steps_max"] = max(st["steps_max"], int(late[same].max()))
+            else:
+                keep.append(d)
+                waiting[d["ids"][same]] = True
+        self._delayed = keep
+        return waiting
 
     def _drop_job(self) -> None:
         if getattr(self, "_job", None) is not None:

@@ -47,24 +47,27 @@ class Table1Row:
     predictor: str | None = None  # with "predicted": "unseen" (never saw the task) or "seen"
     refresh_stride: int | None = None  # with "predicted": S for this row (None: the run's)
     asynchronous: bool = False  # with "predicted": the predictor in its own thread, the policy never waiting
+    forecast_delay: int = 0  # with "predicted": each forecast put in place this many steps after its window
 
     def __post_init__(self) -> None:
         if (self.target == "predicted") != (self.predictor in PREDICTOR_ROLES):
             raise ValueError(f"{self.name}: a predicted target needs predictor 'unseen' or 'seen', others none")
-        if self.asynchronous and self.target != "predicted":
-            raise ValueError(f"{self.name}: only a predicted target has an asynchronous mode")
+        if (self.asynchronous or self.forecast_delay) and self.target != "predicted":
+            raise ValueError(f"{self.name}: only a predicted target has an asynchronous mode or a forecast delay")
 
 
 def default_rows(
     policies: Sequence[str], roles: Sequence[str] = PREDICTOR_ROLES, *, reanchored: bool = False,
-    asynchronous: bool = False,
+    asynchronous: bool = False, forecast_delay: int = 0,
 ) -> list[Table1Row]:
     """The table's rows for the policies there are (keys ``mlp_demo``, ``linktf_demo``, ``linktf_none``,
     ``dexfuture``) and the predictor roles asked for, in the paper's order; with ``reanchored`` (meaningful
     under time-aligned judging only) also the PD drives on the demo re-anchored at the pointer every S steps
     (:class:`~dexfuture.control.target_sources.ReanchoredDemoTargets`): what a perfect predictor would give;
     with ``asynchronous`` each DexFuture row also with the predictor in its own thread (the policy never
-    waiting; ``PredictedTargets(asynchronous=True)``), next to the synchronous one."""
+    waiting; ``PredictedTargets(asynchronous=True)``), next to the synchronous one; with ``forecast_delay`` D
+    each also with every forecast put in place D steps after its window (the thread's delay in one robot's
+    real time, emulated deterministically)."""
     have = set(policies) | {FOLLOW}
     rows = [
         Table1Row("PD drives, demo target", FOLLOW, "demo"),
@@ -80,6 +83,9 @@ def default_rows(
         if asynchronous:
             rows.append(Table1Row(f"DexFuture ({label}, asynchronous predictor)", "dexfuture", "predicted", role,
                                   asynchronous=True))  # fmt: skip
+        if forecast_delay:
+            rows.append(Table1Row(f"DexFuture ({label}, forecasts {forecast_delay} steps late)", "dexfuture",
+                                  "predicted", role, forecast_delay=forecast_delay))  # fmt: skip
         rows += [
             Table1Row(f"PD drives, predicted target ({label})", FOLLOW, "predicted", role),
             Table1Row(f"demo-target transformer, predicted target ({label})", "linktf_demo", "predicted", role),
@@ -124,7 +130,7 @@ def run_table1(
             stride = row.refresh_stride or refresh_stride
             observations = DemoObservations(*demo_observations) if demo_observations else None
             source = PredictedTargets(by_task, refresh_stride=stride, encoder=encoder, observations=observations,
-                                      asynchronous=row.asynchronous)  # fmt: skip
+                                      asynchronous=row.asynchronous, forecast_delay=row.forecast_delay)  # fmt: skip
         elif row.target == "demo_reanchored":
             source = make_target_source(row.target, refresh_stride=row.refresh_stride or refresh_stride)
         else:
@@ -142,7 +148,7 @@ def run_table1(
             steps = sum(int(r["steps"]) for r in rows_out)
             timings[row.name] = {"seconds": time.perf_counter() - t0, "env_steps": steps,
                                  **getattr(source, "timings", {})}  # fmt: skip
-            if row.asynchronous:
+            if row.asynchronous or row.forecast_delay:
                 timings[row.name]["staleness"] = dict(source.staleness)
         results[row.name] = rows_out
     return results
