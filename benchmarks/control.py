@@ -15,7 +15,10 @@ the batch makes (with ``--envs 1``: the real-time rate of one robot), env steps/
 ``asynchronous`` rows run the predictor (encode + predict) in its own thread: the control step waits for
 neither, so their total is the control thread's wall time, the encode / predict columns are the worker's
 time per step (not on the control path) and "forecast delay" the control steps a forecast arrived after its
-window. Run nothing else beside it.
+window. A *paced* row runs the asynchronous loop on a fixed control clock (``--paced-hz``, 60 by default),
+as a robot would: its total is the work per step, its rate the clock's, and it counts the steps that ended
+after their tick (missed deadlines); the idle time left in each tick goes to the predictor's thread. Run
+nothing else beside it.
 """
 
 from __future__ import annotations
@@ -56,8 +59,10 @@ def unseen_predictors(tasks: list[str]) -> dict:
     return out
 
 
-def run_loop(policy, episodes, env_config, source, steps: int, warmup: int) -> dict[str, float]:
-    """Step the closed loop; → seconds per control step of the batch, by component."""
+def run_loop(policy, episodes, env_config, source, steps: int, warmup: int, pace_hz: float = 0.0) -> dict[str, float]:
+    """Step the closed loop; → seconds per control step of the batch, by component. ``pace_hz`` > 0: a robot's
+    fixed control clock — each step waits for its tick (the wait is idle time the predictor's thread can use)
+    and a step that ends after its tick is a missed deadline."""
     env = TrackingEnv(episodes, replace(env_config, num_envs=len(episodes), random_start=False, thresholds="test"),
                       source)  # fmt: skip
     render_s = [0.0]
@@ -73,11 +78,14 @@ def run_loop(policy, episodes, env_config, source, steps: int, warmup: int) -> d
     obs = env.reset(episodes=np.arange(len(episodes)))
     totals = {"policy": 0.0, "env": 0.0}
     marks = {}
+    missed, tick0 = 0, time.perf_counter()
     for k in range(warmup + steps):
         if k == warmup:  # start the clocks
             totals = {"policy": 0.0, "env": 0.0}
             render_s[0] = 0.0
             marks = dict(getattr(source, "timings", {}))
+            missed, tick0 = 0, time.perf_counter()
+            paced_s = 0.0
         t0 = time.perf_counter()
         with torch.no_grad():
             action = policy.act({n: torch.from_numpy(v) for n, v in obs.items()}, deterministic=True).numpy()
@@ -86,6 +94,13 @@ def run_loop(policy, episodes, env_config, source, steps: int, warmup: int) -> d
         t2 = time.perf_counter()
         totals["policy"] += t1 - t0
         totals["env"] += t2 - t1
+        if pace_hz > 0 and k >= warmup:
+            tick = tick0 + (k - warmup + 1) / pace_hz
+            now = time.perf_counter()
+            missed += now > tick
+            if now < tick:
+                time.sleep(tick - now)
+            paced_s = time.perf_counter() - tick0
     env.close()
     timings = getattr(source, "timings", {})
     encode = timings.get("encode_s", 0.0) - marks.get("encode_s", 0.0)
@@ -97,6 +112,9 @@ def run_loop(policy, episodes, env_config, source, steps: int, warmup: int) -> d
         "wall": totals["policy"] + totals["env"],
     }  # fmt: skip
     out = {k: v / steps for k, v in per_step.items()}
+    if pace_hz > 0:
+        out["paced wall"] = paced_s / steps
+        out["missed deadlines (%)"] = 100.0 * missed / steps
     stale = getattr(source, "staleness", {})
     if off_thread and stale.get("refreshes"):
         out["forecast delay (steps)"] = stale["steps_sum"] / stale["refreshes"]
@@ -113,6 +131,8 @@ def main() -> None:
     ap.add_argument("--strides", default="1,4,16")
     ap.add_argument("--async-strides", default="4,16",
                     help="strides also run with the asynchronous predictor ('' for none)")
+    ap.add_argument("--paced-hz", type=float, default=60.0,
+                    help="also run each asynchronous row on a fixed control clock of this rate (0 = not)")
     ap.add_argument("--tasks", default="cut_apple,stir_bowl")
     ap.add_argument("--policy", default="linktf_demo")
     ap.add_argument("--json", help="also write the figures here")
@@ -134,19 +154,25 @@ def main() -> None:
         source = PredictedTargets(predictors, refresh_stride=s, encoder=encoder, asynchronous=True)
         rows[f"predicted, S = {s}, asynchronous"] = run_loop(policy, episodes, ckpt.env_config, source, args.steps,
                                                              args.warmup)  # fmt: skip
+        if args.paced_hz > 0:
+            source = PredictedTargets(predictors, refresh_stride=s, encoder=encoder, asynchronous=True)
+            rows[f"predicted, S = {s}, asynchronous, paced at {args.paced_hz:g} Hz"] = run_loop(
+                policy, episodes, ckpt.env_config, source, args.steps, args.warmup, pace_hz=args.paced_hz)
     base = rows["demo target (no high level)"]["wall"]
     parts = ["render", "encode", "predict", "policy", "physics + env"]
     print(f"closed loop, {args.envs} env(s), {args.steps} timed steps, tasks {', '.join(tasks)}; "
           f"torch threads {torch.get_num_threads()}; ms per control step of one env")  # fmt: skip
     print("| row | " + " | ".join(parts) + " | total | control rate per env (Hz) | env steps/s | × demo-target step "
-          "| forecast delay (steps) |")  # fmt: skip
-    print("|---|" + "---:|" * (len(parts) + 5))
+          "| forecast delay (steps) | missed deadlines |")  # fmt: skip
+    print("|---|" + "---:|" * (len(parts) + 6))
     for name, r in rows.items():
-        total = r["wall"]
+        total = r["wall"]  # a paced row: the work per step; its rate is the clock's unless it misses deadlines
+        rate = 1 / max(total, r.get("paced wall", 0.0))
         cells = " | ".join(f"{1e3 * r[p] / args.envs:.2f}" for p in parts)
         delay = f"{r['forecast delay (steps)']:.2f}" if "forecast delay (steps)" in r else "–"
-        print(f"| {name} | {cells} | {1e3 * total / args.envs:.2f} | {1 / total:.1f} | {args.envs / total:.1f} "
-              f"| {total / base:.2f} | {delay} |")  # fmt: skip
+        missed = f"{r['missed deadlines (%)']:.1f} %" if "missed deadlines (%)" in r else "–"
+        print(f"| {name} | {cells} | {1e3 * total / args.envs:.2f} | {rate:.1f} | {args.envs * rate:.1f} "
+              f"| {total / base:.2f} | {delay} | {missed} |")  # fmt: skip
     if args.json:
         with open(args.json, "w") as f:
             json.dump({"envs": args.envs, "steps": args.steps, "rows": rows}, f, indent=2)
