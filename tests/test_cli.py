@@ -168,6 +168,7 @@ FLAGS = {
                           "--action-base", "--thresholds", "--first-frame-start", "--task-sampling",
                           "--judge-timing",  # added with time-aligned judging (issue 14)
                           "--pace-reward",  # session 16
+                          "--train-contact-margin",  # session 17
                           "--epochs",
                           "--lr", "--kl-target", "--max-log-std", "--init-log-std", "--critic", "--torch-threads",
                           "--precision", "--retain-memory",  # the last two added with bf16 training

@@ -420,3 +420,25 @@ def test_metrics_state_roundtrip_keeps_contact_counts():
         zero_errors((2,)), tip_dist=_tips(5, 30, n=2)
     )
     assert np.array_equal(a, b) and a.all()
+
+
+def test_a_training_contact_margin_loosens_only_training_episodes():
+    """``EnvConfig.train_contact_margin_m``: the margin of the missing-contact rule in training episodes; the
+    test thresholds (evaluation) keep the suite's 10 mm, and the training factor does not scale it."""
+    from dataclasses import replace
+
+    from dexfuture.sim.env.config import EnvConfig
+
+    assert FailureThresholds.train().contact_lost_m == FailureThresholds.test().contact_lost_m == CONTACT_LOST_M
+    loose = EpisodeMetrics(1, replace(FailureThresholds.train(), contact_lost_m=0.03))
+    strict = EpisodeMetrics(1, FailureThresholds.train())
+    for m in (loose, strict):
+        for _ in range(GRACE_STEPS):
+            m.update(zero_errors((1,)))
+    failed = {"loose": False, "strict": False}
+    for _ in range(5):  # 25 mm from the surface where the demo touches at 5: 20 mm further
+        failed["loose"] |= bool(loose.update(zero_errors((1,)), tip_dist=_tips(5, 25))[0])
+        failed["strict"] |= bool(strict.update(zero_errors((1,)), tip_dist=_tips(5, 25))[0])
+    assert failed == {"loose": False, "strict": True}
+    with pytest.raises(ValueError, match="train_contact_margin_m"):
+        EnvConfig(train_contact_margin_m=-0.01)

@@ -203,6 +203,7 @@ class FailureThresholds:
     level1: float = 0.07 / 0.7
     level2: float = 0.08 / 0.7
     grace_steps: int = GRACE_STEPS
+    contact_lost_m: float = CONTACT_LOST_M  # the missing-contact rule's margin (not scaled by ``train``)
 
     @classmethod
     def test(cls) -> FailureThresholds:
@@ -258,11 +259,11 @@ def failed(
     return out
 
 
-def lost_contacts(ref_tip_dist: np.ndarray, sim_tip_dist: np.ndarray) -> np.ndarray:
+def lost_contacts(ref_tip_dist: np.ndarray, sim_tip_dist: np.ndarray, margin: float = CONTACT_LOST_M) -> np.ndarray:
     """``(..., 2, 5)`` bool: the reference fingertip touches its entity and the simulated one does not
-    (see the module docstring); distances in m, same shapes."""
+    (more than ``margin`` further away; see the module docstring); distances in m, same shapes."""
     ref = np.asarray(ref_tip_dist, dtype=np.float64)
-    return (ref <= CONTACT_REF_M) & (np.asarray(sim_tip_dist, dtype=np.float64) > ref + CONTACT_LOST_M)
+    return (ref <= CONTACT_REF_M) & (np.asarray(sim_tip_dist, dtype=np.float64) > ref + margin)
 
 
 class EpisodeMetrics:
@@ -357,7 +358,7 @@ class EpisodeMetrics:
         terms = failure_terms(err, self.thresholds)
         reasons = [np.any(terms[k], axis=-1) for k in FAILURE_REASONS[:-1]]
         if tip_dist is not None:
-            lost = lost_contacts(*(np.asarray(d).reshape(n, 2, 5) for d in tip_dist))
+            lost = lost_contacts(*(np.asarray(d).reshape(n, 2, 5) for d in tip_dist), self.thresholds.contact_lost_m)
             self.lost_frames = np.where(active[:, None, None] & lost, self.lost_frames + 1, 0)
             reasons.append(np.any(self.lost_frames >= CONTACT_LOST_FRAMES, axis=(1, 2)))
         else:

@@ -170,7 +170,8 @@ def train_policy(cfg: TrainPolicyCommand) -> list[dict]:
                            max_log_std=cfg.max_log_std, precision=cfg.precision),
         env={"wrist_action": cfg.wrist_action, "action_base": cfg.action_base, "thresholds": cfg.thresholds,
              "first_frame_start": cfg.first_frame_start, "task_sampling": cfg.task_sampling,
-             "judge_timing": cfg.judge_timing, **({"reward": {"pace": cfg.pace_reward}} if cfg.pace_reward else {})},
+             "judge_timing": cfg.judge_timing, **({"reward": {"pace": cfg.pace_reward}} if cfg.pace_reward else {}),
+             **({} if cfg.train_contact_margin is None else {"train_contact_margin_m": cfg.train_contact_margin})},
         torch_threads=cfg.torch_threads, retain_memory=cfg.retain_memory,
         policy={"critic": cfg.critic, **({} if cfg.init_log_std is None else {"init_log_std": cfg.init_log_std})},
         target_options={"refresh_stride": cfg.refresh_stride} if cfg.target == "demo_reanchored" else {} if cfg.target

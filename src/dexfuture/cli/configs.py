@@ -182,6 +182,10 @@ class TrainPolicyCommand(Command):
     pace_reward: float = arg(0.0, help="with --judge-timing aligned: reward per step for the judged frame's advance "
                              "(clipped to 1 frame), which the tracking terms alone do not pay for (0 = off)",
                              at_least=0.0)
+    train_contact_margin: float | None = arg(
+        None, help="m: in training episodes, a fingertip the demo has touching its entity fails the episode only "
+        "when this much further away than the demo's for 3 steps (default: the suite's 0.01; evaluation always "
+        "uses it) — a curriculum for targets that put fingertips only roughly where the demo has them")
     epochs: int = arg(5, help="PPO epochs per iteration", at_least=1)
     lr: float = arg(3e-4, help="initial learning rate (KL-adaptive)", above=0.0)
     kl_target: float = arg(0.008, help="approx-KL the learning rate adapts to", above=0.0)

@@ -12,7 +12,8 @@ from dexfuture.sim.scene import SceneConfig
 
 #: fields whose default is what the env did before they existed: absent from an older saved config, nothing
 #: changes (loading one says nothing about them)
-SAME_AS_BEFORE_DEFAULTS = ("judge_timing", "align_max_advance", "align_time_slack", "align_jump_m", "pace")
+SAME_AS_BEFORE_DEFAULTS = ("judge_timing", "align_max_advance", "align_time_slack", "align_jump_m", "pace",
+                           "train_contact_margin_m")
 
 
 @dataclass(frozen=True)
@@ -42,6 +43,9 @@ class EnvConfig:
     wrist_pos_scale: float = 0.03  # m of offset from the base wrist position at |a| = 1 (pose mode)
     wrist_rot_scale: float = 0.2  # rad of offset from the base wrist orientation at |a| = 1 (pose mode)
     thresholds: str = "train"  # failure thresholds: "train" (looser) or "test"
+    # m: the missing-contact rule's margin in training episodes (thresholds "train"; None = the suite's 10 mm):
+    # a curriculum for a low level whose targets put fingertips only roughly where the demo has them
+    train_contact_margin_m: float | None = None
     # which reference frame the state is judged against (errors, failure rule, reward, completion):
     # "clock" = the frame of the reference's own timing (frame 0 + steps taken; the episode ends with the
     # reference); "aligned" = a progress pointer that advances each step by 0 … align_max_advance frames to
@@ -70,6 +74,8 @@ class EnvConfig:
             raise ValueError(f"EnvConfig.failure_floor must be > 0 and failure_ema in (0, 1], "
                              f"got {self.failure_floor}, {self.failure_ema}")  # fmt: skip
 
+        if self.train_contact_margin_m is not None and self.train_contact_margin_m < 0.0:
+            raise ValueError(f"EnvConfig.train_contact_margin_m must be ≥ 0 m, got {self.train_contact_margin_m}")
         if self.align_max_advance < 1 or self.align_time_slack < 0.0 or self.align_jump_m < 0.0:
             raise ValueError(f"EnvConfig: align_max_advance must be ≥ 1, align_time_slack and align_jump_m ≥ 0, "
                              f"got {self.align_max_advance}, {self.align_time_slack}, {self.align_jump_m}")  # fmt: skip

@@ -89,6 +89,8 @@ class TrackingEnv:
         self.actions = ActionDecoder(n, config, self.hands)
         self.observations = ObservationBuilder(self.builder, self.actions.lo, self.actions.hi)
         self.thresholds = FailureThresholds.test() if config.thresholds == "test" else FailureThresholds.train()
+        if config.thresholds == "train" and config.train_contact_margin_m is not None:
+            self.thresholds = replace(self.thresholds, contact_lost_m=config.train_contact_margin_m)
         self.metrics = EpisodeMetrics(n, self.thresholds)
         # aligned judging keeps the clock's judge beside the aligned one: either may pass an episode, so an
         # executor on the demo's clock is judged exactly as with clock judging, and a paced one by its motion
