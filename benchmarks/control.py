@@ -133,6 +133,8 @@ def main() -> None:
                     help="strides also run with the asynchronous predictor ('' for none)")
     ap.add_argument("--paced-hz", type=float, default=60.0,
                     help="also run each asynchronous row on a fixed control clock of this rate (0 = not)")
+    ap.add_argument("--worker-threads", default="0",
+                    help="comma-separated torch threads of the asynchronous predictor's worker (0 = torch's default)")
     ap.add_argument("--tasks", default="cut_apple,stir_bowl")
     ap.add_argument("--policy", default="linktf_demo")
     ap.add_argument("--json", help="also write the figures here")
@@ -154,9 +156,11 @@ def main() -> None:
         source = PredictedTargets(predictors, refresh_stride=s, encoder=encoder, asynchronous=True)
         rows[f"predicted, S = {s}, asynchronous"] = run_loop(policy, episodes, ckpt.env_config, source, args.steps,
                                                              args.warmup)  # fmt: skip
-        if args.paced_hz > 0:
-            source = PredictedTargets(predictors, refresh_stride=s, encoder=encoder, asynchronous=True)
-            rows[f"predicted, S = {s}, asynchronous, paced at {args.paced_hz:g} Hz"] = run_loop(
+        for threads in (int(x) for x in args.worker_threads.split(",")) if args.paced_hz > 0 else ():
+            source = PredictedTargets(predictors, refresh_stride=s, encoder=encoder, asynchronous=True,
+                                      worker_threads=threads)  # fmt: skip
+            tag = f", worker {threads} thread{'s' * (threads != 1)}" if threads else ""
+            rows[f"predicted, S = {s}, asynchronous, paced at {args.paced_hz:g} Hz{tag}"] = run_loop(
                 policy, episodes, ckpt.env_config, source, args.steps, args.warmup, pace_hz=args.paced_hz)
     base = rows["demo target (no high level)"]["wall"]
     parts = ["render", "encode", "predict", "policy", "physics + env"]

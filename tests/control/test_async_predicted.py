@@ -217,3 +217,29 @@ def test_a_forecast_delay_puts_each_forecast_in_place_d_steps_after_its_window(t
     assert all(set(d) == {"ids", "frames", "episodes", "ref"} for d in state["delayed"])
     with pytest.raises(ValueError, match="forecast_delay"):
         PredictedTargets(model, forecast_delay=2, asynchronous=True, encoder=make_encoder("tiny_test"))
+
+
+def test_the_worker_runs_on_its_own_torch_threads(tiny_ds):
+    import torch
+
+    model = tiny_predictor()
+    seen, inner = [], model.forward
+
+    def forward(inputs):
+        seen.append((threading.current_thread().name, torch.get_num_threads()))
+        return inner(inputs)
+
+    model.forward = forward
+    main_threads = torch.get_num_threads()
+    src = PredictedTargets(model, refresh_stride=2, encoder=make_encoder("tiny_test"), precision="fp32",
+                           asynchronous=True, worker_threads=1)  # fmt: skip
+    ep = tiny_ds.episode(0, fields=FIELDS)
+    view = view_of_episode(ep, 0, model.config.history, 1, "cut_bread")
+    src.reset(np.array([0]), view)
+    src.reference(view)
+    _wait_done(src)
+    src.close()
+    assert seen and seen[0][0].startswith("dexfuture-predictor") and seen[0][1] == 1
+    assert torch.get_num_threads() == main_threads
+    with pytest.raises(ValueError, match="worker_threads"):
+        PredictedTargets(model, asynchronous=True, worker_threads=-1, encoder=make_encoder("tiny_test"))

@@ -289,7 +289,8 @@ class PredictedTargets:
     current state. A finished prediction is put in place at the next step, counted from the frame its
     window was taken at, so the target carries on along the forecast from where it was made. One refresh
     is in flight at a time; envs that fall due meanwhile go in the next. ``staleness`` counts the refreshes
-    put in place and the control steps they arrived after their window (sum, max). Call :meth:`close` when
+    put in place and the control steps they arrived after their window (sum, max). ``worker_threads`` > 0 sets
+    the worker thread's own torch intra-op threads (the control thread keeps its own). Call :meth:`close` when
     done (it also happens at interpreter exit); saving the source's state waits for the refresh in flight.
 
     ``forecast_delay=D`` (live observations, synchronous): the deterministic twin of the asynchronous mode
@@ -311,6 +312,7 @@ class PredictedTargets:
         encoder_weights: str | None = None,
         precision: str = "auto",
         asynchronous: bool = False,
+        worker_threads: int = 0,
         forecast_delay: int = 0,
     ) -> None:
         if refresh_stride < 1:
@@ -340,6 +342,9 @@ class PredictedTargets:
             raise ValueError(f"forecast_delay: expected ≥ 0 control steps, and 0 with asynchronous=True (the "
                              f"thread's own delay), got {forecast_delay}")  # fmt: skip
         self.forecast_delay = int(forecast_delay)
+        if worker_threads < 0:
+            raise ValueError(f"worker_threads: expected ≥ 0 (0 = torch's default), got {worker_threads}")
+        self.worker_threads = int(worker_threads)
         self.needs = self.observations.bind(c, precision)
         self.asynchronous = bool(asynchronous)
         self.predict_s = 0.0
@@ -469,7 +474,8 @@ class PredictedTargets:
         if self.on_window is not None:
             self.on_window(ids, window)
         if self._worker is None:
-            self._worker = ThreadPoolExecutor(max_workers=1, thread_name_prefix="dexfuture-predictor")
+            init = (lambda: torch.set_num_threads(self.worker_threads)) if self.worker_threads else None
+            self._worker = ThreadPoolExecutor(max_workers=1, thread_name_prefix="dexfuture-predictor", initializer=init)
         future = self._worker.submit(self._predict, window, pending, self._groups(view, ids))
         self._job = _Refresh(future, ids, view.frame[ids].copy(), self._episode[ids].copy(), pending)
 
