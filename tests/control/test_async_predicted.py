@@ -58,13 +58,17 @@ def _wait_done(src: PredictedTargets) -> None:
         src._job.future.result(timeout=30)
 
 
-def test_the_control_step_never_waits_for_the_predictor(tiny_ds):
+def _gated_source(tiny_ds):
+    """An asynchronous source whose predictor waits at a gate, the episode it replays, its history length."""
     model = tiny_predictor()
     gate = Gate(model)
     src = PredictedTargets(model, refresh_stride=2, encoder=make_encoder("tiny_test"), precision="fp32",
                            asynchronous=True)  # fmt: skip
-    ep = tiny_ds.episode(0, fields=FIELDS)
-    k = model.config.history
+    return src, gate, tiny_ds.episode(0, fields=FIELDS), model.config.history
+
+
+def test_the_control_step_never_waits_for_the_predictor(tiny_ds):
+    src, gate, ep, k = _gated_source(tiny_ds)
     for t in range(6):  # the predictor is stuck the whole time
         view = view_of_episode(ep, t, k, 1, "cut_bread")
         if t == 0:
@@ -134,12 +138,7 @@ def test_with_the_worker_done_by_each_next_step_it_is_the_sync_source_one_refres
 
 
 def test_a_refresh_for_an_ended_episode_is_dropped(tiny_ds):
-    model = tiny_predictor()
-    gate = Gate(model)
-    src = PredictedTargets(model, refresh_stride=2, encoder=make_encoder("tiny_test"), precision="fp32",
-                           asynchronous=True)  # fmt: skip
-    ep = tiny_ds.episode(0, fields=FIELDS)
-    k = model.config.history
+    src, gate, ep, k = _gated_source(tiny_ds)
     view = view_of_episode(ep, 3, k, 1, "cut_bread")
     src.reset(np.array([0]), view)
     src.reference(view)  # window at frame 3 of the first episode, stuck in the worker
