@@ -213,7 +213,14 @@ def test_a_forecast_delay_puts_each_forecast_in_place_d_steps_after_its_window(t
     # windows every max(S, D) steps: none is due while a forecast waits
     assert delayed.staleness["steps_max"] == delay and delayed.staleness["refreshes"] >= 2
     state = delayed.get_state()
-    assert all(set(d) == {"ids", "frames", "episodes", "ref"} for d in state["delayed"])
+    assert all({"ids", "frames", "episodes", "ref"} <= set(d) and d["ref"] and d["future"] is None
+               for d in state["delayed"])  # fmt: skip
+    restored = PredictedTargets(model, refresh_stride=stride, encoder=make_encoder("tiny_test"), precision="fp32",
+                                forecast_delay=delay)  # fmt: skip
+    restored.set_state(state)
+    for t in range(12, 16):  # a restored source continues exactly, its waiting forecasts included
+        view = view_of_episode(ep, t, k, 1, "cut_bread")
+        np.testing.assert_array_equal(restored.reference(view).link_pos, delayed.reference(view).link_pos)
     with pytest.raises(ValueError, match="forecast_delay"):
         PredictedTargets(model, forecast_delay=2, asynchronous=True, encoder=make_encoder("tiny_test"))
 

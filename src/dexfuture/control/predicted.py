@@ -25,7 +25,7 @@ from __future__ import annotations
 import time
 from collections.abc import Callable, Mapping, Sequence
 from concurrent.futures import Future, ThreadPoolExecutor
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass
 
 import numpy as np
 import torch
@@ -80,14 +80,17 @@ class _PendingFeatures:
 
 
 @dataclass
-class _Refresh:
-    """A refresh in flight (asynchronous mode): the worker's future and what its result is for."""
+class _Forecast:
+    """A forecast not yet in place: for envs ``ids``, made from their windows at ``frames`` in their episodes
+    ``episodes``; either in the worker (``future``, asynchronous mode, with the window's ``pending`` features)
+    or computed and waiting (``ref``, ``forecast_delay``)."""
 
-    future: Future
     ids: np.ndarray
     frames: np.ndarray
     episodes: np.ndarray
-    pending: _PendingFeatures | None
+    ref: dict[str, np.ndarray] | None = None
+    future: Future | None = None
+    pending: _PendingFeatures | None = None
 
 
 class LiveObservations:
@@ -118,18 +121,18 @@ class LiveObservations:
         self._n = n
         self._last_frame = np.full(n, -(10**9), np.int64)  # frame of each env's newest ring entry
         self._age = np.zeros(n, np.int64)  # frames seen since the episode started (0 at the start)
-        self._episode = np.zeros(n, np.int64)  # episodes each env started (a frame's key with its frame index)
+        self.episode = np.zeros(n, np.int64)  # episodes each env started (with its frame index, a frame's key)
         self._encoded = np.zeros((n, k1), bool)
         self._feats = np.zeros((n, k1, c.feature_dim, *c.feature_grid), np.float16) if c.use_vision else None
 
-    _STATE = ("_last_frame", "_age", "_episode", "_encoded", "_feats")
+    _STATE = ("_last_frame", "_age", "episode", "_encoded", "_feats")
 
     def get_state(self) -> dict:
         return {k: np.copy(getattr(self, k)) for k in self._STATE if getattr(self, k, None) is not None}
 
     def set_state(self, state: dict) -> None:
         self._allocate(len(state["_last_frame"]))
-        for k, v in state.items():  # (a state saved before ``_episode`` existed keeps zeros: every env in episode 0)
+        for k, v in state.items():  # (a state saved before ``episode`` existed keeps zeros: every env in episode 0)
             setattr(self, k, np.array(v, copy=True))
 
     def advance(self, view: TargetView) -> np.ndarray:
@@ -148,7 +151,7 @@ class LiveObservations:
             if self._feats is not None:
                 self._feats[ids] = np.roll(self._feats[ids], -d, axis=1)
         self._age = np.where(fresh, 0, self._age + moved)
-        self._episode += fresh
+        self.episode += fresh
         self._encoded[fresh] = False
         self._last_frame = view.frame.copy()
         return fresh
@@ -165,7 +168,7 @@ class LiveObservations:
         rows, slots = np.nonzero(valid & ~self._encoded[ids])
         frames = self._last_frame[ids[rows]] - (k1 - 1 - slots)  # the frame each missing slot holds
         rgb = np.ascontiguousarray(view.rgb[ids[rows], slots]) if len(rows) else None
-        return _PendingFeatures(ids=ids, rows=rows, slots=slots, frames=frames, episodes=self._episode[ids[rows]],
+        return _PendingFeatures(ids=ids, rows=rows, slots=slots, frames=frames, episodes=self.episode[ids[rows]],
                                 rgb=rgb, feats=self._feats[ids].copy(), first=k1 - valid.sum(1))  # fmt: skip
 
     def encode(self, pending: _PendingFeatures) -> torch.Tensor:
@@ -191,7 +194,7 @@ class LiveObservations:
         k1 = self.config.history + 1
         env = pending.ids[pending.rows]
         slot = k1 - 1 - (self._last_frame[env] - pending.frames)
-        keep = (slot >= 0) & (slot < k1) & (self._episode[env] == pending.episodes)
+        keep = (slot >= 0) & (slot < k1) & (self.episode[env] == pending.episodes)
         self._feats[env[keep], slot[keep]] = pending.encoded[keep]
         self._encoded[env[keep], slot[keep]] = True
 
@@ -262,12 +265,6 @@ class DemoObservations:
             feats = self.store.read(rows.reshape(-1))
             batch["features"] = torch.from_numpy(feats).reshape(len(ids), k + 1, *feats.shape[1:])
         return batch
-
-
-def _copy_delayed(d: dict) -> dict:
-    """A deep copy of a waiting forecast (``forecast_delay``): ids, frames, episodes and its reference arrays."""
-    return {k: ({f: a.copy() for f, a in v.items()} if isinstance(v, dict) else np.array(v, copy=True))
-            for k, v in d.items()}  # fmt: skip
 
 
 class PredictedTargets:
@@ -352,7 +349,7 @@ class PredictedTargets:
         self.staleness = {"refreshes": 0, "steps_sum": 0, "steps_max": 0}
         self.on_window: Callable[[np.ndarray, dict[str, torch.Tensor]], None] | None = None
         self._worker: ThreadPoolExecutor | None = None
-        self._job: _Refresh | None = None
+        self._job: _Forecast | None = None
         self._n = 0
 
     @property
@@ -364,16 +361,13 @@ class PredictedTargets:
         self._n = n
         self._refresh_frame = np.zeros(n, np.int64)  # frame the stored prediction was made at
         self._has_pred = np.zeros(n, bool)
-        self._episode = np.zeros(n, np.int64)  # episodes each env started (a late refresh of an ended one: dropped)
         self._pred: dict[str, np.ndarray] | None = None  # Reference fields (N, M, ...)
-        self._delayed: list[dict] = []  # forecast_delay: computed forecasts waiting to be put in place
+        self._delayed: list[_Forecast] = []  # forecast_delay: computed forecasts waiting to be put in place
 
     def reset(self, env_ids: np.ndarray, view: TargetView) -> None:
         if self._n != view.num_envs:
             self._allocate(view.num_envs)
-        env_ids = np.asarray(env_ids, dtype=np.int64)
-        self._has_pred[env_ids] = False
-        self._episode[env_ids] += 1
+        self._has_pred[np.asarray(env_ids, dtype=np.int64)] = False
 
     def forecast(self, env: int) -> np.ndarray | None:
         """World positions (M, 2, 28, 3) of the hand links at the horizons of env ``env``'s latest refresh (for
@@ -390,8 +384,7 @@ class PredictedTargets:
         pred = None if self._pred is None else {k: v.copy() for k, v in self._pred.items()}
         return {"refresh_frame": self._refresh_frame.copy(), "has_pred": self._has_pred.copy(), "pred": pred,
                 "observations": self.observations.get_state(), "refreshes": self.refreshes,
-                "episode": self._episode.copy(),
-                "delayed": [_copy_delayed(d) for d in self._delayed]}  # fmt: skip
+                "delayed": [asdict(f) for f in self._delayed]}  # fmt: skip
 
     def set_state(self, state: dict) -> None:
         self._allocate(len(state["refresh_frame"]))
@@ -400,35 +393,28 @@ class PredictedTargets:
         self._pred = None if state["pred"] is None else {k: np.array(v, copy=True) for k, v in state["pred"].items()}
         self.observations.set_state(state["observations"])
         self.refreshes = int(state["refreshes"])
-        if "episode" in state:
-            self._episode = np.array(state["episode"], copy=True)
-        self._delayed = [_copy_delayed(d) for d in state.get("delayed", [])]
+        self._delayed = [_Forecast(**asdict(_Forecast(**f))) for f in state.get("delayed", [])]  # deep copies
 
     def reference(self, view: TargetView) -> Reference:
         if self._n != view.num_envs:
             self._allocate(view.num_envs)
-        fresh = self.observations.advance(view)
-        self._has_pred[fresh] = False
-        self._episode += fresh
+        self._has_pred[self.observations.advance(view)] = False
         if self.asynchronous:
             self._collect(wait=False, frame=view.frame)
         waiting = self._release_delayed(view.frame) if self.forecast_delay else np.zeros(self._n, bool)
-        due = (~self._has_pred | (view.frame - self._refresh_frame >= self.refresh_stride)) & ~waiting
-        if not due.any():
-            pass
-        elif not self.asynchronous:
-            ids = np.flatnonzero(due)
+        ids = np.flatnonzero((~self._has_pred | (view.frame - self._refresh_frame >= self.refresh_stride)) & ~waiting)
+        if len(ids) and self.asynchronous:
+            if self._job is None:  # envs due while a refresh is in flight go in the next one
+                self._submit(view, ids)
+        elif len(ids):
             window = self.observations.window(view, ids)
             if self.on_window is not None:
                 self.on_window(ids, window)
             ref = self._predict(window, None, self._groups(view, ids))
             if self.forecast_delay:
-                self._delayed.append({"ids": ids, "frames": view.frame[ids].copy(),
-                                      "episodes": self._episode[ids].copy(), "ref": ref})  # fmt: skip
+                self._delayed.append(_Forecast(ids, view.frame[ids].copy(), self.observations.episode[ids].copy(), ref))
             else:
                 self._install(ids, view.frame[ids], ref)
-        elif self._job is None:
-            self._submit(view, np.flatnonzero(due))
         if self._pred is None:
             return self._hold(view)
         ref = self._interpolate(view.target_frame - self._refresh_frame)
@@ -477,49 +463,50 @@ class PredictedTargets:
             init = (lambda: torch.set_num_threads(self.worker_threads)) if self.worker_threads else None
             self._worker = ThreadPoolExecutor(max_workers=1, thread_name_prefix="dexfuture-predictor", initializer=init)
         future = self._worker.submit(self._predict, window, pending, self._groups(view, ids))
-        self._job = _Refresh(future, ids, view.frame[ids].copy(), self._episode[ids].copy(), pending)
+        self._job = _Forecast(ids, view.frame[ids].copy(), self.observations.episode[ids].copy(), future=future,
+                              pending=pending)  # fmt: skip
 
     def _collect(self, *, wait: bool, frame: np.ndarray | None = None) -> None:
-        """Put the refresh in flight in place if it is done (or ``wait``): for the envs still in the episode
-        it was made for, counted from the frame its window was taken at."""
+        """Put the refresh in flight in place if it is done (or ``wait``)."""
         job = self._job
         if job is None or not (wait or job.future.done()):
             return
         self._job = None
-        ref = job.future.result()
+        job.ref = job.future.result()
         if job.pending is not None:
             self.observations.store(job.pending)
-        keep = self._episode[job.ids] == job.episodes
-        self._install(job.ids[keep], job.frames[keep], {k: v[keep] for k, v in ref.items()})
-        if frame is not None and keep.any():
-            late = frame[job.ids[keep]] - job.frames[keep]
+        self._put_in_place(job, frame)
+
+    def _release_delayed(self, frame: np.ndarray) -> np.ndarray:
+        """``forecast_delay``: put in place the waiting forecasts made ``forecast_delay`` steps ago → (N,) bool:
+        envs whose forecast still waits."""
+        waiting = np.zeros(self._n, bool)
+        still = []
+        for f in self._delayed:
+            same = self.observations.episode[f.ids] == f.episodes  # the rest ended their episode: dropped
+            if not same.any():
+                continue
+            if np.min((frame[f.ids] - f.frames)[same]) >= self.forecast_delay:
+                self._put_in_place(f, frame)
+            else:
+                still.append(f)
+                waiting[f.ids[same]] = True
+        self._delayed = still
+        return waiting
+
+    def _put_in_place(self, f: _Forecast, frame: np.ndarray | None) -> None:
+        """A forecast's references, for the envs still in the episode it was made for, counted from the frame
+        its window was taken at; ``staleness`` counts how many steps after it (``frame``: now)."""
+        keep = self.observations.episode[f.ids] == f.episodes
+        if not keep.any():
+            return
+        self._install(f.ids[keep], f.frames[keep], {k: v[keep] for k, v in f.ref.items()})
+        if frame is not None:
+            late = frame[f.ids[keep]] - f.frames[keep]
             s = self.staleness
             s["refreshes"] += int(keep.sum())
             s["steps_sum"] += int(late.sum())
             s["steps_max"] = max(s["steps_max"], int(late.max()))
-
-    def _release_delayed(self, frame: np.ndarray) -> np.ndarray:
-        """``forecast_delay``: put in place the waiting forecasts made ``forecast_delay`` steps ago (for envs still
-        in their episode) → (N,) bool: envs whose forecast still waits."""
-        waiting = np.zeros(self._n, bool)
-        keep = []
-        for d in self._delayed:
-            same = self._episode[d["ids"]] == d["episodes"]
-            if not same.any():
-                continue
-            late = frame[d["ids"]] - d["frames"]
-            if late[same].min() >= self.forecast_delay:
-                ids = d["ids"][same]
-                self._install(ids, d["frames"][same], {k: v[same] for k, v in d["ref"].items()})
-                st = self.staleness
-                st["refreshes"] += len(ids)
-                st["steps_sum"] += int(late[same].sum())
-                st["steps_max"] = max(st["steps_max"], int(late[same].max()))
-            else:
-                keep.append(d)
-                waiting[d["ids"][same]] = True
-        self._delayed = keep
-        return waiting
 
     def _drop_job(self) -> None:
         if getattr(self, "_job", None) is not None:
