@@ -155,7 +155,9 @@ def test_compare_labels_checkpoint_folders_by_run_and_keeps_them_unique():
 # every subcommand's flags as users had them before the CLI was generated from configs (in --help order);
 # renaming one breaks scripts and docs, so a change here must be deliberate
 FLAGS = {
-    ("tasks",): [],
+    ("tasks",): ["--data"],  # issue 16: list a converted dataset's tasks
+    ("data", "convert-oakink2"): ["--root", "--mano", "--tasks", "--out", "--camera", "--split", "--no-rgb",
+                                  "--image-size", "--overwrite", "--mano-origin"],  # issue 16
     ("demos", "generate"): ["--tasks", "--per-task", "--seed", "--out", "--no-rgb", "--image-size", "--overwrite",
                             "--workers"],
     ("demos", "video"): ["--data", "--episode", "--out"],
@@ -199,19 +201,36 @@ FLAGS = {
     ("eval", "refresh-strides"): ["--data", "--predictors", "--policy", "--role", "--strides", "--split",
                                   "--episodes", "--out", "--min-episodes-per-task", "--allow-train-seeds"],
     ("run",): ["--out", "--per-task", "--image-size", "--eval-per-task"],
+    ("data", "record-transitions"): ["--data", "--out", "--tasks", "--split", "--driver", "--noise-levels",
+                                     "--noise-rho", "--rollouts-per-demo", "--num-envs", "--seed", "--overwrite"],
+    ("train", "world-model"): ["--data", "--out", "--tasks", "--init", "--steps", "--batch-size", "--unroll", "--lr",
+                               "--warmup-steps", "--val-fraction", "--checkpoint-every", "--seed", "--hidden-dim",
+                               "--num-layers", "--num-heads", "--torch-threads", "--no-resume"],
+    ("eval", "table4"): ["--data", "--tasks", "--world-model", "--world-model-finetuned", "--goal-horizons",
+                         "--simulator-horizons", "--budget", "--cem-samples", "--cem-iterations", "--goal-prior-std",
+                         "--policy",
+                         "--predictors", "--refresh-stride", "--split", "--episodes", "--speed-steps", "--num-envs",
+                         "--seed", "--out", "--min-episodes-per-task", "--allow-train-seeds"],
 }  # fmt: skip
 REQUIRED = {"--out": {("demos", "generate"), ("demos", "video"), ("demos", "sheet"), ("train", "policy"),
+                    ("data", "convert-oakink2"),
                     ("train", "average"), ("train", "predictor"), ("train", "export-predictor"),
                     ("eval", "predictor"), ("eval", "predictor-horizons"), ("eval", "table1"),
-                    ("eval", "refresh-strides")},
+                    ("eval", "refresh-strides"), ("data", "record-transitions"), ("train", "world-model"),
+                    ("eval", "table4")},
+            "--world-model": {("eval", "table4")},
             "--predictors": {("eval", "predictor"), ("eval", "predictor-horizons"), ("eval", "table1"),
                              ("eval", "refresh-strides")},
             "--predictor": {("train", "export-predictor")},
-            "--data": {k for k in FLAGS if "--data" in FLAGS[k]}, "--ckpt": {("eval", "policy")},
+            "--data": {k for k in FLAGS if "--data" in FLAGS[k]} - {("tasks",)}, "--ckpt": {("eval", "policy")},
+            "--root": {("data", "convert-oakink2")}, "--mano": {("data", "convert-oakink2")},
+            "--tasks": {("data", "convert-oakink2")},
             "--policies": {("eval", "compare")}, "--run": {("train", "average"), ("train", "dagger")},
             "--first": {("train", "average")},
             "--last": {("train", "average")}}  # fmt: skip
-CHOICES = {"--split": ["train", "heldout", "all"], "--target": ["demo", "none"], "--arch": ["linktf", "mlp"],
+CHOICES = {"--split": ["train", "heldout", "all"],
+           (("data", "convert-oakink2"), "--split"): ["train", "heldout"], "--mano-origin": ["wrist", "model"],
+           "--target": ["demo", "none"], "--arch": ["linktf", "mlp"],
            "--wrist-action": ["pose", "force"], "--action-base": ["target", "current"],
            "--thresholds": ["train", "test"], "--task-sampling": ["uniform", "failure"],
            "--precision": ["fp32", "bf16"], (("train", "predictor"), "--precision"): ["auto", "fp32", "bf16"],
@@ -220,7 +239,8 @@ CHOICES = {"--split": ["train", "heldout", "all"], "--target": ["demo", "none"],
            "--predictor-inputs": ["demo", "live"], (("eval", "table1"), "--predictor-inputs"): ["live", "demo"],
            (("train", "policy"), "--target"): ["demo", "none", "predicted", "demo_reanchored"],
            "--role": ["unseen", "seen"],
-           "--timing": ["clock", "aligned"], "--judge-timing": ["clock", "aligned"]}  # fmt: skip
+           "--timing": ["clock", "aligned"], "--judge-timing": ["clock", "aligned"],
+           "--budget": ["paper", "dexwm"]}  # fmt: skip
 
 
 def _leaf_parsers(parser, path=()):

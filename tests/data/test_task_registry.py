@@ -13,8 +13,10 @@ RECORDED = TaskInfo(name="oakink2_083f7_0", paper_id="083f7@0", verb="cut", tool
 
 @pytest.fixture
 def recorded_task(monkeypatch):
-    """RECORDED registered for one test only (the registry is restored afterwards)."""
-    monkeypatch.setattr(task_registry, "_TASKS", dict(task_registry._TASKS))
+    """RECORDED registered for one test only (the registry is restored afterwards; a conversion test earlier in
+    the session may have registered a task of the same name)."""
+    others = {k: v for k, v in task_registry._TASKS.items() if k != RECORDED.name}
+    monkeypatch.setattr(task_registry, "_TASKS", others)
     return register_task_info(RECORDED)
 
 

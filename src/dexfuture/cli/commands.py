@@ -12,18 +12,22 @@ import time
 from collections.abc import Callable
 from pathlib import Path
 
+from dexfuture.cli import planning
 from dexfuture.cli.configs import (
     CheckCommand,
     Command,
+    ConvertOakInk2Command,
     EvalCompareCommand,
     EvalHorizonsCommand,
     EvalPolicyCommand,
     EvalPredictorCommand,
     EvalStridesCommand,
     EvalTable1Command,
+    EvalTable4Command,
     ExportPredictorCommand,
     FloorCommand,
     GenerateCommand,
+    RecordTransitionsCommand,
     RunCommand,
     SheetCommand,
     TasksCommand,
@@ -31,6 +35,7 @@ from dexfuture.cli.configs import (
     TrainDaggerCommand,
     TrainPolicyCommand,
     TrainPredictorCommand,
+    TrainWorldModelCommand,
     VideoCommand,
     comma_list,
 )
@@ -67,15 +72,35 @@ def _protocol_notes(cfg, ds, indices: list[int]) -> list[str]:
 
 
 def list_tasks(cfg: TasksCommand) -> list[str]:
-    """Print the registered tasks (paper id, split, tool / object) → their names."""
+    """Print the registered tasks (paper id, split, tool / object) → their names; with ``--data``, the
+    dataset's recorded tasks (converted OakInk2 primitives) are registered from it and listed too."""
     from dexfuture.data.tasks import get_task_info, registered_tasks
 
-    names = registered_tasks()
+    if cfg.data is not None:
+        _open_dataset(cfg.data)  # registers the tasks its episodes carry
+    names = registered_tasks(recorded=True)
     print(f"{'name':<18} {'paper id':<9} {'split':<8} tool / object")
     for name in names:
         t = get_task_info(name)
         print(f"{name:<18} {t.paper_id:<9} {t.split:<8} {t.tool} / {t.object}")
     return names
+
+
+def convert_oakink2(cfg: ConvertOakInk2Command) -> Path:
+    """Convert OakInk2 task ids into the dataset ``cfg.out`` → the dataset directory."""
+    from dexfuture.data.oakink2.convert import ConvertConfig, convert
+
+    conv = ConvertConfig(root=cfg.root, mano_dir=cfg.mano, tasks=tuple(cfg.tasks), camera=cfg.camera,
+                         rgb=not cfg.no_rgb, image_size=cfg.image_size, split=cfg.split, overwrite=cfg.overwrite,
+                         mano_origin=cfg.mano_origin)
+    t0 = time.time()
+    residual = []
+    out = convert(cfg.out, conv, on_episode=lambda ep: residual.append(ep.meta["retarget_residual"]))
+    tips = max(r[side]["tip_mean_mm"] for r in residual for side in ("right", "left"))
+    print(f"wrote {len(conv.tasks)} OakInk2 task(s) to {out} in {time.time() - t0:.1f} s "
+          f"(mean fingertip retarget residual, worst hand: {tips:.2f} mm); list them with "
+          f"`dexfuture tasks --data {out}`")  # fmt: skip
+    return out
 
 
 def generate(cfg: GenerateCommand) -> Path:
@@ -162,6 +187,8 @@ def train_policy(cfg: TrainPolicyCommand) -> list[dict]:
     from dexfuture.train.ppo.algorithm import PPOHyperParams
     from dexfuture.train.ppo.runner import PPORunner, TrainConfig
 
+    if cfg.tasks != "all":
+        _open_dataset(cfg.data)  # registers the recorded (e.g. OakInk2) tasks a dataset carries
     train = TrainConfig(
         data=str(cfg.data), out=str(cfg.out), target=cfg.target, arch=cfg.arch,
         tasks=tuple(resolve_tasks(cfg.tasks)) if cfg.tasks != "all" else (), iterations=cfg.iterations,
@@ -196,6 +223,8 @@ def train_predictor(cfg: TrainPredictorCommand) -> list[dict]:
     from dexfuture.train.predictor.trainer import PredictorTrainConfig, PredictorTrainer, init_distributed
 
     rank, _ = init_distributed()
+    if cfg.tasks != "all":
+        _open_dataset(cfg.data)  # registers the recorded (e.g. OakInk2) tasks a dataset carries
     train = PredictorTrainConfig(
         data=str(cfg.data), out=str(cfg.out), tasks=tuple(resolve_tasks(cfg.tasks)) if cfg.tasks != "all" else (),
         split=cfg.split, encoder=cfg.encoder, encoder_weights=None if cfg.encoder_weights is None
@@ -694,6 +723,7 @@ COMMANDS: dict[tuple[str, ...], tuple[type[Command], Callable]] = {
     ("demos", "video"): (VideoCommand, video),
     ("demos", "sheet"): (SheetCommand, sheet),
     ("demos", "check"): (CheckCommand, check),
+    ("data", "convert-oakink2"): (ConvertOakInk2Command, convert_oakink2),
     ("floor",): (FloorCommand, floor),
     ("train", "policy"): (TrainPolicyCommand, train_policy),
     ("train", "average"): (TrainAverageCommand, train_average),
@@ -706,5 +736,8 @@ COMMANDS: dict[tuple[str, ...], tuple[type[Command], Callable]] = {
     ("eval", "predictor-horizons"): (EvalHorizonsCommand, eval_horizons),
     ("eval", "table1"): (EvalTable1Command, eval_table1),
     ("eval", "refresh-strides"): (EvalStridesCommand, eval_strides),
+    ("data", "record-transitions"): (RecordTransitionsCommand, planning.record_transitions),
+    ("train", "world-model"): (TrainWorldModelCommand, planning.train_world_model),
+    ("eval", "table4"): (EvalTable4Command, planning.eval_table4),
     ("run",): (RunCommand, run_main_job),
 }

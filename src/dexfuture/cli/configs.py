@@ -90,6 +90,28 @@ def _allow_train_seeds() -> Any:
 class TasksCommand(Command):
     """list the registered tasks and their splits"""
 
+    data: Path | None = arg(None, help="also list the tasks of this dataset (e.g. converted OakInk2 tasks)")
+
+
+@dataclass(frozen=True, kw_only=True)
+class ConvertOakInk2Command(Command):
+    """convert OakInk2 primitives (task ids such as 083f7@0) into a dataset (docs/oakink2.md)"""
+
+    root: Path = arg(help="OakInk2 folder holding anno_preview/, program/, object_*/ and data/")
+    mano: Path = arg(help="folder with MANO_RIGHT.pkl and MANO_LEFT.pkl (mano_v1_2/models or a parent of it)")
+    tasks: tuple[str, ...] = arg(help="comma-separated OakInk2 task ids: 5 hex of the sequence hash @ primitive "
+                                      "index in program_info order, e.g. 083f7@0,9fc3e@0", parse=comma_list)
+    out: Path = arg(help="dataset directory to create")
+    camera: str | None = arg(None, help="camera serial or cam_def name whose intrinsics, extrinsics and colour "
+                                        "frames are stored (default: the egocentric camera)")
+    split: Literal["train", "heldout"] = arg("train", help="demo split of the converted episodes")
+    no_rgb: bool = arg(False, help="store no colour frames (projections are still computed)")
+    image_size: int = arg(224, help="stored image width = height, px (centre square crop, resized)",
+                          at_least=32, at_most=1024)
+    overwrite: bool = arg(False, help="replace --out if it exists")
+    mano_origin: Literal["wrist", "model"] = arg("wrist", help="what raw_mano's tsl translates: the wrist joint or "
+                                                 "the MANO model frame's origin (see docs/oakink2.md)")
+
 
 @dataclass(frozen=True, kw_only=True)
 class GenerateCommand(Command):
@@ -442,6 +464,94 @@ class EvalStridesCommand(Command):
         super().__post_init__()
         if not self.strides or not all(s.isdigit() and int(s) >= 1 for s in self.strides):
             raise ValueError(f"--strides: expected comma-separated integers ≥ 1, got {','.join(self.strides)!r}")
+
+
+def _floats(text: str) -> tuple[float, ...]:
+    return tuple(float(x) for x in comma_list(text))
+
+
+def _ints(text: str) -> tuple[int, ...]:
+    return tuple(int(x) for x in comma_list(text))
+
+
+@dataclass(frozen=True, kw_only=True)
+class RecordTransitionsCommand(Command):
+    """rollouts of demos with their actions (the world model's training data), in the dataset format"""
+
+    data: Path = arg(help="demos to roll out (training seeds)")
+    out: Path = arg(help="dataset to write (fields action and action_valid beside the state)")
+    tasks: str = arg("all", help=_TASKS_HELP)
+    split: Split = arg("all", help="which demos of --data")
+    driver: str = arg("floor", help="'floor' (the PD floor's command plus noise, in the planner's action space) or a "
+                      "policy folder / bundled:NAME (its sampled actions, converted to the planner's space)")
+    noise_levels: tuple[float, ...] = arg((0.0, 0.05, 0.15, 0.3), parse=_floats,
+                                          help="with the floor: comma-separated action-noise std, one per rollout, "
+                                          "cycled")  # fmt: skip
+    noise_rho: float = arg(0.9, help="AR(1) correlation of the noise between control steps", at_least=0.0,
+                           at_most=0.99)
+    rollouts_per_demo: int = arg(2, help="rollouts of every demo", at_least=1)
+    num_envs: int = arg(8, help="rollouts simulated at once", at_least=1)
+    seed: int = arg(0, help="seeds the noise", at_least=0)
+    overwrite: bool = arg(False, help="replace --out if it exists")
+
+
+@dataclass(frozen=True, kw_only=True)
+class TrainWorldModelCommand(Command):
+    """the DexWM-style action-conditioned world model on recorded transitions (resumes from --out)"""
+
+    data: tuple[str, ...] = arg(help="comma-separated recorded-transition datasets", parse=comma_list)
+    out: Path = arg(help="run folder")
+    tasks: str = arg("all", help=_TASKS_HELP)
+    init: str | None = arg(None, help="fine-tune this world model (a run folder, checkpoint or world_model/ folder)")
+    steps: int = arg(1500, help="train until this step (a resumed run continues up to it)", at_least=1)
+    batch_size: int = arg(128, help="windows per step", at_least=1)
+    unroll: int = arg(4, help="steps the loss unrolls the model (fed its own predictions)", at_least=1)
+    lr: float = arg(1e-3, help="peak learning rate (warm-up, then cosine)", above=0.0)
+    warmup_steps: int = arg(100, help="steps of linear learning-rate warm-up", at_least=1)
+    val_fraction: float = arg(0.1, help="share of each task's source demos whose rollouts are held out",
+                              at_least=0.0, at_most=0.5)
+    checkpoint_every: int = arg(250, help="steps between checkpoints", at_least=1)
+    seed: int = arg(0, help="seeds the init and the window sampling", at_least=0)
+    hidden_dim: int = arg(64, help="token width", at_least=8)
+    num_layers: int = arg(2, help="AdaLN-Zero blocks", at_least=1)
+    num_heads: int = arg(4, help="attention heads", at_least=1)
+    torch_threads: int = arg(0, help="0 = torch default", at_least=0)
+    no_resume: bool = arg(False, help="start fresh even if --out has a checkpoint")
+
+
+@dataclass(frozen=True, kw_only=True)
+class EvalTable4Command(Command):
+    """Table 4: DexWM-style CEM planning (world model / simulator) against DexFuture, speed and SR in one run"""
+
+    data: Path = arg(help="test demos (seeds no world model, policy or predictor trained on)")
+    tasks: str = arg("cut_bread,pour_mug", help=_TASKS_HELP)
+    world_model: str = arg(help="world model trained on the other tasks only (the No-finetune rows)")
+    world_model_finetuned: str | None = arg(None, help="that world model fine-tuned on the evaluated tasks (the "
+                                            "Finetune rows; left out without one)")  # fmt: skip
+    goal_horizons: tuple[int, ...] = arg((1, 16), parse=_ints, help="comma-separated goal horizons of the DexWM rows")
+    simulator_horizons: tuple[int, ...] = arg((1,), parse=_ints, help="goal horizons of the simulator-model CEM rows "
+                                              "(empty: none)")  # fmt: skip
+    budget: Literal["paper", "dexwm"] = arg("paper", help="CEM budget: the paper's state-based one (horizon 16, "
+                                            "128 samples, 16 elites, 4 iterations) or DexWM's original (3, 1024, "
+                                            "10, 10)")  # fmt: skip
+    cem_samples: int | None = arg(None, help="override the budget's samples per iteration (elites scale with it)",
+                                  at_least=2)
+    cem_iterations: int | None = arg(None, help="override the budget's CEM iterations", at_least=1)
+    goal_prior_std: float | None = arg(None, help="also rows (beyond the paper) whose CEM starts from the command "
+                                       "towards the goal instead of holding still, with this initial std (the "
+                                       "first goal horizon's DexWM row and each simulator row)", above=0.0)
+    policy: str = arg("bundled:linktf_demo", help="the low level of the DexFuture row (and the oracle row)")
+    predictors: tuple[str, ...] = arg(("bundled:foldA", "bundled:foldB"), parse=comma_list,
+                                      help="fold predictors of the DexFuture row (each task's never saw it)")
+    refresh_stride: int = arg(4, help="S of the DexFuture row", at_least=1)
+    split: Split = arg("all", help="which demos of --data")
+    episodes: int = arg(3, help="episodes per task (every row the same demos)", at_least=1)
+    speed_steps: int = arg(8, help="control steps each row's one-env speed is measured over", at_least=1)
+    num_envs: int = arg(8, help="episodes simulated at once", at_least=1)
+    seed: int = arg(0, help="seeds the CEM samples", at_least=0)
+    out: Path = arg(help="folder for table4.md, summary.csv, episodes.csv")
+    min_episodes_per_task: int = _min_episodes()
+    allow_train_seeds: bool = _allow_train_seeds()
 
 
 @dataclass(frozen=True, kw_only=True)

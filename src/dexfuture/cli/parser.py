@@ -11,7 +11,8 @@ from typing import Any, Literal
 
 from dexfuture.cli.configs import Command, flag_name
 
-GROUP_HELP = {"demos": "procedural demonstrations", "train": "training", "eval": "evaluation"}
+GROUP_HELP = {"demos": "procedural demonstrations", "data": "datasets from recordings (OakInk2, rollouts)",
+              "train": "training", "eval": "evaluation"}  # fmt: skip
 
 
 class UsageError(ValueError):

@@ -4,11 +4,16 @@ Identity is kept apart from how demos of a task are made: the embedded suite bel
 generators (:mod:`dexfuture.data.demos.tasks`, looked up by the same name), while a converted real
 recording can be registered here alone and still be trained and evaluated on. The registration order
 is the order of :func:`registered_tasks`, in which demos and datasets are generated (task index = position).
+
+A converted recording's task travels with its dataset: each of its episodes' meta holds ``task_info``
+(:meth:`TaskInfo.to_json`), and opening the dataset registers those tasks (:func:`register_recorded_tasks`),
+so every process that reads the dataset knows them without a registry file.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from collections.abc import Iterable, Mapping
+from dataclasses import asdict, dataclass, fields
 
 TASK_SPLITS = ("train", "heldout")
 
@@ -22,10 +27,29 @@ class TaskInfo:
     object: str
     split: str  # task-level split (predictor generalisation): "train" or "heldout"
     description: str = ""
+    # task-completion condition (dexfuture.data.completion.events), "" = the verb's; a recorded task whose
+    # entities are scanned meshes (no tagged blade/bristles/... primitives) uses "follow_relative_pose"
+    condition: str = ""
+    source: str = ""  # where a recorded task came from, e.g. "oakink2:<sequence token>"; "" = the embedded suite
 
     def __post_init__(self) -> None:
         if self.split not in TASK_SPLITS:
             raise ValueError(f"task {self.name}: split must be one of {TASK_SPLITS}")
+
+    @property
+    def completion_condition(self) -> str:
+        return self.condition or self.verb
+
+    def to_json(self) -> dict:
+        return asdict(self)
+
+    @classmethod
+    def from_json(cls, d: Mapping) -> TaskInfo:
+        known = {f.name for f in fields(cls)}
+        unknown = sorted(set(d) - known)
+        if unknown:
+            raise ValueError(f"task_info has unknown key(s) {unknown}; known: {sorted(known)}")
+        return cls(**dict(d))
 
 
 _TASKS: dict[str, TaskInfo] = {}
@@ -44,9 +68,27 @@ def get_task_info(name: str) -> TaskInfo:
     return _TASKS[name]
 
 
-def registered_tasks(split: str | None = None) -> list[str]:
-    """Names of the registered tasks (of task-level ``split``, None = all), in registration order."""
-    return [n for n, t in _TASKS.items() if split is None or t.split == split]
+def register_recorded_tasks(infos: Iterable[Mapping]) -> list[str]:
+    """Register the tasks of a converted dataset (``task_info`` dicts); a task already registered with the
+    same identity is kept, one registered with a different identity is a ValueError naming both."""
+    names = []
+    for d in infos:
+        info = TaskInfo.from_json(d)
+        have = _TASKS.get(info.name)
+        if have is None:
+            register_task_info(info)
+        elif have != info:
+            raise ValueError(f"task {info.name!r}: the dataset's task_info {info.to_json()} differs from the "
+                             f"registered {have.to_json()}")  # fmt: skip
+        names.append(info.name)
+    return names
+
+
+def registered_tasks(split: str | None = None, *, recorded: bool = False) -> list[str]:
+    """Names of the registered tasks (of task-level ``split``, None = all), in registration order: the
+    embedded suite, plus with ``recorded`` the tasks registered from converted datasets (which have no demo
+    generator, so "all tasks" of a generating command never includes them)."""
+    return [n for n, t in _TASKS.items() if (split is None or t.split == split) and (recorded or not t.source)]
 
 
 def demo_split(seed: int) -> str:

@@ -1,6 +1,10 @@
 """Scene entities (tools and objects): primitive geometry, surface vertices, anchors and BPS.
 
-An entity is a rigid free body made of MuJoCo primitives (so collisions stay exact and cheap). Its
+An entity is a rigid free body made of MuJoCo primitives (so collisions stay exact and cheap) or, for a
+scanned object (OakInk2), of convex mesh parts (``kind="mesh"``: the parts of an approximate convex
+decomposition, each a MuJoCo mesh geom, collisions exact on the convex part). A mesh part's ``size`` is
+the half-extent of its vertices' bounding box in its own frame: the analytic distance queries (fingertip
+distances, task conditions) use that box as the part's stand-in (:attr:`Primitive.analytic_kind`). Its
 *surface vertices* are a deterministic sample of the primitives' surfaces in the entity frame; they
 play the role of mesh vertices: anchors are evenly spaced vertex indices (paper §A, tokenisation), and
 the BPS descriptor is the distance from each of 128 fixed basis points (a ball of radius 0.2 m,
@@ -18,7 +22,7 @@ from scipy.spatial import cKDTree
 from dexfuture.geometry.rotations import quat_rotate
 
 ENTITY_TYPES = ("tool", "object")
-PRIMITIVE_KINDS = ("box", "capsule", "cylinder", "sphere", "ellipsoid")
+PRIMITIVE_KINDS = ("box", "capsule", "cylinder", "sphere", "ellipsoid", "mesh")
 BPS_RADIUS = 0.2  # m
 BPS_DIM = 128
 NUM_ANCHORS = 16
@@ -29,7 +33,9 @@ NUM_SURFACE_VERTICES = 2048
 class Primitive:
     """One MuJoCo primitive in the entity frame. ``size`` follows MuJoCo: box half-extents;
     capsule/cylinder (radius, half-length along local z); sphere (radius,); ellipsoid semi-axes.
-    ``role`` tags parts the demo generators refer to (``handle``, ``blade``, ``bristles``, ...)."""
+    ``role`` tags parts the demo generators refer to (``handle``, ``blade``, ``bristles``, ...).
+    ``kind="mesh"`` is a convex part: ``vertices`` (m, the part's own frame, ≥ 4 not coplanar) and ``size``
+    the half-extents of their bounding box, which is centred on the part's origin (:meth:`convex`)."""
 
     kind: str
     size: tuple[float, ...]
@@ -37,16 +43,65 @@ class Primitive:
     quat: tuple[float, float, float, float] = (0.0, 0.0, 0.0, 1.0)  # xyzw
     rgba: tuple[float, float, float, float] = (0.6, 0.6, 0.6, 1.0)
     role: str = ""
+    vertices: tuple[tuple[float, float, float], ...] = ()  # mesh parts only
 
     def __post_init__(self) -> None:
         if self.kind not in PRIMITIVE_KINDS:
             raise ValueError(f"primitive kind must be one of {PRIMITIVE_KINDS}, got {self.kind!r}")
-        need = {"box": 3, "capsule": 2, "cylinder": 2, "sphere": 1, "ellipsoid": 3}[self.kind]
+        need = {"box": 3, "capsule": 2, "cylinder": 2, "sphere": 1, "ellipsoid": 3, "mesh": 3}[self.kind]
         if len(self.size) != need or min(self.size) <= 0:
             raise ValueError(f"{self.kind} size needs {need} positive values, got {self.size}")
+        if self.kind == "mesh":
+            verts = np.asarray(self.vertices, dtype=float)
+            if verts.ndim != 2 or verts.shape[1] != 3 or len(verts) < 4:
+                raise ValueError(f"mesh part needs (n >= 4, 3) vertices, got shape {verts.shape}")
+            object.__setattr__(self, "vertices", tuple(tuple(float(c) for c in v) for v in verts))
+        elif self.vertices:
+            raise ValueError(f"{self.kind} primitive takes no vertices (only kind='mesh' does)")
+
+    @classmethod
+    def convex(cls, vertices_entity: np.ndarray, *, rgba=(0.6, 0.6, 0.6, 1.0), role: str = "",
+               decimals: int = 5) -> Primitive:
+        """A convex mesh part from its vertices in the entity frame ``(n, 3)`` m: the part's origin is the
+        centre of their bounding box (axes = the entity's), vertices rounded to ``decimals`` (10 µm)."""
+        v = np.asarray(vertices_entity, dtype=float)
+        lo, hi = v.min(axis=0), v.max(axis=0)
+        centre = (lo + hi) / 2
+        half = np.maximum((hi - lo) / 2, 1e-4)
+        local = np.round(v - centre, decimals)
+        return cls("mesh", tuple(float(h) for h in half), pos=tuple(float(c) for c in centre),
+                   rgba=tuple(rgba), role=role, vertices=tuple(map(tuple, local)))  # fmt: skip
+
+    @property
+    def analytic_kind(self) -> str:
+        """The kind whose analytic signed distance stands for this primitive (a mesh part: its bounding box)."""
+        return "box" if self.kind == "mesh" else self.kind
+
+    def hull(self):
+        """``scipy.spatial.ConvexHull`` of a mesh part's vertices (part frame)."""
+        from scipy.spatial import ConvexHull
+
+        return ConvexHull(np.asarray(self.vertices))
+
+    def volume(self) -> float:
+        """Volume (m³) of the primitive (a mesh part: of its convex hull)."""
+        s = self.size
+        if self.kind == "mesh":
+            return float(self.hull().volume)
+        if self.kind == "box":
+            return 8 * s[0] * s[1] * s[2]
+        if self.kind == "sphere":
+            return 4 / 3 * np.pi * s[0] ** 3
+        if self.kind == "ellipsoid":
+            return 4 / 3 * np.pi * s[0] * s[1] * s[2]
+        if self.kind == "cylinder":
+            return np.pi * s[0] ** 2 * 2 * s[1]
+        return np.pi * s[0] ** 2 * 2 * s[1] + 4 / 3 * np.pi * s[0] ** 3
 
     def area(self) -> float:
         s = self.size
+        if self.kind == "mesh":
+            return float(self.hull().area)
         if self.kind == "box":
             return 8 * (s[0] * s[1] + s[1] * s[2] + s[0] * s[2])
         if self.kind == "capsule":
@@ -62,7 +117,9 @@ class Primitive:
     def sample_surface(self, n: int, rng: np.random.Generator) -> np.ndarray:
         """``n`` points on the surface, in the entity frame → (n, 3)."""
         s = self.size
-        if self.kind == "box":
+        if self.kind == "mesh":
+            pts = _sample_hull_surface(self.hull(), n, rng)
+        elif self.kind == "box":
             face_area = np.array([s[1] * s[2], s[0] * s[2], s[0] * s[1]] * 2)
             face = rng.choice(6, size=n, p=face_area / face_area.sum())
             pts = rng.uniform(-1, 1, size=(n, 3)) * np.asarray(s)
@@ -92,6 +149,18 @@ class Primitive:
                 pts[caps, 1] = rad * np.sin(phi[caps])
                 pts[caps, 2] = np.where(rng.uniform(size=caps.sum()) < 0.5, h, -h)
         return quat_rotate(np.asarray(self.quat), pts) + np.asarray(self.pos)
+
+
+def _sample_hull_surface(hull, n: int, rng: np.random.Generator) -> np.ndarray:
+    """``n`` points uniform on the triangles of a convex hull → (n, 3)."""
+    tri = hull.points[hull.simplices]  # (F, 3, 3)
+    area = 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
+    face = rng.choice(len(tri), size=n, p=area / area.sum())
+    a, b = rng.uniform(size=(2, n))
+    flip = a + b > 1
+    a[flip], b[flip] = 1 - a[flip], 1 - b[flip]
+    t = tri[face]
+    return t[:, 0] + a[:, None] * (t[:, 1] - t[:, 0]) + b[:, None] * (t[:, 2] - t[:, 0])
 
 
 @dataclass(frozen=True)
@@ -142,14 +211,17 @@ class EntitySpec:
 
     def to_json(self) -> dict:
         d = asdict(self)
-        d["primitives"] = [asdict(p) for p in self.primitives]
+        d["primitives"] = [_primitive_json(p) for p in self.primitives]
         return d
 
     @classmethod
     def from_json(cls, d: dict) -> EntitySpec:
-        prims = tuple(
-            Primitive(**{k: tuple(v) if isinstance(v, list) else v for k, v in p.items()}) for p in d["primitives"]
-        )
+        def value(key, v):
+            if key == "vertices":
+                return tuple(tuple(c) for c in v)
+            return tuple(v) if isinstance(v, list) else v
+
+        prims = tuple(Primitive(**{k: value(k, v) for k, v in p.items()}) for p in d["primitives"])
         return cls(
             name=d["name"],
             type=d["type"],
@@ -161,6 +233,13 @@ class EntitySpec:
 
     def dumps(self) -> str:
         return json.dumps(self.to_json())
+
+
+def _primitive_json(p: Primitive) -> dict:
+    d = asdict(p)
+    if not p.vertices:  # primitives of the analytic kinds keep their pre-mesh JSON
+        del d["vertices"]
+    return d
 
 
 _BPS_BASIS: np.ndarray | None = None

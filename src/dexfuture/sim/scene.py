@@ -66,26 +66,15 @@ class SceneConfig:
         return 1.0 / self.control_hz
 
 
-def _volume(p) -> float:
-    s = p.size
-    if p.kind == "box":
-        return 8 * s[0] * s[1] * s[2]
-    if p.kind == "sphere":
-        return 4 / 3 * np.pi * s[0] ** 3
-    if p.kind == "ellipsoid":
-        return 4 / 3 * np.pi * s[0] * s[1] * s[2]
-    if p.kind == "cylinder":
-        return np.pi * s[0] ** 2 * 2 * s[1]
-    return np.pi * s[0] ** 2 * 2 * s[1] + 4 / 3 * np.pi * s[0] ** 3
-
-
 _GEOM_TYPE = {
     "box": mujoco.mjtGeom.mjGEOM_BOX,
     "capsule": mujoco.mjtGeom.mjGEOM_CAPSULE,
     "cylinder": mujoco.mjtGeom.mjGEOM_CYLINDER,
     "sphere": mujoco.mjtGeom.mjGEOM_SPHERE,
     "ellipsoid": mujoco.mjtGeom.mjGEOM_ELLIPSOID,
+    "mesh": mujoco.mjtGeom.mjGEOM_MESH,
 }
+SDF_PROXY_SUFFIX = "_sdf"  # invisible, non-colliding box standing in for a mesh part in analytic distance queries
 
 
 WRIST_GOAL = "wrist_goal"  # mocap body the palm is welded to (impedance wrist drive)
@@ -148,12 +137,23 @@ def build_spec(entities: Sequence[EntitySpec], config: SceneConfig) -> mujoco.Mj
     for slot, ent in enumerate(entities):
         body = world.add_body(name=entity_body_name(slot, ent), pos=[0.1 + 0.1 * slot, 0.0, TABLE_TOP_Z + 0.2])
         body.add_freejoint(name=entity_body_name(slot, ent) + "_free")
-        vols = np.array([_volume(p) for p in ent.primitives])
+        vols = np.array([p.volume() for p in ent.primitives])
         for i, (prim, vol) in enumerate(zip(ent.primitives, vols)):
+            geom_name = f"{entity_body_name(slot, ent)}_g{i}"
+            kwargs = {}
+            if prim.kind == "mesh":
+                spec.add_mesh(name=geom_name, uservert=np.asarray(prim.vertices, float).ravel().tolist())
+                kwargs["meshname"] = geom_name
+                body.add_geom(
+                    name=geom_name + SDF_PROXY_SUFFIX, type=mujoco.mjtGeom.mjGEOM_BOX, size=list(prim.size),
+                    pos=list(prim.pos), quat=xyzw_to_wxyz(np.asarray(prim.quat)).tolist(), rgba=[0, 0, 0, 0],
+                    group=5, contype=0, conaffinity=0, mass=0.0, density=0.0,
+                )  # fmt: skip
+            else:
+                kwargs["size"] = list(prim.size) + [0.0] * (3 - len(prim.size))
             body.add_geom(
-                name=f"{entity_body_name(slot, ent)}_g{i}",
+                name=geom_name,
                 type=_GEOM_TYPE[prim.kind],
-                size=list(prim.size) + [0.0] * (3 - len(prim.size)),
                 pos=list(prim.pos),
                 quat=xyzw_to_wxyz(np.asarray(prim.quat)).tolist(),
                 rgba=list(prim.rgba),
@@ -162,6 +162,7 @@ def build_spec(entities: Sequence[EntitySpec], config: SceneConfig) -> mujoco.Mj
                 contype=ENTITY_CONTYPE,
                 conaffinity=ENTITY_CONAFFINITY,
                 condim=4,
+                **kwargs,
             )
     _add_backdrop(spec)
     return spec
@@ -228,7 +229,11 @@ class Scene:
         ent_free = [m.joint(entity_body_name(s, e) + "_free") for s, e in enumerate(self.entities)]
         self.entity_qpos_adr = np.array([j.qposadr[0] for j in ent_free])
         self.entity_dof_adr = np.array([j.dofadr[0] for j in ent_free])
-        self.entity_geom_ids = [np.flatnonzero(m.geom_bodyid == b) for b in self.entity_body_ids]
+        proxy = np.array([(m.geom(g).name or "").endswith(SDF_PROXY_SUFFIX) for g in range(m.ngeom)], bool)
+        mesh = m.geom_type == mujoco.mjtGeom.mjGEOM_MESH
+        # colliding geoms (contacts, exact distances) and the analytic stand-ins (fingertip distances)
+        self.entity_geom_ids = [np.flatnonzero((m.geom_bodyid == b) & ~proxy) for b in self.entity_body_ids]
+        self.entity_sdf_geom_ids = [np.flatnonzero((m.geom_bodyid == b) & ~mesh) for b in self.entity_body_ids]
 
         e_max = self.config.entity_slots
         self.entity_valid = np.zeros(e_max, bool)
@@ -246,7 +251,7 @@ class Scene:
         self._tip_body_ids = np.concatenate(
             [self.link_body_ids[h, list(hand.tip_indices)] for h, hand in enumerate(self.hands)]
         )
-        own = [(self.entity_geom_ids[s], h) for h, s in enumerate(HAND_ENTITY_SLOT) if s < n_ent]
+        own = [(self.entity_sdf_geom_ids[s], h) for h, s in enumerate(HAND_ENTITY_SLOT) if s < n_ent]
         self._tip_query = (
             np.concatenate([g for g, _ in own]).astype(np.intp) if own else np.zeros(0, np.intp),
             np.concatenate([np.full(len(g), h) for g, h in own]) if own else np.zeros(0, int),

@@ -16,7 +16,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from dexfuture.geometry.rotations import quat_conj, quat_rotate
+from dexfuture.geometry.rotations import quat_angle, quat_conj, quat_mul, quat_rotate
 from dexfuture.geometry.sdf import sdf
 from dexfuture.sim.entities import EntitySpec, Primitive
 from dexfuture.sim.scene import SceneConfig
@@ -34,6 +34,9 @@ STIR_AZIMUTH_RAD = float(np.deg2rad(45.0))  # the simulated head within this of 
 SHEAR_EDGE_SLACK_M = 0.002  # the sheet's extent, plus this, along the scissors' axis
 SHEAR_PLANE_M = 0.01  # an axis point this close to the sheet's plane is on it
 SHEAR_ENTRY_SHARE = 0.5  # the sheet's edge enters the V within this share of the blade length from the pivot
+FOLLOW_CONTACT_M = 0.01  # a recorded tool this close to the object is using it (a task frame)
+FOLLOW_POS_M = 0.02  # the simulated tool within this of the recorded tool's position relative to the object
+FOLLOW_ROT_RAD = float(np.deg2rad(30.0))  # ... and within this of its orientation relative to the object
 
 
 @dataclass(frozen=True)
@@ -126,7 +129,7 @@ def signed_distance(entity: EntitySpec, points: np.ndarray, roles: Sequence[str]
     out = np.full(np.shape(points)[:-1], np.inf)
     for p in prims:
         local = quat_rotate(quat_conj(np.asarray(p.quat)), np.asarray(points) - np.asarray(p.pos))
-        out = np.minimum(out, sdf(p.kind, local, p.size))
+        out = np.minimum(out, sdf(p.analytic_kind, local, p.size))
     return out
 
 
@@ -247,3 +250,23 @@ def sheet_between_blades(tool: EntitySpec, obj: EntitySpec, pose: Poses, demo: P
     on_sheet = (np.abs(local[..., 0]) <= a + slack) & (np.abs(local[..., 1]) <= b + slack)
     on_sheet &= np.abs(local[..., 2]) <= SHEAR_PLANE_M
     return straddle & ~on_sheet[:, 0] & on_sheet[:, 1:].any(axis=1)
+
+
+@register_event("follow_relative_pose")
+def tool_follows_recorded_use(
+    tool: EntitySpec, obj: EntitySpec, pose: Poses, demo: Poses, frames: np.ndarray
+) -> np.ndarray:
+    """For recordings whose entities are scanned meshes (no tagged blade / bristles / ... parts): at the
+    frames where the recorded tool touches the object (some surface point within ``FOLLOW_CONTACT_M`` of
+    the object's parts, their bounding boxes), the simulated tool's pose relative to the object is within
+    ``FOLLOW_POS_M`` and ``FOLLOW_ROT_RAD`` of the recorded one: the tool does to the object what the
+    person did."""
+    surface = tool.surface_vertices(256)
+    demo_local = _to_local(demo.obj_pos, demo.obj_quat, _to_world(demo.tool_pos, demo.tool_quat, surface))
+    touching = signed_distance(obj, demo_local).min(axis=1) <= FOLLOW_CONTACT_M
+    rel_pos = quat_rotate(quat_conj(pose.obj_quat), pose.tool_pos - pose.obj_pos)
+    ref_pos = quat_rotate(quat_conj(demo.obj_quat[frames]), demo.tool_pos[frames] - demo.obj_pos[frames])
+    rel_quat = quat_mul(quat_conj(pose.obj_quat), pose.tool_quat)
+    ref_quat = quat_mul(quat_conj(demo.obj_quat[frames]), demo.tool_quat[frames])
+    angle = quat_angle(quat_mul(rel_quat, quat_conj(ref_quat)))
+    return touching[frames] & (np.linalg.norm(rel_pos - ref_pos, axis=1) <= FOLLOW_POS_M) & (angle <= FOLLOW_ROT_RAD)

@@ -45,7 +45,7 @@ class TaskCompletion:
     def _parts(episode: Any):
         if len(episode.entities) < 2:
             raise ValueError(f"episode of task {episode.task!r}: completion needs a tool and an object entity")
-        return get_task_info(episode.task).verb, episode.entities[0], episode.entities[1]
+        return get_task_info(episode.task).completion_condition, episode.entities[0], episode.entities[1]
 
     @staticmethod
     def _demo_poses(episode: Any) -> Poses:

@@ -50,6 +50,17 @@ class DemoDataset:
         self._fields = validate_info(self.path / INFO_FILE, self._info)
         self._stats = load_stats(self.path / STATS_FILE, self._fields)
         self._open_arrays()
+        self._register_recorded_tasks()
+
+    def _register_recorded_tasks(self) -> None:
+        """Converted recordings carry their task identity in each episode's ``task_info``: register it."""
+        from dexfuture.data.tasks import register_recorded_tasks
+
+        infos = [ep["task_info"] for ep in self.episodes if "task_info" in ep]
+        try:
+            register_recorded_tasks(infos)
+        except (TypeError, ValueError) as e:
+            raise DatasetError(f"{self.path / INFO_FILE}: episode task_info: {one_line(e)}") from e
 
     # -- arrays
 

@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from dexfuture.geometry.rotations import axis_angle_to_quat, quat_mul, wxyz_to_xyzw
+from dexfuture.geometry.rotations import axis_angle_to_quat, quat_conj, quat_mul, quat_to_axis_angle, wxyz_to_xyzw
 from dexfuture.sim.env.config import EnvConfig
 from dexfuture.spec.hands import Hand
 from dexfuture.spec.layout import ACTION, ACTION_DIM, HAND_ACTION_DIM
@@ -88,3 +88,53 @@ class ActionDecoder:
     def set_state(self, state: dict) -> None:
         for name in ("smoothed", "prev_action", "joint_targets"):
             setattr(self, name, np.array(state[name], copy=True))
+
+
+_PLANNER_SPACE = ("current", "absolute", "pose", 1.0)
+
+
+def _check_planner_space(config: EnvConfig, who: str) -> None:
+    if (config.action_base, config.joint_action, config.wrist_action, config.ema) != _PLANNER_SPACE:
+        raise ValueError(f"{who}: needs EnvConfig(action_base='current', joint_action='absolute', "
+                         "wrist_action='pose', ema=1.0) (the planner's action space)")
+
+
+def decode_planner_action(
+    action: np.ndarray, wrist_pos: np.ndarray, wrist_quat: np.ndarray, *, config: EnvConfig, lo: np.ndarray,
+    hi: np.ndarray,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """:meth:`ActionDecoder.decode` in the planner's action space, stateless and batched over ``...``:
+    ``action (..., 56)`` from wrists at ``wrist_pos (..., 2, 3)``, ``wrist_quat (..., 2, 4)`` xyzw → finger
+    targets ``(..., 2, 22)`` rad, wrist goal pos ``(..., 2, 3)`` and quat ``(..., 2, 4)``."""
+    _check_planner_space(config, "decode_planner_action")
+    a = np.clip(np.nan_to_num(np.asarray(action, np.float64), nan=0.0), -1.0, 1.0)
+    per_hand = a.reshape(*a.shape[:-1], 2, HAND_ACTION_DIM)
+    fingers = lo + (per_hand[..., _JOINTS] + 1) / 2 * (hi - lo)
+    goal_pos = wrist_pos + per_hand[..., _POS] * config.wrist_pos_scale
+    goal_quat = quat_mul(axis_angle_to_quat(per_hand[..., _ROT] * config.wrist_rot_scale), wrist_quat)
+    return fingers, goal_pos, goal_quat
+
+
+def command_to_action(
+    joint_targets: np.ndarray,
+    goal_pos: np.ndarray,
+    goal_quat: np.ndarray,
+    wrist_pos: np.ndarray,
+    wrist_quat: np.ndarray,
+    *,
+    config: EnvConfig,
+    lo: np.ndarray,
+    hi: np.ndarray,
+) -> np.ndarray:
+    """The action ``(N, 56)`` in [-1, 1] that makes :meth:`ActionDecoder.decode` command these finger targets
+    ``(N, 2, 22)`` rad and this wrist goal (pos ``(N, 2, 3)`` m, quat ``(N, 2, 4)`` xyzw) from the wrists at
+    ``wrist_pos``/``wrist_quat`` — its inverse for the planner's parametrisation (``action_base="current"``,
+    ``joint_action="absolute"``, ``ema=1``, pose wrist). A goal beyond the action's reach (farther than
+    ``wrist_pos_scale`` / ``wrist_rot_scale``) is clipped to it; that is what the env would execute."""
+    _check_planner_space(config, "command_to_action")
+    joints = 2 * (np.clip(joint_targets, lo, hi) - lo) / (hi - lo) - 1
+    pos = (goal_pos - wrist_pos) / config.wrist_pos_scale
+    rot = quat_to_axis_angle(quat_mul(goal_quat, quat_conj(wrist_quat))) / config.wrist_rot_scale
+    per_hand = np.zeros((*np.shape(joint_targets)[:-1], HAND_ACTION_DIM))
+    per_hand[..., _POS], per_hand[..., _ROT], per_hand[..., _JOINTS] = pos, rot, joints
+    return np.clip(per_hand.reshape(*per_hand.shape[:-2], ACTION_DIM), -1.0, 1.0)

@@ -1,0 +1,1 @@
+"""Training the DexWM-style world model: recorded transitions, the trainer, rollout errors."""
