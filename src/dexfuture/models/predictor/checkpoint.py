@@ -12,19 +12,17 @@ another encoder's (or other weights') cache is refused.
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 from typing import Any
 
 import torch
-from safetensors import SafetensorError
-from safetensors.torch import load_file, save_file
 
-from dexfuture.atomic import atomic_dir, file_sha256
+from dexfuture.models.model_folder import CONFIG_FILE, META_FILE, WEIGHTS_FILE, load_model_folder, save_model_folder
 from dexfuture.models.predictor.config import PredictorConfig
 from dexfuture.models.predictor.model import FuturePredictor
 
-CONFIG_FILE, WEIGHTS_FILE, META_FILE = "config.json", "model.safetensors", "meta.json"
+__all__ = ["CONFIG_FILE", "META_FILE", "WEIGHTS_FILE", "PredictorCheckpointError", "check_encoder_weights",
+           "export_predictor", "load_predictor", "resolve_predictor_dir", "save_predictor"]
 PREDICTOR_SCHEMA_VERSION = 1
 PREDICTOR_FORMAT = "dexfuture-predictor"
 
@@ -43,61 +41,18 @@ def save_predictor(
     fp32 so a resume is exact."""
     if weights_dtype not in ("fp32", "bf16"):
         raise ValueError(f"weights_dtype: expected fp32 or bf16, got {weights_dtype!r}")
-    path = Path(path)
-    with atomic_dir(path) as tmp:
-        config = {"format": PREDICTOR_FORMAT, "schema_version": PREDICTOR_SCHEMA_VERSION,
-                  "config": model.config.to_dict()}  # fmt: skip
-        (tmp / CONFIG_FILE).write_text(json.dumps(config, indent=2, sort_keys=True) + "\n")
-        state = {k: v.detach().contiguous().cpu() for k, v in model.state_dict().items()}
-        if weights_dtype == "bf16":
-            state = {k: v.to(torch.bfloat16) if v.is_floating_point() else v for k, v in state.items()}
-        save_file(state, str(tmp / WEIGHTS_FILE))
-        record = dict(meta or {})
-        record["weights_sha256"] = file_sha256(tmp / WEIGHTS_FILE)
-        (tmp / META_FILE).write_text(json.dumps(record, indent=2, sort_keys=True, default=str) + "\n")
-        for f in tmp.iterdir():
-            f.chmod(0o644)  # shared outputs (safetensors' writer leaves 0600)
-    return path
+    state = model.state_dict()
+    if weights_dtype == "bf16":
+        state = {k: v.to(torch.bfloat16) if v.is_floating_point() else v for k, v in state.items()}
+    return save_model_folder(path, format=PREDICTOR_FORMAT, schema_version=PREDICTOR_SCHEMA_VERSION,
+                             config=model.config.to_dict(), state=state, meta=meta)  # fmt: skip
 
 
 def load_predictor(path: str | Path) -> tuple[FuturePredictor, dict[str, Any]]:
     """Rebuild the model saved in ``path`` (eval mode, fp32) and return it with its meta."""
-    path = Path(path)
-    for name in (CONFIG_FILE, WEIGHTS_FILE, META_FILE):
-        if not (path / name).is_file():
-            raise PredictorCheckpointError(f"{path / name}: missing (not a predictor folder?)")
-    try:
-        config_json = json.loads((path / CONFIG_FILE).read_text())
-        meta = json.loads((path / META_FILE).read_text())
-    except json.JSONDecodeError as err:
-        raise PredictorCheckpointError(f"{path}: invalid JSON ({err})") from None
-    if config_json.get("format") != PREDICTOR_FORMAT:
-        raise PredictorCheckpointError(f"{path / CONFIG_FILE}: format {config_json.get('format')!r}, "
-                                       f"expected {PREDICTOR_FORMAT!r}")  # fmt: skip
-    version = config_json.get("schema_version")
-    if version != PREDICTOR_SCHEMA_VERSION:
-        raise PredictorCheckpointError(f"{path / CONFIG_FILE}: schema_version {version}, this code reads "
-                                       f"{PREDICTOR_SCHEMA_VERSION}")  # fmt: skip
-    try:
-        config = PredictorConfig.from_dict(config_json["config"])
-    except (TypeError, ValueError, KeyError) as err:
-        raise PredictorCheckpointError(f"{path / CONFIG_FILE}: {err}") from None
-    expected = meta.get("weights_sha256")
-    if expected is not None and file_sha256(path / WEIGHTS_FILE) != expected:
-        raise PredictorCheckpointError(f"{path / WEIGHTS_FILE}: sha256 differs from meta.json's weights_sha256")
-    try:
-        state = load_file(str(path / WEIGHTS_FILE))
-    except SafetensorError as err:
-        raise PredictorCheckpointError(f"{path / WEIGHTS_FILE}: unreadable ({err})") from None
-    model = FuturePredictor(config)
-    state = {k: v.float() if v.is_floating_point() else v for k, v in state.items()}
-    result = model.load_state_dict(state, strict=False)
-    if result.missing_keys or result.unexpected_keys:
-        bad = (result.missing_keys or result.unexpected_keys)[0]
-        what = "missing" if result.missing_keys else "unexpected"
-        raise PredictorCheckpointError(f"{path / WEIGHTS_FILE}: {what} tensor {bad!r} for this config")
-    model.eval()
-    return model, meta
+    return load_model_folder(path, format=PREDICTOR_FORMAT, schema_version=PREDICTOR_SCHEMA_VERSION,
+                             kind="predictor", error=PredictorCheckpointError,
+                             build=lambda c: FuturePredictor(PredictorConfig.from_dict(c)))  # fmt: skip
 
 
 def export_predictor(src: str | Path, dst: str | Path, *, weights_dtype: str = "bf16") -> Path:
