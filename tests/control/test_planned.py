@@ -155,3 +155,24 @@ def test_plans_warm_start_and_reset_per_env():
     np.testing.assert_array_equal(again[1], hold[1])  # env 1 started a new episode: hold still
     planner.reset(np.array([5]))  # an env beyond the last batch: a new batch, every plan afresh
     np.testing.assert_array_equal(planner._start(np.zeros((6, 2, 22))), np.repeat(hold[:1], 6, axis=0))
+
+
+@pytest.mark.parametrize("precision", ["fp32", "bf16"])
+def test_world_model_planner_acts_within_the_limits(precision):
+    from types import SimpleNamespace
+
+    import torch
+
+    from dexfuture.control.planned import WorldModelPlanner
+    from dexfuture.models.world_model import WorldModel, WorldModelConfig, unflatten_state
+    from tests.models.test_world_model import random_state
+
+    torch.manual_seed(0)
+    state = random_state(3).numpy()
+    goal = SimpleNamespace(**{k: v for k, v in unflatten_state(state).items()})  # the goal: stay where it is
+    planner = WorldModelPlanner(WorldModel(WorldModelConfig(hidden_dim=16, num_layers=1)),
+                                CEMConfig(horizon=4, samples=8, elites=2, iterations=2, goal_horizon=2), HANDS,
+                                precision=precision)  # fmt: skip
+    action = planner.act(state, goal, np.zeros((3, 2, 22)))
+    assert action.shape == (3, 56) and np.all(np.isfinite(action)) and np.abs(action).max() <= 1.0
+    assert planner.bf16 == (precision == "bf16")

@@ -108,7 +108,8 @@ WORKER = """
 import json, sys, torch
 sys.path.insert(0, {root!r})
 from tests.train.predictor_fixtures import TINY_MODEL
-from dexfuture.train.predictor.trainer import PredictorTrainConfig, PredictorTrainer, init_distributed
+from dexfuture.train.distributed import init_distributed
+from dexfuture.train.predictor.trainer import PredictorTrainConfig, PredictorTrainer
 rank, world = init_distributed()
 cfg = PredictorTrainConfig(**json.loads({cfg!r}))
 trainer = PredictorTrainer(cfg, resume=False)

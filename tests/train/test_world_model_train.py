@@ -69,9 +69,9 @@ def test_windows_and_quaternion_continuity(recorded):
 
 
 def _config(rollouts, out, **kw) -> WorldModelTrainConfig:
-    kw = {"val_fraction": 0.5, **kw}
+    kw = {"val_fraction": 0.5, "val_every": 4, "checkpoint_every": 3, **kw}
     return WorldModelTrainConfig(data=(str(rollouts),), out=str(out), batch_size=16, unroll=2, hidden_dim=16,
-                                 num_layers=1, warmup_steps=2, log_every=2, val_every=4, checkpoint_every=3, **kw)
+                                 num_layers=1, warmup_steps=2, log_every=2, **kw)
 
 
 def test_training_resumes_exactly_and_reports_errors(recorded, tmp_path):
@@ -105,3 +105,41 @@ def test_a_model_beats_copying_the_last_state_on_what_it_trained_on(recorded, tm
     torch.testing.assert_close(tuned.model.delta_std, trainer.model.delta_std)  # the base model's normalisation
     with pytest.raises(ValueError, match="no 'action' field"):
         TransitionWindows([(DemoDataset(recorded[0]), [0])], 2)
+
+
+WORKER = """
+import json, sys, torch
+sys.path.insert(0, {root!r})
+from dexfuture.train.distributed import init_distributed
+from dexfuture.train.world_model.trainer import WorldModelTrainConfig, WorldModelTrainer
+rank, world = init_distributed()
+cfg = json.loads({cfg!r})
+trainer = WorldModelTrainer(WorldModelTrainConfig(**{{**cfg, "data": tuple(cfg["data"])}}), resume=False)
+trainer.train(progress=False)
+if rank == 0:
+    torch.save({{k: v.detach().clone() for k, v in trainer.model.state_dict().items()}}, {dest!r})
+"""
+
+
+def test_torchrun_two_ranks_equal_one_process(recorded, tmp_path):
+    import json
+    import os
+    import subprocess
+    import sys
+    from dataclasses import asdict
+    from pathlib import Path
+
+    rollouts = recorded[1]
+    cfg = _config(rollouts, tmp_path / "ddp", steps=3, checkpoint_every=100, val_every=100)
+    script = tmp_path / "worker.py"
+    script.write_text(WORKER.format(root=str(Path(__file__).resolve().parents[2]), cfg=json.dumps(asdict(cfg)),
+                                    dest=str(tmp_path / "ddp.pt")))  # fmt: skip
+    cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", "2", str(script)]
+    proc = subprocess.run(cmd, capture_output=True, text=True, env={**os.environ, "OMP_NUM_THREADS": "1"},
+                          timeout=300)  # fmt: skip
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    ddp = torch.load(tmp_path / "ddp.pt")
+    single = WorldModelTrainer(_config(rollouts, tmp_path / "single", steps=3, checkpoint_every=100, val_every=100))
+    single.train(progress=False)
+    for k, v in single.model.state_dict().items():
+        assert torch.allclose(v, ddp[k], atol=1e-5, rtol=1e-4), k

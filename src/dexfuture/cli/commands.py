@@ -220,7 +220,8 @@ def train_policy(cfg: TrainPolicyCommand) -> list[dict]:
 def train_predictor(cfg: TrainPredictorCommand) -> list[dict]:
     """Supervised training of the future-state predictor (resumes from ``cfg.out`` unless ``no_resume``)."""
     from dexfuture.data.demos.generate import resolve_tasks
-    from dexfuture.train.predictor.trainer import PredictorTrainConfig, PredictorTrainer, init_distributed
+    from dexfuture.train.distributed import init_distributed
+    from dexfuture.train.predictor.trainer import PredictorTrainConfig, PredictorTrainer
 
     rank, _ = init_distributed()
     if cfg.tasks != "all":

@@ -34,23 +34,26 @@ def train_world_model(cfg: TrainWorldModelCommand) -> list[dict]:
     beside copying the last state, and writes them to ``<out>/rollout_errors.md``."""
     from dexfuture.atomic import write_text_atomic
     from dexfuture.data.demos.generate import resolve_tasks
+    from dexfuture.train.distributed import init_distributed
     from dexfuture.train.world_model.evaluate import format_rollout_errors, rollout_errors
     from dexfuture.train.world_model.trainer import WorldModelTrainConfig, WorldModelTrainer
 
     tasks = () if cfg.tasks == "all" else tuple(resolve_tasks(cfg.tasks))
+    rank, _ = init_distributed()  # under torchrun: DDP over the ranks
     trainer = WorldModelTrainer(WorldModelTrainConfig(
         data=tuple(cfg.data), out=str(cfg.out), tasks=tasks, init=cfg.init, steps=cfg.steps, batch_size=cfg.batch_size,
         unroll=cfg.unroll, lr=cfg.lr, warmup_steps=cfg.warmup_steps, val_fraction=cfg.val_fraction,
         checkpoint_every=cfg.checkpoint_every, seed=cfg.seed, hidden_dim=cfg.hidden_dim, num_layers=cfg.num_layers,
         num_heads=cfg.num_heads, torch_threads=cfg.torch_threads), resume=not cfg.no_resume)  # fmt: skip
-    rows = trainer.train()
-    if trainer.val_windows is not None and len(trainer.val_windows):
+    rows = trainer.train(progress=rank == 0)
+    if rank == 0 and trainer.val_windows is not None and len(trainer.val_windows):
         table = format_rollout_errors(rollout_errors(trainer.model, trainer.val_windows, horizons=(1, 16)))
         text = (f"Open-loop rollout errors on held-out rollouts ({len(trainer.val_windows)} windows of 16 steps; "
                 f"512 drawn), step {trainer.step}:\n\n{table}\n")  # fmt: skip
         write_text_atomic(Path(cfg.out) / "rollout_errors.md", text)
         print(text)
-    print(f"world model in {cfg.out}/latest")
+    if rank == 0:
+        print(f"world model in {cfg.out}/latest")
     return rows
 
 

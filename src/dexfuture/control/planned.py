@@ -32,6 +32,7 @@ import torch
 
 from dexfuture.geometry.rotations import wxyz_to_xyzw
 from dexfuture.geometry.rotations_torch import quat_mul, quat_to_axis_angle
+from dexfuture.models.precision import resolve_precision
 from dexfuture.models.world_model import STATE_FIELDS, WorldModel, flatten_state, unflatten_state
 from dexfuture.sim.env import EnvConfig
 from dexfuture.sim.env.actions import command_to_action, decode_planner_action
@@ -227,14 +228,18 @@ class WorldModelPlanner(_Planner):
 
     ``goal``: the demo's reference ``goal_horizon`` steps ahead (batch ``(N,)``); ``joint_targets``: the
     fingers' present position targets (the hold action a fresh plan starts from); ``prior (N, 56)``, if given,
-    the action every step of the plan starts from instead (e.g. the command towards the goal). ``batch_size`` caps the
+    the action every step of the plan starts from instead (e.g. the command towards the goal). Candidates are
+    scored in batches of ``batch_size`` rollouts, in bf16 where ``precision`` resolves to it. ``batch_size`` caps the
     candidates scored in one forward pass."""
 
     def __init__(self, model: WorldModel, config: CEMConfig, hands: Sequence[Hand], *,
-                 weights: CostWeights = CostWeights(), seed: int = 0, batch_size: int = 4096):  # fmt: skip
+                 weights: CostWeights = CostWeights(), seed: int = 0, batch_size: int = 4096,
+                 precision: str = "auto"):  # fmt: skip
         super().__init__(config, weights, hands, seed)
         self.model = model.eval()
         self.batch_size = batch_size
+        # bf16 autocast where the CPU runs it natively (AMX, GPUs), else fp32 (dexfuture.models.precision)
+        self.bf16 = resolve_precision(precision) == "bf16"
 
     @torch.no_grad()
     def act(self, state: np.ndarray, goal, joint_targets: np.ndarray, prior: np.ndarray | None = None) -> np.ndarray:
@@ -249,8 +254,9 @@ class WorldModelPlanner(_Planner):
             start = state_t.repeat_interleave(s, dim=0)
             out = []
             for lo in range(0, n * s, self.batch_size):
-                out.append(self.model.rollout(start[lo : lo + self.batch_size], actions[lo : lo + self.batch_size])
-                           [:, c.goal_horizon - 1])  # fmt: skip
+                with torch.autocast("cpu", dtype=torch.bfloat16, enabled=self.bf16):
+                    final = self.model.rollout(start[lo : lo + self.batch_size], actions[lo : lo + self.batch_size])
+                out.append(final[:, c.goal_horizon - 1].float())
             final = unflatten_state(torch.cat(out).reshape(n, s, -1))
             g = {k: v[:, None] for k, v in goal_t.items()}
             return target_space_cost(final, g, self.tip_links, self.weights).numpy()

@@ -20,7 +20,6 @@ from __future__ import annotations
 import json
 import logging
 import math
-import os
 import shutil
 import time
 from dataclasses import asdict, dataclass, field
@@ -41,6 +40,7 @@ from dexfuture.models.predictor.checkpoint import load_predictor, save_predictor
 from dexfuture.models.predictor.config import HORIZON_SCHEDULES, PredictorConfig
 from dexfuture.models.predictor.loss import predictor_loss
 from dexfuture.models.predictor.model import FuturePredictor
+from dexfuture.train.distributed import dist_info
 from dexfuture.train.logging import RunLogger, commit_checkpoint, git_commit, training_state_path
 from dexfuture.train.predictor.closed_loop import ClosedLoopWindows, MixedWindows
 from dexfuture.train.predictor.data import PredictorWindows, change_scales
@@ -89,20 +89,6 @@ class PredictorTrainConfig:
     torch_threads: int = 0
 
 
-def _dist_info() -> tuple[int, int]:
-    if dist.is_available() and dist.is_initialized():
-        return dist.get_rank(), dist.get_world_size()
-    return 0, 1
-
-
-def init_distributed() -> tuple[int, int]:
-    """Join the ``torchrun`` process group when launched by it (gloo on CPU, nccl on CUDA)."""
-    world = int(os.environ.get("WORLD_SIZE", "1"))
-    if world > 1 and not dist.is_initialized():
-        dist.init_process_group("nccl" if torch.cuda.is_available() else "gloo")
-    return _dist_info()
-
-
 def lr_at(step: int, cfg: PredictorTrainConfig) -> float:
     """Linear warm-up from ``schedule_from``, then cosine decay to ``min_lr_ratio · lr`` at ``steps``."""
     step, steps = step - cfg.schedule_from, cfg.steps - cfg.schedule_from
@@ -127,7 +113,7 @@ class PredictorTrainer:
         if not 0.0 <= c.start_share < 1.0 or c.start_frames < 0:
             raise ValueError(f"--start-share: expected [0, 1) and --start-frames ≥ 0, got {c.start_share}, "
                              f"{c.start_frames}")  # fmt: skip
-        self.rank, self.world = _dist_info()
+        self.rank, self.world = dist_info()
         if c.batch_size % self.world:
             raise ValueError(f"--batch-size {c.batch_size} is not divisible by the {self.world} torchrun ranks")
         self.run = Path(c.out)

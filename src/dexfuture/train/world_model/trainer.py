@@ -8,11 +8,14 @@
 The loss unrolls the model ``unroll`` steps from a recorded state with the recorded actions (each step fed
 its own prediction) and averages the Smooth-L1 error of every predicted state, in units of each feature's
 one-step change spread: a one-step loss alone lets errors compound over the planner's 16 steps.
-``init`` fine-tunes a trained world model (its normalisation is kept, so it stays comparable).
+``init`` fine-tunes a trained world model (its normalisation is kept, so it stays comparable). Under
+``torchrun`` every rank draws the same batch and trains on its share (DistributedDataParallel averages the
+gradients: the same step as one process on the whole batch); rank 0 logs and saves.
 """
 
 from __future__ import annotations
 
+import json
 import logging
 import math
 import time
@@ -24,8 +27,10 @@ import torch
 import torch.nn.functional as F
 from tqdm import tqdm
 
+from dexfuture.atomic import write_text_atomic
 from dexfuture.data.io import DemoDataset
 from dexfuture.models.world_model import WorldModel, WorldModelConfig, load_world_model, save_world_model
+from dexfuture.train.distributed import dist_info
 from dexfuture.train.logging import RunLogger, commit_checkpoint, git_commit, training_state_path
 from dexfuture.train.world_model.data import TransitionWindows, split_by_source_seed
 from dexfuture.train.world_model.evaluate import rollout_errors
@@ -64,12 +69,14 @@ def lr_at(step: int, c: WorldModelTrainConfig) -> float:
     return c.lr * (0.05 + 0.95 * 0.5 * (1 + math.cos(math.pi * min(progress, 1.0))))
 
 
-def unrolled_loss(model: WorldModel, batch: dict[str, torch.Tensor]) -> torch.Tensor:
-    """Mean Smooth-L1 over the unrolled steps of (predicted − recorded state) / delta_std."""
+def unrolled_loss(model: torch.nn.Module, batch: dict[str, torch.Tensor]) -> torch.Tensor:
+    """Mean Smooth-L1 over the unrolled steps of (predicted − recorded state) / delta_std (``model``: the
+    :class:`WorldModel` or its DistributedDataParallel wrapper)."""
+    delta_std = getattr(model, "module", model).delta_std
     state, losses = batch["state"], []
     for k in range(batch["actions"].shape[1]):
         state = model(state, batch["actions"][:, k])
-        losses.append(F.smooth_l1_loss((state - batch["next_states"][:, k]) / model.delta_std,
+        losses.append(F.smooth_l1_loss((state - batch["next_states"][:, k]) / delta_std,
                                        torch.zeros_like(state), beta=1.0))  # fmt: skip
     return torch.stack(losses).mean()
 
@@ -89,6 +96,9 @@ class WorldModelTrainer:
             raise ValueError("train world-model: --data needs at least one recorded-transition dataset")
         if c.torch_threads:
             torch.set_num_threads(c.torch_threads)
+        self.rank, self.world = dist_info()
+        if c.batch_size % self.world:
+            raise ValueError(f"--batch-size {c.batch_size} is not divisible by the {self.world} torchrun ranks")
         self.run = Path(c.out)
         self.run.mkdir(parents=True, exist_ok=True)
         train_src, val_src, self.seeds = [], [], {}
@@ -106,10 +116,20 @@ class WorldModelTrainer:
             raise ValueError(f"train world-model: no windows of {c.unroll} steps in {list(c.data)} (tasks {c.tasks})")
         self.step = 0
         self.rng = np.random.default_rng(c.seed)
+        # a fine-tuned model also trained on what its init did: its seeds go into this run's record
+        self.init_seeds = load_world_model(_resolve_model_dir(c.init))[1].get("train_seeds", {}) if c.init else {}
         latest = self.run / "latest"
         if resume and latest.exists():
             self._load(self.run / latest.read_text().strip())
-            return
+        else:
+            self._fresh()
+        self.ddp = torch.nn.parallel.DistributedDataParallel(self.model) if self.world > 1 else None
+
+    def _fresh(self) -> None:
+        c = self.config
+        if self.rank == 0:
+            record = {**asdict(c), "git_commit": git_commit()}
+            write_text_atomic(self.run / "config.json", json.dumps(record, indent=1, default=list))
         torch.manual_seed(c.seed)
         if c.init:
             self.model, _ = load_world_model(_resolve_model_dir(c.init))
@@ -128,7 +148,9 @@ class WorldModelTrainer:
         c = self.config
         return {"step": self.step, "samples": self.step * c.batch_size, "data": list(c.data),
                 "tasks": sorted(self.seeds),
-                "train_seeds": {k: sorted(v) for k, v in self.seeds.items()}, "init": c.init, "seed": c.seed,
+                "train_seeds": {k: sorted(set(v) | set(self.init_seeds.get(k, ()))) for k, v in
+                                {**{t: set() for t in self.init_seeds}, **self.seeds}.items()},
+                "init": c.init, "seed": c.seed,
                 "unroll": c.unroll, "transitions": self.windows.num_transitions, "git_commit": git_commit(),
                 "train_config": asdict(c)}  # fmt: skip
 
@@ -158,7 +180,10 @@ class WorldModelTrainer:
         for group in self.optimizer.param_groups:
             group["lr"] = lr_at(self.step, c)
         self.model.train()
-        loss = unrolled_loss(self.model, self.windows.batch(self.windows.sample(c.batch_size, self.rng)))
+        ids = self.windows.sample(c.batch_size, self.rng)  # the same draw on every rank
+        per_rank = c.batch_size // self.world
+        batch = self.windows.batch(ids[self.rank * per_rank : (self.rank + 1) * per_rank])
+        loss = unrolled_loss(self.ddp if self.ddp is not None else self.model, batch)
         self.optimizer.zero_grad(set_to_none=True)
         loss.backward()
         grad_norm = torch.nn.utils.clip_grad_norm_(self.model.parameters(), c.grad_clip)
@@ -176,8 +201,9 @@ class WorldModelTrainer:
     def train(self, *, progress: bool = True) -> list[dict]:
         c = self.config
         rows: list[dict] = []
-        logger = RunLogger(self.run, step_key="step")
-        bar = tqdm(total=c.steps, initial=self.step, desc="world model", unit="step", disable=not progress)
+        logger = RunLogger(self.run, step_key="step") if self.rank == 0 else None
+        bar = tqdm(total=c.steps, initial=self.step, desc="world model", unit="step",
+                   disable=not progress or self.rank != 0)  # fmt: skip
         t0, n0 = time.perf_counter(), self.step
         try:
             while self.step < c.steps:
@@ -186,15 +212,17 @@ class WorldModelTrainer:
                 if self.step % c.log_every == 0 or self.step == c.steps:
                     row = {"step": self.step, **logs,
                            "samples_per_s": (self.step - n0) * c.batch_size / max(time.perf_counter() - t0, 1e-9)}
-                    if self.step % c.val_every == 0 or self.step == c.steps:
+                    if self.rank == 0 and (self.step % c.val_every == 0 or self.step == c.steps):
                         row.update(self.validate())
                     t0, n0 = time.perf_counter(), self.step
                     bar.set_postfix(loss=f"{logs['loss']:.4f}")
                     rows.append(row)
-                    logger.log(self.step, row)
-                if self.step % c.checkpoint_every == 0 or self.step == c.steps:
+                    if logger is not None:
+                        logger.log(self.step, row)
+                if self.rank == 0 and (self.step % c.checkpoint_every == 0 or self.step == c.steps):
                     self.save()
         finally:
             bar.close()
-            logger.close()
+            if logger is not None:
+                logger.close()
         return rows
