@@ -184,9 +184,11 @@ def floor(cfg: FloorCommand) -> list[dict]:
 def train_policy(cfg: TrainPolicyCommand) -> list[dict]:
     """PPO on the tracking env, resuming from ``cfg.out`` unless ``no_resume`` → the iterations' log rows."""
     from dexfuture.data.demos.generate import resolve_tasks
+    from dexfuture.train.distributed import init_distributed
     from dexfuture.train.ppo.algorithm import PPOHyperParams
     from dexfuture.train.ppo.runner import PPORunner, TrainConfig
 
+    rank, _ = init_distributed()  # under torchrun: one env batch per rank, gradients averaged
     if cfg.tasks != "all":
         _open_dataset(cfg.data)  # registers the recorded (e.g. OakInk2) tasks a dataset carries
     train = TrainConfig(
@@ -207,7 +209,9 @@ def train_policy(cfg: TrainPolicyCommand) -> list[dict]:
             "refresh_stride": cfg.refresh_stride},
         init_policy=cfg.init_policy,
     )  # fmt: skip
-    rows = PPORunner(train, resume=not cfg.no_resume).train()
+    rows = PPORunner(train, resume=not cfg.no_resume).train(progress=rank == 0)
+    if rank != 0:
+        return rows
     if rows:
         last = rows[-1]
         print(f"iteration {last['iteration']}: reward {last['reward/total']:.2f}, "

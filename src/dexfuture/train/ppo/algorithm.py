@@ -15,6 +15,7 @@ from torch import nn
 
 from dexfuture.models.normalizer import RunningNorm
 from dexfuture.models.policy.base import PRECISIONS, ActorCritic
+from dexfuture.train.distributed import all_gather_cat, all_mean, average_gradients, dist_info
 
 
 @dataclass(frozen=True)
@@ -77,11 +78,20 @@ class PPO:
 
     def update(self, batch: dict, generator: torch.Generator) -> dict[str, float]:
         """One PPO update over a flattened rollout ``batch`` (obs dict, actions, log_probs, advantages,
-        returns, values — all with leading dim B)."""
+        returns, values — all with leading dim B).
+
+        Under ``torchrun`` each rank passes its own rollout (the same B on every rank) and ``minibatch`` is the
+        global size (each rank takes ``minibatch / world`` of its samples per step): the advantage and return
+        statistics are over every rank's samples, the gradients averaged and the KL (and so the adaptive lr)
+        the ranks' mean, so every rank takes the step one process would take on the combined minibatches."""
         hp = self.hp
+        world = dist_info()[1]
+        if hp.minibatch % world:
+            raise ValueError(f"PPO minibatch {hp.minibatch} is not divisible by the {world} torchrun ranks")
         adv = batch["advantages"]
-        adv = (adv - adv.mean()) / (adv.std() + 1e-8)
-        self.value_norm.update(batch["returns"][:, None])
+        every = all_gather_cat(adv)
+        adv = (adv - every.mean()) / (every.std() + 1e-8)
+        self.value_norm.update(all_gather_cat(batch["returns"])[:, None])
         ret_n = self.value_norm(batch["returns"][:, None])[:, 0]
         b = adv.shape[0]
         stats = {"policy_loss": 0.0, "value_loss": 0.0, "entropy": 0.0, "clip_frac": 0.0}
@@ -90,8 +100,9 @@ class PPO:
         last_values = torch.full((b,), float("nan"))  # the critic on each sample in the last epoch
         for epoch in range(hp.epochs):
             perm = torch.randperm(b, generator=generator)
-            for start in range(0, b, hp.minibatch):
-                idx = perm[start : start + hp.minibatch]
+            per_rank = hp.minibatch // world
+            for start in range(0, b, per_rank):
+                idx = perm[start : start + per_rank]
                 obs = {k: v[idx] for k, v in batch["obs"].items()}
                 dist, value = self.policy.distribution(obs, precision=hp.precision)
                 logp = dist.log_prob(batch["actions"][idx]).sum(-1)
@@ -101,7 +112,7 @@ class PPO:
                     # minibatch sees the rollout policy itself (KL = 0 by construction) and is skipped,
                     # else every epoch of a one-minibatch update would raise the lr regardless
                     with torch.no_grad():
-                        kl = ((ratio - 1) - (logp - batch["log_probs"][idx])).mean().item()
+                        kl = all_mean(((ratio - 1) - (logp - batch["log_probs"][idx])).mean().item())
                     kls.append(kl)
                     if kl > 2 * hp.kl_target:
                         self.lr = max(hp.lr_min, self.lr / 1.5)
@@ -115,6 +126,7 @@ class PPO:
                 loss = pg + hp.value_coef * v_loss - hp.entropy_coef * ent
                 self.optimizer.zero_grad()
                 loss.backward()
+                average_gradients(self.policy.parameters())
                 nn.utils.clip_grad_norm_(self.policy.parameters(), hp.max_grad_norm)
                 self.optimizer.step()
                 with torch.no_grad():

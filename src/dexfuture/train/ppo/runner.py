@@ -10,6 +10,12 @@ Run folder layout::
                                  written as one atomic folder
       latest -> checkpoints/iter_XXXXXX (a text file naming it, replaced atomically after the folder)
       resumes.jsonl          one line per resume: iteration, git commit, the config it went on with
+
+Under ``torchrun --nproc_per_node N`` every rank steps its own env batch (``num_envs`` envs, its episodes and
+action noise seeded by the rank; the policy's init the same on every rank), the observation normalisers and
+the update's statistics are reduced over the ranks, the gradients averaged (:mod:`dexfuture.train.ppo.algorithm`),
+and rank 0 logs and writes the checkpoints, which hold every rank's env and RNG state: a resume with the same
+number of ranks continues exactly.
 """
 
 from __future__ import annotations
@@ -40,6 +46,7 @@ from dexfuture.models.checkpoint import (
 from dexfuture.models.policy import PolicyConfig, make_policy
 from dexfuture.sim.env import EnvConfig, TrackingEnv, load_episodes
 from dexfuture.spec.vec_env import VecEnv
+from dexfuture.train.distributed import all_gather_cat, dist_info, gather_objects
 from dexfuture.train.logging import RunLogger, commit_checkpoint, git_commit, training_state_path
 from dexfuture.train.memory import retain_freed_memory
 from dexfuture.train.ppo.algorithm import PPO, PPOHyperParams
@@ -47,6 +54,8 @@ from dexfuture.train.ppo.gae import compute_gae
 from dexfuture.train.ppo.targets import make_training_source
 
 log = logging.getLogger(__name__)
+
+RANK_SEED_STRIDE = 100_003  # rank r's envs and action noise use seed + r × this (rank 0: the seed itself)
 
 
 @dataclass
@@ -100,12 +109,14 @@ class PPORunner:
             torch.set_num_threads(config.torch_threads)
         if config.retain_memory and not retain_freed_memory():
             log.warning("retain_memory: this C library has no glibc mallopt; allocator left as it is")
+        self.rank, self.world = dist_info()
         self.run = Path(config.out)
-        self.env = env if env is not None else make_env(config)
+        rank_seed = config.seed + RANK_SEED_STRIDE * self.rank
+        self.env = env if env is not None else make_env(replace(config, seed=rank_seed))
         self._episodes: list[dict] = []  # metric rows of the episodes that ended since the last log
         self._env_log: dict[str, float] = {}
         torch.manual_seed(config.seed)
-        self.generator = torch.Generator().manual_seed(config.seed)
+        self.generator = torch.Generator().manual_seed(rank_seed)
         self.policy = make_policy(PolicyConfig(arch=config.arch, **config.policy))
         if config.init_policy:  # fine-tuning: start from a trained policy (weights, normalisers, log std)
             start = load_checkpoint(resolve_policy_dir(config.init_policy))
@@ -125,16 +136,20 @@ class PPORunner:
         if resume and latest.exists():
             self._load(self.run / latest.read_text().strip())
             # the config may differ from config.json (new data, new options): keep a record of each resume
-            with open(self.run / "resumes.jsonl", "a") as f:
-                row = {"iteration": self.iteration, "git_commit": git_commit(), "config": asdict(config)}
-                f.write(json.dumps(row, default=list) + "\n")
+            if self.rank == 0:
+                with open(self.run / "resumes.jsonl", "a") as f:
+                    row = {"iteration": self.iteration, "git_commit": git_commit(), "config": asdict(config),
+                           "ranks": self.world}  # fmt: skip
+                    f.write(json.dumps(row, default=list) + "\n")
         else:
             self.run.mkdir(parents=True, exist_ok=True)
-            if resume:  # nothing to resume from: drop what an attempt killed before its first checkpoint left
+            if resume and self.rank == 0:  # nothing to resume from: drop what a killed attempt left
                 self._drop_abandoned_writes()
-            cfg = asdict(config)
-            cfg["git_commit"] = git_commit()
-            write_text_atomic(self.run / "config.json", json.dumps(cfg, indent=1, default=list))
+            if self.rank == 0:
+                cfg = asdict(config)
+                cfg["git_commit"] = git_commit()
+                cfg["ranks"] = self.world
+                write_text_atomic(self.run / "config.json", json.dumps(cfg, indent=1, default=list))
             self.obs = self.env.reset()
 
     # ---- checkpoints --------------------------------------------------------------------------
@@ -173,6 +188,11 @@ class PPORunner:
             "torch_rng": torch.get_rng_state(), "generator": self.generator.get_state(),
             "env": self.env.get_state(), "obs": self.obs,
         }  # fmt: skip
+        rank_states = gather_objects(state)  # every rank's env, RNGs, observation (a collective: all ranks save)
+        if self.rank != 0:
+            return self.run / "checkpoints" / f"iter_{self.iteration:06d}"
+        if self.world > 1:
+            state = {**state, "rank_states": rank_states}
         env_config = getattr(self.env, "config", None)  # None: an injected VecEnv that is not the tracking env
 
         def fill(tmp: Path) -> None:
@@ -191,6 +211,12 @@ class PPORunner:
             log.warning("%s records no training seeds: neither will the checkpoints of this run", ckpt / "policy")
         self.ppo = PPO(self.policy, self.config.ppo)
         state = torch.load(state_path, weights_only=False)
+        ranks = len(state.get("rank_states", [state]))
+        if ranks != self.world:
+            raise ValueError(f"{state_path}: saved by {ranks} torchrun rank(s), this run has {self.world}: resume "
+                             "with the same number of ranks")  # fmt: skip
+        if self.world > 1:
+            state = {**state, **state["rank_states"][self.rank]}
         self.ppo.load_state_dict(state["ppo"])
         torch.set_rng_state(state["torch_rng"])
         self.generator.set_state(state["generator"])
@@ -198,7 +224,8 @@ class PPORunner:
         self.obs = state["obs"]
         self.iteration = int(state["iteration"])
         self.env_steps = int(state["env_steps"])
-        self._drop_abandoned_writes()
+        if self.rank == 0:
+            self._drop_abandoned_writes()
         log.info("resumed from %s (iteration %d)", ckpt, self.iteration)
 
     def _drop_abandoned_writes(self) -> None:
@@ -237,7 +264,7 @@ class PPORunner:
             policy = functools.partial(self.policy, precision=cfg.ppo.precision)
         for t in range(t_len):
             obs_t = _to_torch(self.obs)
-            self.policy.update_normalizers(obs_t)
+            self.policy.update_normalizers({k: all_gather_cat(v) for k, v in obs_t.items()})  # every rank's envs
             with torch.no_grad():
                 mean, log_std, value = policy(obs_t)
                 noise = torch.randn(mean.shape, generator=self.generator)
@@ -276,9 +303,9 @@ class PPORunner:
 
     def train(self, iterations: int | None = None, progress: bool = True) -> list[dict]:
         total = iterations if iterations is not None else self.config.iterations
-        logger = RunLogger(self.run)
+        logger = RunLogger(self.run) if self.rank == 0 else None
         rows = []
-        bar = tqdm(total=total, initial=self.iteration, desc="ppo", unit="it", disable=not progress)
+        bar = tqdm(total=total, initial=self.iteration, desc="ppo", unit="it", disable=not progress or self.rank != 0)
         try:
             while self.iteration < total:
                 t0 = time.perf_counter()
@@ -286,8 +313,10 @@ class PPORunner:
                 t_roll = time.perf_counter() - t0
                 stats.update(self.ppo.update(batch, self.generator))
                 self.iteration += 1
-                self.env_steps += self.config.horizon * self.env.num_envs
+                self.env_steps += self.config.horizon * self.env.num_envs * self.world
                 done, self._episodes = self._episodes, []
+                if self.world > 1:  # the episodes every rank finished (rank 0 logs them)
+                    done = [row for rank_rows in (gather_objects(done) or []) for row in rank_rows]
                 if done:
                     s = summarize(done)
                     stats.update({f"episode/{k}": v for k, v in s.items()})
@@ -295,10 +324,11 @@ class PPORunner:
                         stats[f"episode_SR/{task}"] = summarize([r for r in done if r["task"] == task])["SR"]
                 stats.update(self._env_log)
                 dt = time.perf_counter() - t0
-                stats.update(iteration=self.iteration, env_steps=self.env_steps,
-                             steps_per_s=self.config.horizon * self.env.num_envs / dt,
-                             rollout_steps_per_s=self.config.horizon * self.env.num_envs / t_roll)  # fmt: skip
-                logger.log(self.env_steps, stats)
+                steps = self.config.horizon * self.env.num_envs * self.world
+                stats.update(iteration=self.iteration, env_steps=self.env_steps, steps_per_s=steps / dt,
+                             rollout_steps_per_s=steps / t_roll)  # fmt: skip
+                if logger is not None:
+                    logger.log(self.env_steps, stats)
                 rows.append(stats)
                 bar.set_postfix(r=f"{stats['reward/total']:.2f}", sr=f"{stats.get('episode/SR', float('nan')):.0f}",
                                 kl=f"{stats['approx_kl']:.4f}")  # fmt: skip
@@ -307,5 +337,6 @@ class PPORunner:
                     self.save()
         finally:
             bar.close()
-            logger.close()
+            if logger is not None:
+                logger.close()
         return rows
