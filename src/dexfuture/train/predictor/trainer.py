@@ -21,14 +21,12 @@ import json
 import logging
 import math
 import shutil
-import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import numpy as np
 import torch
 import torch.distributed as dist
-from tqdm import tqdm
 
 from dexfuture.atomic import write_text_atomic
 from dexfuture.data.io import DemoDataset
@@ -41,7 +39,8 @@ from dexfuture.models.predictor.config import HORIZON_SCHEDULES, PredictorConfig
 from dexfuture.models.predictor.loss import predictor_loss
 from dexfuture.models.predictor.model import FuturePredictor
 from dexfuture.train.distributed import dist_info
-from dexfuture.train.logging import RunLogger, commit_checkpoint, git_commit, training_state_path
+from dexfuture.train.logging import commit_checkpoint, git_commit, training_state_path
+from dexfuture.train.loop import run_steps
 from dexfuture.train.predictor.closed_loop import ClosedLoopWindows, MixedWindows
 from dexfuture.train.predictor.data import PredictorWindows, change_scales
 
@@ -286,33 +285,8 @@ class PredictorTrainer:
         return {f"val/{k}": float(np.mean([r[k] for r in rows])) for k in rows[0]}
 
     def train(self, *, progress: bool = True) -> list[dict]:
-        c = self.config
-        rows: list[dict] = []
-        logger = RunLogger(self.run, step_key="step") if self.rank == 0 else None
-        bar = tqdm(total=c.steps, initial=self.step, desc="predictor", unit="step",
-                   disable=not progress or self.rank != 0)  # fmt: skip
-        t0, n0 = time.perf_counter(), self.step
-        try:
-            while self.step < c.steps:
-                logs = self.train_step()
-                bar.update(1)
-                if self.step % c.log_every == 0 or self.step == c.steps:
-                    dt = time.perf_counter() - t0
-                    row = {"step": self.step, **logs, "samples_per_s": (self.step - n0) * c.batch_size / max(dt, 1e-9)}
-                    if self.step % c.val_every == 0 or self.step == c.steps:
-                        row.update(self.validate())
-                    t0, n0 = time.perf_counter(), self.step
-                    bar.set_postfix(loss=f"{logs['loss/total']:.3f}", sps=f"{row['samples_per_s']:.1f}")
-                    rows.append(row)
-                    if logger is not None:
-                        logger.log(self.step, row)
-                if self.rank == 0 and (self.step % c.checkpoint_every == 0 or self.step == c.steps):
-                    self.save()
-        finally:
-            bar.close()
-            if logger is not None:
-                logger.close()
-        return rows
+        """Train up to ``config.steps`` (:func:`dexfuture.train.loop.run_steps`) → the logged rows."""
+        return run_steps(self, desc="predictor", loss_key="loss/total", progress=progress)
 
 
 def _normalisation_from_stats(stats: dict) -> dict:

@@ -18,20 +18,19 @@ from __future__ import annotations
 import json
 import logging
 import math
-import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
 import torch
 import torch.nn.functional as F
-from tqdm import tqdm
 
 from dexfuture.atomic import write_text_atomic
 from dexfuture.data.io import DemoDataset
 from dexfuture.models.world_model import WorldModel, WorldModelConfig, load_world_model, save_world_model
 from dexfuture.train.distributed import dist_info
-from dexfuture.train.logging import RunLogger, commit_checkpoint, git_commit, training_state_path
+from dexfuture.train.logging import commit_checkpoint, git_commit, training_state_path
+from dexfuture.train.loop import run_steps
 from dexfuture.train.world_model.data import TransitionWindows, split_by_source_seed
 from dexfuture.train.world_model.evaluate import rollout_errors
 
@@ -199,30 +198,5 @@ class WorldModelTrainer:
                 if k not in ("model", "horizon", "windows")}  # fmt: skip
 
     def train(self, *, progress: bool = True) -> list[dict]:
-        c = self.config
-        rows: list[dict] = []
-        logger = RunLogger(self.run, step_key="step") if self.rank == 0 else None
-        bar = tqdm(total=c.steps, initial=self.step, desc="world model", unit="step",
-                   disable=not progress or self.rank != 0)  # fmt: skip
-        t0, n0 = time.perf_counter(), self.step
-        try:
-            while self.step < c.steps:
-                logs = self.train_step()
-                bar.update(1)
-                if self.step % c.log_every == 0 or self.step == c.steps:
-                    row = {"step": self.step, **logs,
-                           "samples_per_s": (self.step - n0) * c.batch_size / max(time.perf_counter() - t0, 1e-9)}
-                    if self.rank == 0 and (self.step % c.val_every == 0 or self.step == c.steps):
-                        row.update(self.validate())
-                    t0, n0 = time.perf_counter(), self.step
-                    bar.set_postfix(loss=f"{logs['loss']:.4f}")
-                    rows.append(row)
-                    if logger is not None:
-                        logger.log(self.step, row)
-                if self.rank == 0 and (self.step % c.checkpoint_every == 0 or self.step == c.steps):
-                    self.save()
-        finally:
-            bar.close()
-            if logger is not None:
-                logger.close()
-        return rows
+        """Train up to ``config.steps`` (:func:`dexfuture.train.loop.run_steps`) → the logged rows."""
+        return run_steps(self, desc="world model", loss_key="loss", progress=progress)
