@@ -37,10 +37,9 @@ from dexfuture.eval.table4 import PlannerRow, controller_speed, make_controller,
 from dexfuture.models.checkpoint import load_checkpoint  # noqa: E402
 from dexfuture.models.encoders import make_encoder  # noqa: E402
 from dexfuture.models.predictor.checkpoint import load_predictor  # noqa: E402
-from dexfuture.models.world_model import load_world_model  # noqa: E402
+from dexfuture.models.world_model import load_world_model, resolve_world_model_dir  # noqa: E402
 from dexfuture.sim.entities import EntitySpec  # noqa: E402
 from dexfuture.sim.env import EnvConfig, EpisodeData  # noqa: E402
-from dexfuture.train.world_model.trainer import _resolve_model_dir  # noqa: E402
 
 
 def _episode(task: str) -> EpisodeData:
@@ -57,7 +56,7 @@ def main() -> None:
     args = p.parse_args()
     torch.set_grad_enabled(False)
     episode = _episode(args.task)
-    model, _ = load_world_model(_resolve_model_dir(args.world_model))
+    model, _ = load_world_model(resolve_world_model_dir(args.world_model))
     env_config = planner_env_config(EnvConfig())
     rows: dict[str, dict] = {}
     plans = [("world-model CEM, paper budget, goal 16", PlannerRow("", "base", 16), CEMConfig.paper()),

@@ -79,9 +79,8 @@ def eval_table4(cfg: EvalTable4Command) -> dict[str, list[dict]]:
     from dexfuture.models.checkpoint import load_checkpoint, resolve_policy_dir
     from dexfuture.models.encoders import make_encoder
     from dexfuture.models.predictor.checkpoint import load_predictor, resolve_predictor_dir
-    from dexfuture.models.world_model import load_world_model
+    from dexfuture.models.world_model import load_world_model, resolve_world_model_dir
     from dexfuture.sim.env import EpisodeData
-    from dexfuture.train.world_model.trainer import _resolve_model_dir
 
     tasks = resolve_tasks(cfg.tasks)
     ds = DemoDataset(cfg.data)
@@ -92,7 +91,7 @@ def eval_table4(cfg: EvalTable4Command) -> dict[str, list[dict]]:
     models, trained = {}, {}
     for key, spec in (("base", cfg.world_model), ("finetuned", cfg.world_model_finetuned)):
         if spec:
-            models[key], meta = load_world_model(_resolve_model_dir(spec))
+            models[key], meta = load_world_model(resolve_world_model_dir(spec))
             trained[f"world model {spec}"] = {t: set(s) for t, s in meta.get("train_seeds", {}).items()}
     ckpt = load_checkpoint(resolve_policy_dir(cfg.policy))
     folds = [load_predictor(resolve_predictor_dir(p)) for p in cfg.predictors]

@@ -40,6 +40,14 @@ class EvalConfig:
     timing: str = "clock"  # EnvConfig.judge_timing: judge against the reference's own clock, or time-aligned
 
 
+def choose_episodes(episodes: Sequence[EpisodeData], per_task: int) -> list[EpisodeData]:
+    """The first ``per_task`` episodes of every task, tasks in name order: what an evaluation scores."""
+    by_task: dict[str, list[EpisodeData]] = {}
+    for ep in episodes:
+        by_task.setdefault(ep.task, []).append(ep)
+    return [ep for task in sorted(by_task) for ep in by_task[task][:per_task]]
+
+
 def evaluate_policy(
     policy: ActorCritic,
     episodes: Sequence[EpisodeData],
@@ -59,10 +67,7 @@ def evaluate_policy(
     finished env, so an episode of ``steps`` steps from frame 0 is observed at frames 1 … ``steps``, its
     failing or last step included (as :func:`dexfuture.eval.floor.replay_pd`'s observer).
     """
-    by_task: dict[str, list[EpisodeData]] = {}
-    for ep in episodes:
-        by_task.setdefault(ep.task, []).append(ep)
-    chosen = [ep for task in sorted(by_task) for ep in by_task[task][: config.episodes_per_task]]
+    chosen = choose_episodes(episodes, config.episodes_per_task)
     if not chosen:
         raise ValueError("no episodes to evaluate")
     rows: list[dict] = []

@@ -35,7 +35,7 @@ from dexfuture.control.planned import (
 )  # fmt: skip
 from dexfuture.control.target_sources import make_target_source
 from dexfuture.data.completion import TaskCompletion
-from dexfuture.eval.rollout import _order
+from dexfuture.eval.rollout import _order, choose_episodes
 from dexfuture.eval.tables import ALL, summary_records
 from dexfuture.models.world_model import WorldModel
 from dexfuture.sim.env import EnvConfig, EpisodeData, TrackingEnv
@@ -135,10 +135,7 @@ def evaluate_controller(controller: Controller, episodes: Sequence[EpisodeData],
                         episodes_per_task: int, num_envs: int = 8) -> list[dict]:  # fmt: skip
     """:func:`dexfuture.eval.rollout.evaluate_policy` for a controller that reads the env itself (a planner):
     one env per chosen demo, frame 0, test thresholds, each env's first episode → metrics rows."""
-    by_task: dict[str, list[EpisodeData]] = {}
-    for ep in episodes:
-        by_task.setdefault(ep.task, []).append(ep)
-    chosen = [ep for task in sorted(by_task) for ep in by_task[task][:episodes_per_task]]
+    chosen = choose_episodes(episodes, episodes_per_task)
     rows = []
     for start in range(0, len(chosen), num_envs):
         group = chosen[start : start + num_envs]
@@ -156,37 +153,17 @@ def evaluate_controller(controller: Controller, episodes: Sequence[EpisodeData],
     return rows
 
 
-def controller_speed(controller: Controller, episode: EpisodeData, env_config: EnvConfig, *, steps: int,
-                     warmup: int = 2) -> dict[str, float]:  # fmt: skip
-    """Control rate of one env on ``episode``: mean wall time of ``steps`` control steps (decision + physics)
-    after ``warmup`` steps → {"hz", "ms_per_step", "steps"}."""
-    env = TrackingEnv([episode], replace(env_config, num_envs=1, random_start=False, thresholds="test"),
-                      make_target_source("demo"))  # fmt: skip
-    env.reset(episodes=np.zeros(1, np.int64))
-    times = []
-    for k in range(warmup + steps):
-        t0 = time.perf_counter()
-        env.step(controller(env))
-        if k >= warmup:
-            times.append(time.perf_counter() - t0)
-    env.close()
-    ms = 1e3 * float(np.mean(times))
-    return {"hz": 1e3 / ms, "ms_per_step": ms, "steps": steps}
-
-
-def policy_speed(policy, source_factory: Callable[[], object], episode: EpisodeData, env_config: EnvConfig, *,
-                 steps: int, warmup: int = 4) -> dict[str, float]:  # fmt: skip
-    """:func:`controller_speed` for a policy on a target source (made fresh by ``source_factory``)."""
-    source = source_factory()
+def _loop_speed(decide: Callable[[TrackingEnv, dict], np.ndarray], episode: EpisodeData, env_config: EnvConfig,
+                source, *, steps: int, warmup: int) -> dict[str, float]:  # fmt: skip
+    """Control rate of one env on ``episode``: mean wall time of ``steps`` control steps (``decide(env, obs)``
+    + physics) after ``warmup`` steps → {"hz", "ms_per_step", "steps"}; ``source`` is closed afterwards."""
     env = TrackingEnv([episode], replace(env_config, num_envs=1, random_start=False, thresholds="test"), source)
     obs = env.reset(episodes=np.zeros(1, np.int64))
     times = []
     try:
         for k in range(warmup + steps):
             t0 = time.perf_counter()
-            with torch.no_grad():
-                action = policy.act({key: torch.from_numpy(v) for key, v in obs.items()}, deterministic=True).numpy()
-            obs, *_ = env.step(action)
+            obs, *_ = env.step(decide(env, obs))
             if k >= warmup:
                 times.append(time.perf_counter() - t0)
     finally:
@@ -195,6 +172,24 @@ def policy_speed(policy, source_factory: Callable[[], object], episode: EpisodeD
             source.close()
     ms = 1e3 * float(np.mean(times))
     return {"hz": 1e3 / ms, "ms_per_step": ms, "steps": steps}
+
+
+def controller_speed(controller: Controller, episode: EpisodeData, env_config: EnvConfig, *, steps: int,
+                     warmup: int = 2) -> dict[str, float]:  # fmt: skip
+    """:func:`_loop_speed` of a controller that reads the env itself (a planner)."""
+    return _loop_speed(lambda env, _: controller(env), episode, env_config, make_target_source("demo"),
+                       steps=steps, warmup=warmup)  # fmt: skip
+
+
+def policy_speed(policy, source_factory: Callable[[], object], episode: EpisodeData, env_config: EnvConfig, *,
+                 steps: int, warmup: int = 4) -> dict[str, float]:  # fmt: skip
+    """:func:`_loop_speed` of a policy on a target source (made fresh by ``source_factory``)."""
+
+    @torch.no_grad()
+    def act(_, obs: dict) -> np.ndarray:
+        return policy.act({k: torch.from_numpy(v) for k, v in obs.items()}, deterministic=True).numpy()
+
+    return _loop_speed(act, episode, env_config, source_factory(), steps=steps, warmup=warmup)
 
 
 def run_planner_rows(rows: Sequence[PlannerRow], episodes: Sequence[EpisodeData],

@@ -28,3 +28,12 @@ def load_world_model(path: str | Path) -> tuple[WorldModel, dict[str, Any]]:
     return load_model_folder(path, format=WORLD_MODEL_FORMAT, schema_version=WORLD_MODEL_SCHEMA_VERSION,
                              kind="world-model", error=WorldModelCheckpointError,
                              build=lambda c: WorldModel(WorldModelConfig.from_dict(c)))  # fmt: skip
+
+
+def resolve_world_model_dir(path: str | Path) -> Path:
+    """A world-model folder, a training checkpoint holding one (``world_model/``), or a run folder (its
+    ``latest`` checkpoint's)."""
+    p = Path(path)
+    if (p / "latest").is_file():
+        p = p / (p / "latest").read_text().strip()
+    return p / "world_model" if (p / "world_model").is_dir() else p

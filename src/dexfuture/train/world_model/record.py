@@ -174,10 +174,9 @@ def env_noise_step(noise: np.ndarray, sigmas: np.ndarray, rho: float, rng: np.ra
 def _frame(env: TrackingEnv, i: int) -> dict[str, np.ndarray]:
     """The dataset frame fields of env ``i``'s present state."""
     scene, d = env.sim.scenes[i], env.sim.datas[i]
-    frame = scene.scene_frame(d)
-    vel = scene.read_velocities(d)
+    frame = scene.scene_frame(d)  # link 0 is the wrist: its position and velocity are the wrist's
     frame.update(
-        wrist_pos=frame["link_pos"][:, 0].copy(), wrist_lin_vel=np.asarray(vel["wrist_lin_vel"], np.float32),
+        wrist_pos=frame["link_pos"][:, 0].copy(), wrist_lin_vel=frame["link_vel"][:, 0].copy(),
         joint_vel=np.asarray(env.state.joint_vel()[i], np.float32),
         cam_intrinsics=np.asarray(scene.intrinsics, np.float32),
         cam_extrinsics=np.asarray(scene.extrinsics, np.float32),

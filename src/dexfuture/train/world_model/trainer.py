@@ -27,7 +27,13 @@ import torch.nn.functional as F
 
 from dexfuture.atomic import write_text_atomic
 from dexfuture.data.io import DemoDataset
-from dexfuture.models.world_model import WorldModel, WorldModelConfig, load_world_model, save_world_model
+from dexfuture.models.world_model import (
+    WorldModel,
+    WorldModelConfig,
+    load_world_model,
+    resolve_world_model_dir,
+    save_world_model,
+)
 from dexfuture.train.distributed import dist_info
 from dexfuture.train.logging import commit_checkpoint, git_commit, training_state_path
 from dexfuture.train.loop import run_steps
@@ -80,14 +86,6 @@ def unrolled_loss(model: torch.nn.Module, batch: dict[str, torch.Tensor]) -> tor
     return torch.stack(losses).mean()
 
 
-def _resolve_model_dir(path: str | Path) -> Path:
-    """A world-model folder, a checkpoint holding one, or a run folder (its ``latest``)."""
-    p = Path(path)
-    if (p / "latest").is_file():
-        p = p / (p / "latest").read_text().strip()
-    return p / "world_model" if (p / "world_model").is_dir() else p
-
-
 class WorldModelTrainer:
     def __init__(self, config: WorldModelTrainConfig, *, resume: bool = True):
         self.config = c = config
@@ -115,23 +113,24 @@ class WorldModelTrainer:
             raise ValueError(f"train world-model: no windows of {c.unroll} steps in {list(c.data)} (tasks {c.tasks})")
         self.step = 0
         self.rng = np.random.default_rng(c.seed)
-        # a fine-tuned model also trained on what its init did: its seeds go into this run's record
-        self.init_seeds = load_world_model(_resolve_model_dir(c.init))[1].get("train_seeds", {}) if c.init else {}
+        # a fine-tuned model starts from its init's weights and also trained on what its init did
+        init_model, init_meta = load_world_model(resolve_world_model_dir(c.init)) if c.init else (None, {})
+        self.init_seeds = init_meta.get("train_seeds", {})
         latest = self.run / "latest"
         if resume and latest.exists():
             self._load(self.run / latest.read_text().strip())
         else:
-            self._fresh()
+            self._fresh(init_model)
         self.ddp = torch.nn.parallel.DistributedDataParallel(self.model) if self.world > 1 else None
 
-    def _fresh(self) -> None:
+    def _fresh(self, init_model: WorldModel | None) -> None:
         c = self.config
         if self.rank == 0:
             record = {**asdict(c), "git_commit": git_commit()}
             write_text_atomic(self.run / "config.json", json.dumps(record, indent=1, default=list))
         torch.manual_seed(c.seed)
-        if c.init:
-            self.model, _ = load_world_model(_resolve_model_dir(c.init))
+        if init_model is not None:
+            self.model = init_model
         else:
             self.model = WorldModel(WorldModelConfig(hidden_dim=c.hidden_dim, num_layers=c.num_layers,
                                                      num_heads=c.num_heads))  # fmt: skip
