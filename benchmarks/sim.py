@@ -9,6 +9,10 @@
   same work in the same run: every control step's physics re-run with ``BatchedSim.step`` alone from exactly
   the state the env stepped from, with the env's controls (ratio = env time ÷ bare time; the env's reset
   settling counts as env work), over the whole suite and over one task;
+- the physics backends side by side (``--backends c,mjwarp``, ``--backend-envs 2,16``): per backend and batch
+  size, the batched physics alone (``sim.step`` holding the grasps of one task's demos) and the tracking env
+  (zero residual on demo targets), env control steps/s, in one run; for MuJoCo Warp also the device stepping
+  alone (no copies back to the host mirrors). Warp runs on its CPU device here, on the GPU where one is;
 - render ms/frame at 224×224 (EGL, shadows/reflections off);
 - demos generated per minute (kinematics + plausibility + RGB), and without RGB.
 """
@@ -71,8 +75,14 @@ def main() -> None:
     ap.add_argument("--steps", type=int, default=300, help="control steps of the tracking-env comparison")
     ap.add_argument("--repeats", type=int, default=3, help="timed runs of the env and of the bare physics")
     ap.add_argument("--chunk", type=int, default=25, help="env steps timed before each bare twin")
+    ap.add_argument("--backends", default="c,mjwarp", help="physics backends compared side by side")
+    ap.add_argument("--backend-envs", default="2,16", help="batch sizes of the backend comparison")
+    ap.add_argument("--only-backends", action="store_true", help="print the backend comparison only")
     args = ap.parse_args()
     print(f"cores: {os.cpu_count()}  mujoco {mujoco.__version__}  task {args.task}")
+    backend_table(args.task, args.backends.split(","), [int(n) for n in args.backend_envs.split(",")], args.seconds)
+    if args.only_backends:
+        return
 
     scene, demo = make_demo(args.task, 0, scene_config(224))
     data = mujoco.MjData(scene.model)
@@ -205,6 +215,61 @@ def main() -> None:
                 rr.close()
         rate = 60 * len(tasks) / (time.perf_counter() - t0)
         print(f"demos: {rate:.1f} demos/min {'with' if render else 'without'} RGB 224x224 (one of each task)")
+
+
+def backend_table(task: str, backends: list[str], batch_sizes: list[int], seconds: float) -> None:
+    """Env control steps/s per physics backend and batch size (see the module docstring), one line each."""
+    from dexfuture.control.target_sources import make_target_source
+    from dexfuture.data.demos.generate import iter_demos
+    from dexfuture.sim.entities import EntitySpec
+    from dexfuture.sim.env import EnvConfig, EpisodeData, TrackingEnv
+    from dexfuture.spec.layout import ACTION_DIM
+
+    demos = iter_demos([task], 4, seed=0, render=False)
+    episodes = [EpisodeData(k, meta["task"], frames, [EntitySpec.from_json(e) for e in meta["entities"]], meta)
+                for k, (frames, _, meta, _) in enumerate(demos)]  # fmt: skip
+
+    def rate(step, n_envs: int, sync=lambda: None) -> float:
+        step()  # warm-up (Warp compiles its kernels on the first step, cached on disk afterwards)
+        sync()
+        n, t0 = 0, time.perf_counter()
+        while time.perf_counter() - t0 < seconds or n < 3:
+            step()
+            n += 1
+        sync()
+        return n * n_envs / (time.perf_counter() - t0)
+
+    print(f"backends ({task}, env control steps/s = 4 physics steps each; batched physics holding the demos' "
+          f"frame-0 grasps, tracking env on demo targets with zero residual):")
+    for backend in backends:
+        for n_envs in batch_sizes:
+            try:
+                cfg = EnvConfig(num_envs=n_envs, backend=backend, one_structure_per_task=True)
+                env = TrackingEnv(episodes, cfg, make_target_source("demo"))
+            except ImportError as e:
+                print(f"  {backend:7s} {n_envs:5d} envs: not available ({e})")
+                break
+            env.reset(np.arange(n_envs) % len(episodes))
+            sim = env.sim
+            fingers = env.actions.joint_targets.copy()
+            q = env.state.wrist_qpos()  # hold the palms where they are (goal quaternion xyzw)
+            goal = (q[..., :3].copy(), np.roll(q[..., 3:], -1, axis=-1))
+            physics = rate(functools.partial(sim.step, fingers, wrist_goal=goal), n_envs)
+            tracking = rate(functools.partial(env.step, np.zeros((n_envs, ACTION_DIM))), n_envs)
+            line = (f"  {backend:7s} {n_envs:5d} envs: batched physics {physics:9,.0f}/s  "
+                    f"tracking env {tracking:9,.0f}/s")  # fmt: skip
+            if backend == "mjwarp":
+                import warp as wp
+
+                (st,) = [s for s in sim._structures.values() if s.active.any()]
+                ctrl, xfrc = st.d.ctrl.numpy(), st.d.xfrc_applied.numpy()
+                mp, mq = st.d.mocap_pos.numpy(), st.d.mocap_quat.numpy()
+                device = rate(functools.partial(st.step, ctrl, mp, mq, xfrc, sim.substeps), n_envs, wp.synchronize)
+                line += f"  device stepping alone {device:9,.0f}/s on {sim.device}"
+            else:
+                line += f"  ({sim.num_threads} threads)"
+            print(line, flush=True)
+            env.close()
 
 
 if __name__ == "__main__":

@@ -56,6 +56,22 @@ def test_sheet_video_floor(tiny_dataset, tmp_path, capsys):
     assert "| cut_bread | 2 |" in out and (tmp_path / "f.csv").exists()
 
 
+def test_train_and_eval_on_the_warp_backend(tiny_dataset, tmp_path, capsys):
+    """`--backend mjwarp` trains and evaluates through the same commands (Warp's CPU device here); the policy
+    folder names no engine (backend c: the evaluator picks its own)."""
+    pytest.importorskip("mujoco_warp")
+    run = tmp_path / "run"
+    argv = ["train", "policy", "--data", str(tiny_dataset), "--arch", "mlp", "--out", str(run), "--iterations", "1",
+            "--num-envs", "2", "--horizon", "4", "--minibatch", "8", "--backend", "mjwarp"]  # fmt: skip
+    assert main(argv) == 0
+    policy_dir = run / (run / "latest").read_text().strip() / "policy"
+    assert json.loads((policy_dir / "tracking.json").read_text())["env"]["backend"] == "c"
+    assert json.loads((run / "config.json").read_text())["env"]["backend"] == "mjwarp"
+    assert main(["eval", "policy", "--ckpt", str(run), "--data", str(tiny_dataset), "--split", "all", "--episodes",
+                 "1", "--allow-train-seeds", "--backend", "mjwarp"]) == 0  # fmt: skip
+    assert "| cut_bread | 1 |" in capsys.readouterr().out
+
+
 @pytest.mark.parametrize(
     "argv, needle",
     [
@@ -175,7 +191,8 @@ FLAGS = {
                           "--lr", "--kl-target", "--max-log-std", "--init-log-std", "--critic", "--torch-threads",
                           "--precision", "--retain-memory",  # the last two added with bf16 training
                           "--predictors", "--predictor-role", "--predictor-inputs", "--refresh-stride",
-                          "--init-policy"],  # these with the hierarchy (issue 14)
+                          "--init-policy",  # these with the hierarchy (issue 14)
+                          "--backend"],  # the MuJoCo Warp backend (issue 17)
     ("train", "average"): ["--run", "--first", "--last", "--out"],
     ("train", "predictor"): ["--data", "--out", "--tasks", "--split", "--encoder", "--encoder-weights", "--no-vision",
                              "--vision-dropout", "--horizons", "--history", "--start-frames", "--start-share",
@@ -191,7 +208,8 @@ FLAGS = {
                             "--allow-train-seeds"],
     ("eval", "predictor-horizons"): ["--data", "--predictors", "--stride", "--out", "--allow-train-seeds"],
     ("eval", "policy"): ["--ckpt", "--data", "--target", "--tasks", "--split", "--episodes", "--out", "--no-video",
-                         "--min-episodes-per-task", "--allow-train-seeds"],  # the last two: evaluation protocol
+                         "--min-episodes-per-task", "--allow-train-seeds",  # these two: evaluation protocol
+                         "--backend"],  # issue 17
     ("eval", "compare"): ["--data", "--policies", "--split", "--episodes", "--out", "--markdown", "--no-video",
                           "--min-episodes-per-task", "--allow-train-seeds"],  # the last two: evaluation protocol
     ("eval", "table1"): ["--data", "--predictors", "--mlp", "--linktf", "--linktf-none", "--dexfuture", "--roles",
@@ -240,7 +258,7 @@ CHOICES = {"--split": ["train", "heldout", "all"],
            (("train", "policy"), "--target"): ["demo", "none", "predicted", "demo_reanchored"],
            "--role": ["unseen", "seen"],
            "--timing": ["clock", "aligned"], "--judge-timing": ["clock", "aligned"],
-           "--budget": ["paper", "dexwm"]}  # fmt: skip
+           "--budget": ["paper", "dexwm"], "--backend": ["c", "mjwarp"]}  # fmt: skip
 
 
 def _leaf_parsers(parser, path=()):

@@ -199,7 +199,8 @@ def train_policy(cfg: TrainPolicyCommand) -> list[dict]:
                            max_log_std=cfg.max_log_std, precision=cfg.precision),
         env={"wrist_action": cfg.wrist_action, "action_base": cfg.action_base, "thresholds": cfg.thresholds,
              "first_frame_start": cfg.first_frame_start, "task_sampling": cfg.task_sampling,
-             "judge_timing": cfg.judge_timing, **({"reward": {"pace": cfg.pace_reward}} if cfg.pace_reward else {}),
+             "judge_timing": cfg.judge_timing, "backend": cfg.backend,
+             **({"reward": {"pace": cfg.pace_reward}} if cfg.pace_reward else {}),
              **({} if cfg.train_contact_margin is None else {"train_contact_margin_m": cfg.train_contact_margin})},
         torch_threads=cfg.torch_threads, retain_memory=cfg.retain_memory,
         policy={"critic": cfg.critic, **({} if cfg.init_log_std is None else {"init_log_std": cfg.init_log_std})},
@@ -487,9 +488,11 @@ def eval_policy(cfg: EvalPolicyCommand) -> list[dict]:
 
     Before any rollout the evaluated demos are checked against the seeds the checkpoint says it trained on.
     """
+    from dataclasses import replace
+
     from dexfuture.eval.rollout import EvalConfig, evaluate_policy
     from dexfuture.eval.tables import per_task_markdown, summary_records, write_rows_csv
-    from dexfuture.sim.env import EpisodeData
+    from dexfuture.sim.env import EnvConfig, EpisodeData
 
     ckpt, pdir = _load_policy_for_eval(cfg.ckpt)
     target = cfg.target or ckpt.target
@@ -501,7 +504,8 @@ def eval_policy(cfg: EvalPolicyCommand) -> list[dict]:
     episodes = [EpisodeData.from_dataset(ds, i) for i in indices]
     video_dir = str(Path(cfg.out) / "videos") if cfg.out and not cfg.no_video else None
     rollout_cfg = EvalConfig(episodes_per_task=cfg.episodes, target=target, video_dir=video_dir)
-    rows = evaluate_policy(ckpt.policy, episodes, rollout_cfg, env_config=ckpt.env_config)
+    env_config = replace(ckpt.env_config or EnvConfig(), backend=cfg.backend)  # the engine is the evaluator's
+    rows = evaluate_policy(ckpt.policy, episodes, rollout_cfg, env_config=env_config)
     print(per_task_markdown(rows, notes=notes))
     if cfg.out:
         write_rows_csv(rows, Path(cfg.out) / "eval.csv")

@@ -233,6 +233,9 @@ class TrainPolicyCommand(Command):
         "rendered from the rollout (stage 2)")
     refresh_stride: int = arg(4, help="control steps between predictor refreshes", at_least=1)
     init_policy: str = arg("", help="start from this policy's weights (bundled:NAME or a folder)")
+    backend: Literal["c", "mjwarp"] = arg(
+        "c", help="physics engine: MuJoCo C (one model per episode, a thread pool) or MuJoCo Warp (the envs as "
+        "worlds of one batched model per task; GPU, or Warp's CPU device; needs dexfuture[warp])")
 
     def __post_init__(self) -> None:
         super().__post_init__()
@@ -376,6 +379,9 @@ class EvalPolicyCommand(Command):
     no_video: bool = arg(False, help="with --out: write the CSVs only (rendering is slow)")
     min_episodes_per_task: int = _min_episodes()
     allow_train_seeds: bool = _allow_train_seeds()
+    backend: Literal["c", "mjwarp"] = arg(
+        "c", help="physics engine: MuJoCo C (one model per episode, a thread pool) or MuJoCo Warp (the envs as "
+        "worlds of one batched model per task; GPU, or Warp's CPU device; needs dexfuture[warp])")
 
 
 @dataclass(frozen=True, kw_only=True)

@@ -366,6 +366,10 @@ class BatchedSim:
         for f in futures:
             f.result()
 
+    def push(self, ids: Sequence[int] | np.ndarray | None = None) -> None:
+        """After host-side writes to ``datas`` (resets, restores): nothing to do, the C physics steps them in
+        place (a device backend uploads them here: :class:`dexfuture.sim.mjwarp.WarpBatchedSim`)."""
+
     def step(
         self,
         finger_targets: np.ndarray,

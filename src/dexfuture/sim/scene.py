@@ -20,6 +20,7 @@ from dexfuture.geometry.sdf import KIND_CODE, sdf_point
 from dexfuture.sim.camera import Camera, project_points
 from dexfuture.sim.entities import BPS_DIM, NUM_ANCHORS, EntitySpec
 from dexfuture.sim.hands import Hand, get_hand
+from dexfuture.sim.structure import PAD_SUFFIX, Pads, pad_primitive
 
 TABLE_TOP_Z = 0.70  # m, world z of the table surface
 TABLE_HALF_EXTENTS = (0.40, 0.55, TABLE_TOP_Z / 2)
@@ -84,8 +85,10 @@ def entity_body_name(slot: int, entity: EntitySpec) -> str:
     return f"ent{slot}_{entity.name}"
 
 
-def build_spec(entities: Sequence[EntitySpec], config: SceneConfig) -> mujoco.MjSpec:
-    """Assemble the scene spec (hands at home pose, entities at the origin of their slots)."""
+def build_spec(entities: Sequence[EntitySpec], config: SceneConfig, pads: Pads | None = None) -> mujoco.MjSpec:
+    """Assemble the scene spec (hands at home pose, entities at the origin of their slots). ``pads`` (per slot,
+    per primitive: pad geoms after it; :func:`dexfuture.sim.structure.pad_plan`) brings the scene to its
+    task's one structure."""
     if len(entities) < 2 or entities[0].type != "tool" or entities[1].type != "object":
         raise ValueError("scene needs entities [tool, object, ...extra]: slot 0 = tool, slot 1 = object")
     if len(entities) > config.entity_slots:
@@ -164,6 +167,14 @@ def build_spec(entities: Sequence[EntitySpec], config: SceneConfig) -> mujoco.Mj
                 condim=4,
                 **kwargs,
             )
+            for j in range(pads[slot][i] if pads is not None and slot < len(pads) else 0):
+                pad = pad_primitive(ent, prim.kind)
+                body.add_geom(
+                    name=f"{geom_name}{PAD_SUFFIX}{j}", type=_GEOM_TYPE[pad.kind],
+                    size=list(pad.size) + [0.0] * (3 - len(pad.size)), pos=list(pad.pos), rgba=list(pad.rgba),
+                    mass=0.0, density=0.0, friction=[ent.friction, 0.005, 0.0001], contype=ENTITY_CONTYPE,
+                    conaffinity=ENTITY_CONAFFINITY, condim=4,
+                )  # fmt: skip
     _add_backdrop(spec)
     return spec
 
@@ -199,10 +210,11 @@ class Scene:
     Arrays indexed by hand have a leading axis of 2 (right, left).
     """
 
-    def __init__(self, entities: Sequence[EntitySpec], config: SceneConfig | None = None):
+    def __init__(self, entities: Sequence[EntitySpec], config: SceneConfig | None = None, pads: Pads | None = None):
         self.config = config or SceneConfig()
         self.entities = list(entities)[: self.config.entity_slots]
-        self.spec = build_spec(self.entities, self.config)
+        self.pads = pads  # pad geoms of the task's one structure (None: the entities' own layout)
+        self.spec = build_spec(self.entities, self.config, pads)
         self.model = self.spec.compile()
         m = self.model
         self.hands: tuple[Hand, Hand] = (get_hand(self.config.hand, "right"), get_hand(self.config.hand, "left"))

@@ -13,7 +13,7 @@ from dexfuture.sim.scene import SceneConfig
 #: fields whose default is what the env did before they existed: absent from an older saved config, nothing
 #: changes (loading one says nothing about them)
 SAME_AS_BEFORE_DEFAULTS = ("judge_timing", "align_max_advance", "align_time_slack", "align_jump_m", "pace",
-                           "train_contact_margin_m")
+                           "train_contact_margin_m", "backend", "one_structure_per_task", "warp_device")
 
 
 @dataclass(frozen=True)
@@ -57,12 +57,20 @@ class EnvConfig:
     align_time_slack: float = 0.5
     align_jump_m: float = 1e-4  # m of alignment cost per frame an advance differs from 1 (rate 1 wins ties)
     num_threads: int = 0  # 0 = all cores
+    # physics engine: "c" = MuJoCo C, one model per episode, stepped by a thread pool; "mjwarp" = MuJoCo Warp,
+    # the envs of a task as worlds of one batched model (its per-world fields the episode's sizes, placements,
+    # masses and inertias: dexfuture.sim.mjwarp); needs the optional mujoco-warp package
+    backend: str = "c"
+    # build every episode of a task on the task's one model structure (dexfuture.sim.structure: pad geoms where a
+    # task draws a count of parts); the mjwarp backend always does, the C backend can to run the same models
+    one_structure_per_task: bool = False
+    warp_device: str = ""  # the mjwarp backend's Warp device ("" = "cuda" where present, else "cpu")
     seed: int = 0
     reward: RewardConfig = field(default_factory=RewardConfig)
     scene: SceneConfig = field(default_factory=SceneConfig)
 
     def __post_init__(self) -> None:
-        choices = {"action_base": ("target", "current"), "wrist_action": ("pose", "force"),
+        choices = {"action_base": ("target", "current"), "wrist_action": ("pose", "force"), "backend": ("c", "mjwarp"),
                    "task_sampling": ("uniform", "failure"),
                    "joint_action": ("delta", "absolute"), "judge_timing": ("clock", "aligned")}  # fmt: skip
         for name, allowed in choices.items():
@@ -85,6 +93,11 @@ class EnvConfig:
         if self.judge_timing == "clock":
             return np.asarray(reference_frames)
         return np.ceil(np.asarray(reference_frames) * (1.0 + self.align_time_slack)).astype(np.int64)
+
+    @property
+    def uses_task_structure(self) -> bool:
+        """Every episode of a task is built on the task's one structure (pad geoms where it draws a count)."""
+        return self.one_structure_per_task or self.backend == "mjwarp"
 
     @property
     def scene_config(self) -> SceneConfig:

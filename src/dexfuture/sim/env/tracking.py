@@ -46,6 +46,7 @@ from dexfuture.sim.physics import BatchedSim, settle_reference_frame, sync_kinem
 from dexfuture.sim.reward import reward_terms
 from dexfuture.sim.scene import Scene
 from dexfuture.sim.state import StateBuffers
+from dexfuture.sim.structure import Pads, pad_plan
 from dexfuture.spec.layout import ACTION_DIM, OBS_DIMS
 from dexfuture.target_source import TargetSource, TargetView
 from dexfuture.targets import LiveState, Reference, TargetBuilder
@@ -80,9 +81,10 @@ class TrackingEnv:
         self.sampler = EpisodeSampler(self.episodes, config, self.rng)
         self.bank = ReferenceBank(self.episodes)
         self._scene_cache: dict[int, Scene] = {}
+        self._pads = task_pads(self.episodes, config) if config.uses_task_structure else {}
         self.episode_of_env = self.rng.integers(0, len(self.episodes), size=n)
         first = [self._scene(int(e)) for e in self.episode_of_env]
-        self.sim = BatchedSim(first, num_threads=config.num_threads or None)
+        self.sim = make_sim(first, config)
         self.state = StateBuffers(first)
         self.hands = first[0].hands
         self.builder = TargetBuilder(*self.hands)
@@ -120,7 +122,8 @@ class TrackingEnv:
     # ---- episodes and scenes ------------------------------------------------------------------
     def _scene(self, episode: int) -> Scene:
         if episode not in self._scene_cache:
-            self._scene_cache[episode] = Scene(self.episodes[episode].entities, self.config.scene_config)
+            self._scene_cache[episode] = Scene(self.episodes[episode].entities, self.config.scene_config,
+                                               self._pads.get(episode))  # fmt: skip
         return self._scene_cache[episode]
 
     def episode_lengths(self) -> np.ndarray:
@@ -183,6 +186,7 @@ class TrackingEnv:
             self.state.capture(i, data)
 
         self.sim.map(settle, ids)
+        self.sim.push(ids)
         restarted = np.isin(np.arange(self.num_envs), ids)
         self.metrics.reset(restarted)
         if self._clock_metrics is not None:
@@ -301,6 +305,7 @@ class TrackingEnv:
             d.qvel[:] = 0.0
             sync_kinematics(self.sim.scenes[i].model, d)
             self.state.capture(int(i), d)
+        self.sim.push(np.flatnonzero(unstable))
         if self.after_physics is not None:  # before any episode ends: its last state is still in the physics
             self.after_physics(self)
         live = self.state.live_state()
@@ -463,6 +468,7 @@ class TrackingEnv:
             self.state.set_scene(i, scene)
             self._bps[i] = scene.hand_bps
             self.state.capture(i, data)
+        self.sim.push()
         self._history = LiveState.from_dict(state["state_history"]) if "state_history" in state else None
         self._rgb = np.array(state["rgb_history"]) if "rgb_history" in state else None
         self._scene_frames = ({k: np.array(v) for k, v in state["scene_history"].items()}
@@ -479,6 +485,32 @@ class TrackingEnv:
             r.close()
         self._renderers.clear()
         self.sim.close()
+
+
+def make_sim(scenes: Sequence[Scene], config: EnvConfig):
+    """The physics of the env's batch: :class:`~dexfuture.sim.physics.BatchedSim` (MuJoCo C) or, with
+    ``config.backend == "mjwarp"``, :class:`~dexfuture.sim.mjwarp.WarpBatchedSim` (MuJoCo Warp)."""
+    if config.backend == "mjwarp":
+        from dexfuture.sim.mjwarp import WarpBatchedSim  # the optional package only when asked for
+
+        return WarpBatchedSim(scenes, device=config.warp_device)
+    return BatchedSim(scenes, num_threads=config.num_threads or None)
+
+
+def task_pads(episodes: Sequence[EpisodeData], config: EnvConfig) -> dict[int, Pads]:
+    """``{episode index in episodes: pads}`` that put every episode of a task on the task's one structure
+    (:func:`dexfuture.sim.structure.pad_plan` over the task's episodes given to the env)."""
+    by_task: dict[str, list[int]] = {}
+    for k, ep in enumerate(episodes):
+        by_task.setdefault(ep.task, []).append(k)
+    out: dict[int, Pads] = {}
+    for task, ks in by_task.items():
+        try:
+            plans = pad_plan([episodes[k].entities for k in ks], config.scene.entity_slots)
+        except ValueError as e:
+            raise ValueError(f"task {task}: {e}") from None
+        out.update(zip(ks, plans))
+    return out
 
 
 def _push_fields(

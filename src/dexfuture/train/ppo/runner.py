@@ -194,6 +194,8 @@ class PPORunner:
         if self.world > 1:
             state = {**state, "rank_states": rank_states}
         env_config = getattr(self.env, "config", None)  # None: an injected VecEnv that is not the tracking env
+        if isinstance(env_config, EnvConfig):  # the physics engine is the evaluator's choice, not the policy's
+            env_config = replace(env_config, backend="c", warp_device="")
 
         def fill(tmp: Path) -> None:
             write_policy(tmp / "policy", self.policy, target=self.config.target, ppo=asdict(self.config.ppo),
