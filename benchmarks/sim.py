@@ -78,9 +78,13 @@ def main() -> None:
     ap.add_argument("--backends", default="c,mjwarp", help="physics backends compared side by side")
     ap.add_argument("--backend-envs", default="2,16", help="batch sizes of the backend comparison")
     ap.add_argument("--only-backends", action="store_true", help="print the backend comparison only")
+    ap.add_argument("--device-envs", default="", help="MuJoCo Warp device stepping alone at these batch sizes "
+                    "(one demo's settled state in every world; e.g. 1024,4096 on a GPU)")
     args = ap.parse_args()
     print(f"cores: {os.cpu_count()}  mujoco {mujoco.__version__}  task {args.task}")
     backend_table(args.task, args.backends.split(","), [int(n) for n in args.backend_envs.split(",")], args.seconds)
+    if args.device_envs:
+        device_table(args.task, [int(n) for n in args.device_envs.split(",")], args.seconds)
     if args.only_backends:
         return
 
@@ -270,6 +274,48 @@ def backend_table(task: str, backends: list[str], batch_sizes: list[int], second
                 line += f"  ({sim.num_threads} threads)"
             print(line, flush=True)
             env.close()
+
+
+def device_table(task: str, batch_sizes: list[int], seconds: float) -> None:
+    """MuJoCo Warp: control steps/s of the device stepping alone (the held controls uploaded each step, nothing
+    copied back), every world in one demo's settled frame-0 state: batch sizes beyond what the env's host
+    mirrors hold in memory (an MjData reserves ~18 MB)."""
+    import warp as wp
+
+    from dexfuture.control.target_sources import make_target_source
+    from dexfuture.data.demos.generate import iter_demos
+    from dexfuture.sim.entities import EntitySpec
+    from dexfuture.sim.env import EnvConfig, EpisodeData, TrackingEnv
+    from dexfuture.sim.mjwarp import _Structure
+
+    frames, _, meta, _ = next(iter(iter_demos([task], 1, seed=0, render=False)))
+    episode = EpisodeData(0, task, frames, [EntitySpec.from_json(e) for e in meta["entities"]], meta)
+    env = TrackingEnv([episode], EnvConfig(num_envs=1), make_target_source("demo"))
+    env.reset()
+    scene, data = env.sim.scenes[0], env.sim.datas[0]
+    for n in batch_sizes:
+        st = _Structure(scene.model, n, _device(), 160, 768)
+        for w in range(n):
+            st.set_world_model(w, scene.model)
+        st.push(list(range(n)), [data] * n)
+        ctrl, xfrc = st.d.ctrl.numpy(), st.d.xfrc_applied.numpy()
+        mp, mq = st.d.mocap_pos.numpy(), st.d.mocap_quat.numpy()
+        st.step(ctrl, mp, mq, xfrc, scene.config.physics_substeps)  # warm-up / compile
+        wp.synchronize()
+        k, t0 = 0, time.perf_counter()
+        while time.perf_counter() - t0 < seconds or k < 3:
+            st.step(ctrl, mp, mq, xfrc, scene.config.physics_substeps)
+            k += 1
+        wp.synchronize()
+        rate = k * n / (time.perf_counter() - t0)
+        print(f"  mjwarp {n:6d} worlds: device stepping alone {rate:12,.0f} control steps/s on {_device()}", flush=True)
+    env.close()
+
+
+def _device() -> str:
+    from dexfuture.sim.mjwarp import default_device, import_warp
+
+    return default_device(import_warp()[0])
 
 
 if __name__ == "__main__":

@@ -28,13 +28,16 @@ agree to a stated tolerance, not bit for bit (tests/sim/test_mjwarp.py).
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
+import os
 from collections.abc import Callable, Sequence
+from concurrent.futures import ThreadPoolExecutor
 
 import mujoco
 import numpy as np
 
-from dexfuture.sim.physics import apply_controls
+from dexfuture.sim.physics import apply_controls, parallel_map
 from dexfuture.sim.scene import Scene
 
 # Model fields that differ between the episodes of one structure, batched per world (mujoco_warp.Model spec "*")
@@ -82,8 +85,6 @@ def structure_key(model: mujoco.MjModel) -> str:
     """A digest of every ``mujoco_warp.Model`` field of ``model`` except the per-world ones: two models with the
     same key can be worlds of one batched model."""
     _, mjw = import_warp()
-    import dataclasses
-
     names = sorted(f.name for f in dataclasses.fields(mjw.Model))
     h = hashlib.sha1()
     for name in names:
@@ -162,17 +163,22 @@ class _Structure:
 
 
 class WarpBatchedSim:
-    """``WarpBatchedSim(scenes, device=, nconmax=, njmax=)``: :class:`~dexfuture.sim.physics.BatchedSim`'s
-    interface (``scenes``, ``datas``, ``step``, ``replace``, ``map``, ``push``, ``close``) on MuJoCo Warp; see
-    the module docstring. ``nconmax`` contacts and ``njmax`` constraint rows are allocated per world."""
+    """``WarpBatchedSim(scenes, device=, nconmax=, njmax=, num_threads=)``:
+    :class:`~dexfuture.sim.physics.BatchedSim`'s interface (``scenes``, ``datas``, ``step``, ``replace``, ``map``,
+    ``push``, ``close``) on MuJoCo Warp; see the module docstring. ``nconmax`` contacts and ``njmax``
+    constraint rows are allocated per world; ``num_threads`` run the host-side work of :meth:`map` (resets)."""
 
-    def __init__(self, scenes: Sequence[Scene], *, device: str = "", nconmax: int = 160, njmax: int = 768):
+    def __init__(
+        self, scenes: Sequence[Scene], *, device: str = "", nconmax: int = 160, njmax: int = 768,
+        num_threads: int | None = None,
+    ):  # fmt: skip
         wp, _ = import_warp()
         self.device = device or default_device(wp)
         self.nconmax, self.njmax = nconmax, njmax
         self.scenes = list(scenes)
         self.substeps = self.scenes[0].config.physics_substeps
-        self.num_threads = 1
+        self.num_threads = num_threads or min(len(self.scenes), os.cpu_count() or 1)
+        self._pool = ThreadPoolExecutor(self.num_threads - 1) if self.num_threads > 1 else None
         self._structures: dict[str, _Structure] = {}
         self._key_of_model: dict[int, str] = {}
         self._models: dict[int, mujoco.MjModel] = {}  # keep the models whose ids key the caches alive
@@ -227,10 +233,9 @@ class WarpBatchedSim:
             self._structures[key].push(worlds, [self.datas[w] for w in worlds])
 
     def map(self, fn: Callable[[int], None], ids: Sequence[int] | np.ndarray | None = None) -> None:
-        """Run ``fn(i)`` for every slot in ``ids`` (default: all) on the calling thread (host-side work on the
-        mirrors; :meth:`push` afterwards)."""
-        for i in range(len(self.scenes)) if ids is None else ids:
-            fn(int(i))
+        """Run ``fn(i)`` for every slot in ``ids`` (default: all) on the host threads: MuJoCo C work on the
+        mirrors (resets, settling); :meth:`push` uploads them afterwards. ``fn`` must touch only slot ``i``."""
+        parallel_map(fn, range(len(self.scenes)) if ids is None else ids, self._pool, self.num_threads)
 
     def step(
         self,
@@ -295,3 +300,5 @@ class WarpBatchedSim:
 
     def close(self) -> None:
         self._structures.clear()
+        if self._pool is not None:
+            self._pool.shutdown()

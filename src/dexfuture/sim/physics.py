@@ -298,6 +298,26 @@ def is_unstable(data: mujoco.MjData, max_speed: float = MAX_SPEED) -> bool:
     )
 
 
+def parallel_map(
+    fn: Callable[[int], None], ids: Sequence[int] | np.ndarray | range, pool: ThreadPoolExecutor | None,
+    num_threads: int,
+) -> None:
+    """``fn(i)`` for every ``i`` in ``ids`` on the calling thread and up to ``num_threads - 1`` threads of
+    ``pool``, indices taken one at a time from a shared counter (MuJoCo releases the GIL inside its calls)."""
+    ids = [int(i) for i in ids]
+    counter = itertools.count()
+
+    def work() -> None:
+        while (k := next(counter)) < len(ids):  # next() on itertools.count is atomic under the GIL
+            fn(ids[k])
+
+    workers = min(num_threads, len(ids)) - 1
+    futures = [pool.submit(work) for _ in range(workers)] if pool and workers > 0 else []
+    work()
+    for f in futures:
+        f.result()
+
+
 class BatchedSim:
     """N scenes stepped together at the control rate.
 
@@ -353,18 +373,7 @@ class BatchedSim:
     def map(self, fn: Callable[[int], None], ids: Sequence[int] | np.ndarray | None = None) -> None:
         """Run ``fn(i)`` for every env index in ``ids`` (default: all) on the calling thread and the pool,
         envs taken one at a time from a shared counter. ``fn`` must touch only env ``i``'s data."""
-        ids = list(range(len(self.scenes))) if ids is None else [int(i) for i in ids]
-        counter = itertools.count()
-
-        def work() -> None:
-            while (k := next(counter)) < len(ids):  # next() on itertools.count is atomic under the GIL
-                fn(ids[k])
-
-        workers = min(self.num_threads, len(ids)) - 1
-        futures = [self._pool.submit(work) for _ in range(workers)] if self._pool and workers > 0 else []
-        work()
-        for f in futures:
-            f.result()
+        parallel_map(fn, range(len(self.scenes)) if ids is None else ids, self._pool, self.num_threads)
 
     def push(self, ids: Sequence[int] | np.ndarray | None = None) -> None:
         """After host-side writes to ``datas`` (resets, restores): nothing to do, the C physics steps them in

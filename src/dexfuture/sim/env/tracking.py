@@ -493,7 +493,7 @@ def make_sim(scenes: Sequence[Scene], config: EnvConfig):
     if config.backend == "mjwarp":
         from dexfuture.sim.mjwarp import WarpBatchedSim  # the optional package only when asked for
 
-        return WarpBatchedSim(scenes, device=config.warp_device)
+        return WarpBatchedSim(scenes, device=config.warp_device, num_threads=config.num_threads or None)
     return BatchedSim(scenes, num_threads=config.num_threads or None)
 
 
