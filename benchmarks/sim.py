@@ -266,9 +266,7 @@ def backend_table(task: str, backends: list[str], batch_sizes: list[int], second
                 import warp as wp
 
                 (st,) = [s for s in sim._structures.values() if s.active.any()]
-                ctrl, xfrc = st.d.ctrl.numpy(), st.d.xfrc_applied.numpy()
-                mp, mq = st.d.mocap_pos.numpy(), st.d.mocap_quat.numpy()
-                device = rate(functools.partial(st.step, ctrl, mp, mq, xfrc, sim.substeps), n_envs, wp.synchronize)
+                device = rate(functools.partial(st.step, sim.substeps), n_envs, wp.synchronize)
                 line += f"  device stepping alone {device:9,.0f}/s on {sim.device}"
             else:
                 line += f"  ({sim.num_threads} threads)"
@@ -298,13 +296,11 @@ def device_table(task: str, batch_sizes: list[int], seconds: float) -> None:
         for w in range(n):
             st.set_world_model(w, scene.model)
         st.push(list(range(n)), [data] * n)
-        ctrl, xfrc = st.d.ctrl.numpy(), st.d.xfrc_applied.numpy()
-        mp, mq = st.d.mocap_pos.numpy(), st.d.mocap_quat.numpy()
-        st.step(ctrl, mp, mq, xfrc, scene.config.physics_substeps)  # warm-up / compile
+        st.step(scene.config.physics_substeps)  # warm-up / compile
         wp.synchronize()
         k, t0 = 0, time.perf_counter()
         while time.perf_counter() - t0 < seconds or k < 3:
-            st.step(ctrl, mp, mq, xfrc, scene.config.physics_substeps)
+            st.step(scene.config.physics_substeps)
             k += 1
         wp.synchronize()
         rate = k * n / (time.perf_counter() - t0)

@@ -55,9 +55,15 @@ _PUSHED = ("qpos", "qvel", "act", "ctrl", "mocap_pos", "mocap_quat", "xfrc_appli
 # state fields read back after every step (device → host mirrors)
 _PULLED = ("qpos", "qvel", "act", "qacc_warmstart", "xpos", "xquat", "xmat", "cvel", "subtree_com", "geom_xpos",
            "geom_xmat", "actuator_force")  # fmt: skip
+_CONTROLS = ("ctrl", "xfrc_applied", "mocap_pos", "mocap_quat")  # per step host → device
 _NO_WRENCH = np.zeros((2, 6))
 _EQUALITY = int(mujoco.mjtConstraint.mjCNSTR_EQUALITY)
 _WELD_ROWS = 6
+
+
+def model_has(model: mujoco.MjModel, control: str) -> bool:
+    """Whether ``model`` has any element of the control field ``control`` (mocap fields need mocap bodies)."""
+    return bool(model.nmocap) if control.startswith("mocap") else True
 
 
 def import_warp():
@@ -114,6 +120,8 @@ class _Structure:
         self.fields = {f: getattr(self.m, f).numpy() for f in PER_WORLD_FIELDS}  # host copies, (nworld, ...)
         self._dirty_fields = False
         self.active = np.zeros(nworld, bool)
+        # host staging of the controls, uploaded whole each step (rows of idle worlds keep their last values)
+        self.controls = {name: getattr(self.d, name).numpy() for name in _CONTROLS if model_has(model, name)}
 
     def set_world_model(self, w: int, model: mujoco.MjModel) -> None:
         for f, host in self.fields.items():
@@ -130,20 +138,18 @@ class _Structure:
         """The state of ``worlds`` from host MjData of their models (one download and upload per field)."""
         for name in (*_PUSHED, "time"):
             dst = getattr(self.d, name)
-            arr = dst.numpy()
+            arr = self.controls[name] if name in self.controls else dst.numpy()
             for w, data in zip(worlds, datas):
                 arr[w] = np.asarray(getattr(data, name)).reshape(arr.shape[1:])
             dst.assign(arr)
 
-    def step(self, ctrl, mocap_pos, mocap_quat, xfrc, substeps: int) -> None:
+    def step(self, substeps: int) -> None:
+        """Upload the staged controls, run ``substeps`` physics steps and the kinematics sync on the device."""
         wp, mjw = self.wp, self.mjw
         self.upload_fields()
         with wp.ScopedDevice(self.device):
-            self.d.ctrl.assign(ctrl)
-            if mocap_pos is not None:
-                self.d.mocap_pos.assign(mocap_pos)
-                self.d.mocap_quat.assign(mocap_quat)
-            self.d.xfrc_applied.assign(xfrc)
+            for name, host in self.controls.items():
+                getattr(self.d, name).assign(host)
             for _ in range(substeps):
                 mjw.step(self.m, self.d)
             mjw.kinematics(self.m, self.d)  # as sync_kinematics: poses and velocities of the new state
@@ -257,16 +263,10 @@ class WarpBatchedSim:
             worlds = np.flatnonzero(st.active)
             if len(worlds) == 0:
                 continue
-            ctrl = st.d.ctrl.numpy()
-            xfrc = st.d.xfrc_applied.numpy()
-            mpos = st.d.mocap_pos.numpy() if st.template.nmocap else None
-            mquat = st.d.mocap_quat.numpy() if st.template.nmocap else None
-            for w in worlds:
-                d = self.datas[w]
-                ctrl[w], xfrc[w] = d.ctrl, d.xfrc_applied
-                if mpos is not None:
-                    mpos[w], mquat[w] = d.mocap_pos, d.mocap_quat
-            st.step(ctrl, mpos, mquat, xfrc, self.substeps)
+            for name, host in st.controls.items():
+                for w in worlds:
+                    host[w] = getattr(self.datas[w], name)
+            st.step(self.substeps)
             state = st.pull()
             for w in worlds:
                 self._mirror(int(w), state)
