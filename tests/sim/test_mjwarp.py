@@ -105,3 +105,12 @@ def test_warp_env_resumes_exactly(two_per_task_episodes):
     np.testing.assert_array_equal(np.stack(resumed), np.stack(straight))
     a.close()
     b.close()
+
+
+def test_step_observers_refuse_the_device_backend(two_per_task_episodes):
+    """An observer reads contacts from MjData; the mjwarp backend's mirrors do not hold them: refused in one line."""
+    from dexfuture.eval.rollout import EvalConfig, evaluate_policy
+
+    with pytest.raises(ValueError, match="observe with backend 'c'"):
+        evaluate_policy(None, two_per_task_episodes, EvalConfig(episodes_per_task=1),
+                        env_config=EnvConfig(backend="mjwarp"), observe=lambda *a: None)  # fmt: skip

@@ -72,6 +72,9 @@ def evaluate_policy(
         raise ValueError("no episodes to evaluate")
     rows: list[dict] = []
     base = env_config or EnvConfig()
+    if observe is not None and base.backend != "c":
+        raise ValueError(f"evaluate_policy: a step observer reads contacts and constraint forces from MjData, which "
+                         f"backend {base.backend!r} keeps on its device; observe with backend 'c'")  # fmt: skip
     source = target_source or make_target_source(config.target)
     videos_done: set[str] = set()
     completion = TaskCompletion()
