@@ -37,7 +37,7 @@ from concurrent.futures import ThreadPoolExecutor
 import mujoco
 import numpy as np
 
-from dexfuture.sim.physics import apply_controls, parallel_map
+from dexfuture.sim.physics import apply_controls, check_wrist_command, parallel_map
 from dexfuture.sim.scene import Scene
 
 # Model fields that differ between the episodes of one structure, batched per world (mujoco_warp.Model spec "*")
@@ -252,8 +252,7 @@ class WarpBatchedSim:
     ) -> None:
         """Advance every env one control step on the device (exactly one of ``wrist_wrench``, ``wrist_goal``),
         then refresh the host mirrors and call ``after(i, data)`` per env."""
-        if (wrist_wrench is None) == (wrist_goal is None):
-            raise ValueError("pass exactly one of wrist_wrench and wrist_goal")
+        check_wrist_command(wrist_wrench, wrist_goal)
         for i, (scene, data) in enumerate(zip(self.scenes, self.datas)):  # controls written as the C step does
             if wrist_goal is not None:
                 scene.set_wrist_goal(data, wrist_goal[0][i], wrist_goal[1][i])

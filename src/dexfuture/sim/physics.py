@@ -298,6 +298,12 @@ def is_unstable(data: mujoco.MjData, max_speed: float = MAX_SPEED) -> bool:
     )
 
 
+def check_wrist_command(wrist_wrench, wrist_goal) -> None:
+    """A batched step takes exactly one wrist command: wrenches (wrench drive) or goal poses (impedance drive)."""
+    if (wrist_wrench is None) == (wrist_goal is None):
+        raise ValueError("pass exactly one of wrist_wrench and wrist_goal")
+
+
 def parallel_map(
     fn: Callable[[int], None], ids: Sequence[int] | np.ndarray | range, pool: ThreadPoolExecutor | None,
     num_threads: int,
@@ -387,8 +393,7 @@ class BatchedSim:
         after: Callable[[int, mujoco.MjData], None] | None = None,
     ) -> None:
         """Advance every env one control step (pass exactly one of ``wrist_wrench``, ``wrist_goal``)."""
-        if (wrist_wrench is None) == (wrist_goal is None):
-            raise ValueError("pass exactly one of wrist_wrench and wrist_goal")
+        check_wrist_command(wrist_wrench, wrist_goal)
 
         def one(i: int) -> None:
             data = self.datas[i]
