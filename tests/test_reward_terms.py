@@ -162,3 +162,36 @@ def test_action_energy_term_is_minus_beta_times_squared_norm():
     without = reward_terms(RewardConfig(action_l2=0.2), ref, live, zero, np.zeros((2, 2)), np.zeros((2, 2)))
     assert "action_l2" not in without
     assert RewardConfig().max_per_step == pytest.approx(25.2)  # a penalty: perfect tracking at a = 0 is unchanged
+
+
+def test_contact_kept_term_penalises_only_the_contacts_the_reference_demands():
+    """Per hand −w · mean over 5 tips of (1 − exp(−k · excess)); a tip counts only where the reference's is
+    within CONTACT_REF_M of its entity, and only for being *further* than the reference's."""
+    zero = {k: np.zeros((2,) + s) for k, s in ERROR_SHAPES.items()}
+    live, ref = _still_state(batch=(2,)), _still_state(Reference, batch=(2,))
+    ref_d = np.full((2, 2, 5), 0.05)  # nothing touches ...
+    ref_d[0, 0, 1] = 0.002  # ... but env 0's right index and left thumb
+    ref_d[0, 1, 0] = 0.0
+    sim_d = ref_d.copy()
+    sim_d[0, 0, 1] = 0.012  # 1 cm further than demanded
+    sim_d[0, 1, 0] = 0.0  # held
+    sim_d[1] = 0.2  # env 1: far from everything, none demanded
+    cfg = RewardConfig(contact_kept=(3.0, 150.0))
+    args = (ref, live, zero, np.zeros((2, 2)), np.zeros((2, 2)))
+    terms = reward_terms(cfg, *args, tip_entity_dist=(ref_d, sim_d))
+    np.testing.assert_allclose(terms["contact_kept"], [-3.0 * (1 - math.exp(-1.5)) / 5, 0.0])
+    closer = sim_d.copy()
+    closer[0, 0, 1] = 0.0  # nearer than the reference is not penalised
+    assert reward_terms(cfg, *args, tip_entity_dist=(ref_d, closer))["contact_kept"].tolist() == [0.0, 0.0]
+    assert "contact_kept" not in reward_terms(RewardConfig(), *args, tip_entity_dist=(ref_d, sim_d))  # off
+    assert "contact_kept" not in reward_terms(cfg, *args)  # no distances, no term
+
+
+def test_task_event_term_pays_w_per_step_of_the_condition():
+    zero = {k: np.zeros((3,) + s) for k, s in ERROR_SHAPES.items()}
+    live, ref = _still_state(batch=(3,)), _still_state(Reference, batch=(3,))
+    args = (ref, live, zero, np.zeros((3, 2)), np.zeros((3, 2)))
+    event = np.array([True, False, True])
+    assert reward_terms(RewardConfig(task_event=2.0), *args, task_event=event)["task_event"].tolist() == [2, 0, 2]
+    assert "task_event" not in reward_terms(RewardConfig(), *args, task_event=event)
+    assert RewardConfig(contact_kept=(3.0, 150.0), task_event=2.0).max_per_step == RewardConfig().max_per_step

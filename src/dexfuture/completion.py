@@ -7,6 +7,9 @@ did. It sees, for one finished episode, the reference frames the sim states corr
 simulated tool and object poses at those frames; the criteria themselves (per verb: cut, pour, wipe,
 shear, stir) live above the simulator (:mod:`dexfuture.data.completion`) and are handed to the env, so
 the sim layer never imports them. An episode's ``success`` is ``survived and completed``.
+
+A judge that also implements :class:`StepCompletion` can say, step by step, whether the simulation is
+doing the task at a demo task frame: the env's ``task_event`` reward term reads it.
 """
 
 from __future__ import annotations
@@ -42,3 +45,15 @@ class CompletionJudge(Protocol):
     def judge(self, episode: Any, frames: np.ndarray, entity_pos: np.ndarray, entity_quat: np.ndarray) -> Completion:
         """``frames (t,)`` reference frame index of each simulated state; ``entity_pos (t, 2, 3)`` m and
         ``entity_quat (t, 2, 4)`` the simulated tool (0) and object (1) poses at those frames."""
+
+
+@runtime_checkable
+class StepCompletion(Protocol):
+    """The per-step form of a judge's criterion (for a reward term)."""
+
+    def task_event_now(
+        self, episodes: Any, frames: np.ndarray, entity_pos: np.ndarray, entity_quat: np.ndarray
+    ) -> np.ndarray:
+        """``(N,)`` bool: for env i, demo ``episodes[i]``'s frame ``frames[i]`` is within the rule's tolerance of
+        one of its task frames and the simulated tool / object poses ``entity_pos[i] (2, 3)``,
+        ``entity_quat[i] (2, 4)`` (xyzw, world) meet the task's condition at that frame."""

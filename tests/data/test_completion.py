@@ -6,7 +6,7 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 
-from dexfuture.completion import CompletionJudge
+from dexfuture.completion import CompletionJudge, StepCompletion
 from dexfuture.data.completion import CompletionRule, TaskCompletion, registered_verbs
 from dexfuture.data.demos.base import PHASES, record_demo
 from dexfuture.data.demos.generate import make_demo, scene_config
@@ -131,3 +131,28 @@ def test_bad_input_is_rejected(demos):
         TaskCompletion().judge(episode, np.arange(5), np.zeros((4, 2, 3)), np.zeros((4, 2, 4)))
     with pytest.raises(ValueError, match="min_share"):
         CompletionRule(min_share=0.0)
+
+
+@pytest.mark.parametrize("name", registered_tasks())
+def test_the_per_step_criterion_is_the_judges(demos, name):
+    """``task_event_now`` (the reward's per-step form): true on the replayed demo at exactly the frames near
+    a task frame, false everywhere once the tool is lifted 20 cm (above a pour's 12 cm band); batched over
+    envs of different demos."""
+    episode, _ = demos[name]
+    judge = TaskCompletion()
+    assert isinstance(judge, StepCompletion)
+    f = episode.frames
+    t = np.arange(len(f["entity_pos"]))
+    pos, quat = f["entity_pos"][:, :2], f["entity_quat"][:, :2]
+    now = judge.task_event_now([episode] * len(t), t, pos, quat)
+    near = judge.near_task_frames(episode)
+    task = judge.demo_task_frames(episode)
+    assert now[task].all() and not now[~near].any()
+    assert near.sum() > task.sum() and (near | ~task).all()  # the tolerance widens the task frames
+    lifted = pos.copy()
+    lifted[:, 0] += [0.0, 0.0, 0.20]
+    assert not judge.task_event_now([episode] * len(t), t, lifted, quat).any()
+    other, _ = demos[next(n for n in registered_tasks() if n != name)]
+    k = int(np.flatnonzero(task)[len(np.flatnonzero(task)) // 2])
+    mixed = judge.task_event_now([episode, other], np.array([k, 0]), pos[[k, 0]], quat[[k, 0]])
+    assert mixed.tolist() == [True, False]  # frame 0 of any demo (the grasp) is not a task frame

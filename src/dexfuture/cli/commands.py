@@ -200,7 +200,7 @@ def train_policy(cfg: TrainPolicyCommand) -> list[dict]:
         env={"wrist_action": cfg.wrist_action, "action_base": cfg.action_base, "thresholds": cfg.thresholds,
              "first_frame_start": cfg.first_frame_start, "task_sampling": cfg.task_sampling,
              "judge_timing": cfg.judge_timing, "backend": cfg.backend,
-             **({"reward": {"pace": cfg.pace_reward}} if cfg.pace_reward else {}),
+             **({"reward": reward} if (reward := _reward_options(cfg)) else {}),
              **({} if cfg.train_contact_margin is None else {"train_contact_margin_m": cfg.train_contact_margin})},
         torch_threads=cfg.torch_threads, retain_memory=cfg.retain_memory,
         policy={"critic": cfg.critic, **({} if cfg.init_log_std is None else {"init_log_std": cfg.init_log_std})},
@@ -220,6 +220,16 @@ def train_policy(cfg: TrainPolicyCommand) -> list[dict]:
     latest = (Path(cfg.out) / "latest").read_text().strip()
     print(f"checkpoints in {cfg.out}/checkpoints (latest: {latest})")
     return rows
+
+
+def _reward_options(cfg: TrainPolicyCommand) -> dict:
+    """The RewardConfig fields the command sets away from their defaults."""
+    out: dict = {"pace": cfg.pace_reward} if cfg.pace_reward else {}
+    if cfg.contact_reward:
+        out["contact_kept"] = (cfg.contact_reward, cfg.contact_rate)
+    if cfg.task_reward:
+        out["task_event"] = cfg.task_reward
+    return out
 
 
 def train_predictor(cfg: TrainPredictorCommand) -> list[dict]:

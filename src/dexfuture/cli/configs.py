@@ -204,6 +204,14 @@ class TrainPolicyCommand(Command):
     pace_reward: float = arg(0.0, help="with --judge-timing aligned: reward per step for the judged frame's advance "
                              "(clipped to 1 frame), which the tracking terms alone do not pay for (0 = off)",
                              at_least=0.0)
+    contact_reward: float = arg(0.0, help="weight per hand of the contact-keeping reward term: per fingertip the demo "
+                                "has touching its entity, a penalty growing with how much further the simulated tip "
+                                "is (the missing-contact rule, made dense; 0 = off)", at_least=0.0)
+    contact_rate: float = arg(150.0, help="1/m: the contact term's rate (a tip 1 cm further than the demo's costs "
+                              "1 - exp(-rate * 0.01) of its share)", above=0.0)
+    task_reward: float = arg(0.0, help="reward per step at the demo's task frames for the task's own completion "
+                             "condition holding in the simulation (cut, pour, wipe, shear, stir; 0 = off)",
+                             at_least=0.0)
     train_contact_margin: float | None = arg(
         None, help="m: in training episodes, a fingertip the demo has touching its entity fails the episode only "
         "when this much further away than the demo's for 3 steps (default: the suite's 0.01; evaluation always "

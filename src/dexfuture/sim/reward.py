@@ -5,7 +5,11 @@ the level-1 and level-2 link groups, the hand's entity position and rotation, an
 (mean absolute error); plus low-power bonuses ``w · exp(−k · power)`` for fingers and wrist. The two
 hands' terms are summed. With the policy's action, the paper's energy regulariser ``−β_E ‖a‖²`` is a term
 too (``action_l2``; on a residual action it is also what keeps the fingers from squeezing far past the
-reference's grasp). Every term is returned separately so it can be logged.
+reference's grasp). Two optional shaping terms aim at what success asks beyond tracking (issue 12):
+``contact_kept`` pays, per fingertip the reference has touching its entity, for the simulated tip being
+no further from that entity than the reference's (the missing-contact rule, made dense), and ``task_event``
+pays at the demo's task frames for the task's own condition holding in the simulation (the completion
+criterion, per step). Every term is returned separately so it can be logged.
 """
 
 from __future__ import annotations
@@ -15,6 +19,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from dexfuture.metrics import CONTACT_REF_M
 from dexfuture.targets import LiveState, Reference
 
 TIP_TERMS = ("thumb", "index", "middle", "ring", "pinky")  # order of errors["tip_err"][..., :]
@@ -48,6 +53,13 @@ class RewardConfig:
     # compares the live state with the demo at the pointer's frame, so a hand that stalls scores like one
     # that keeps the demo's pace; this term pays for the pace (0 = off, as every shipped policy trained)
     pace: float = 0.0
+    # contact_kept: (weight per hand, rate per m). Per hand, −w · Σ over the tips the reference has touching its
+    # entity (tip→surface ≤ CONTACT_REF_M) of (1 − exp(−k · max(0, sim − ref distance))) / 5: zero while every
+    # demanded contact is held, −w when all five are lost far (0 = off, as every shipped policy trained)
+    contact_kept: tuple[float, float] = (0.0, 150.0)
+    # task_event: w per step at which the demo's frame is a task frame (its completion condition holds within
+    # the rule's tolerance) and the simulated tool and object meet the condition too (0 = off)
+    task_event: float = 0.0
 
     @property
     def max_per_step(self) -> float:
@@ -69,12 +81,17 @@ def reward_terms(
     wrist_power: np.ndarray,
     action: np.ndarray | None = None,
     judged_advance: np.ndarray | None = None,
+    tip_entity_dist: tuple[np.ndarray, np.ndarray] | None = None,
+    task_event: np.ndarray | None = None,
 ) -> dict[str, np.ndarray]:
     """Named reward terms, each ``(N,)``. ``errors`` from :func:`dexfuture.metrics.tracking_errors`;
     ``finger_power`` / ``wrist_power`` ``(N, 2)`` in W (|τ·q̇| summed over a hand's joints / wrist);
     ``action`` ``(N, A)`` the policy's action as the env applies it (clipped to [-1, 1]), for the
     ``action_l2`` term (left out without it); ``judged_advance`` ``(N,)`` the frames the judged reference
-    frame advanced this step, for the ``pace`` term (left out without it or at weight 0)."""
+    frame advanced this step, for the ``pace`` term (left out without it or at weight 0);
+    ``tip_entity_dist`` the reference's and the simulation's fingertip→entity-surface distances ``(N, 2, 5)``
+    in m, for ``contact_kept``; ``task_event`` ``(N,)`` bool, the demo frame is a task frame and the
+    simulation meets its condition, for ``task_event`` (each left out without its input or at weight 0)."""
 
     def mae(name: str) -> np.ndarray:
         d = np.abs(np.asarray(getattr(reference, name)) - np.asarray(getattr(live, name)))
@@ -101,4 +118,19 @@ def reward_terms(
         terms["action_l2"] = -config.action_l2 * (a * a).sum(axis=-1)
     if judged_advance is not None and config.pace:
         terms["pace"] = config.pace * np.clip(np.asarray(judged_advance, dtype=np.float64), 0.0, 1.0)
+    w_contact, k_contact = config.contact_kept
+    if tip_entity_dist is not None and w_contact:
+        terms["contact_kept"] = -w_contact * contact_lost_share(*tip_entity_dist, k_contact).sum(axis=-1)
+    if task_event is not None and config.task_event:
+        terms["task_event"] = config.task_event * np.asarray(task_event, dtype=np.float64)
     return terms
+
+
+def contact_lost_share(ref_tip_dist: np.ndarray, sim_tip_dist: np.ndarray, rate: float) -> np.ndarray:
+    """``(..., 2)`` per hand: the mean over its 5 tips of ``1 − exp(−rate · excess)``, where ``excess`` is how
+    much further (m) the simulated tip is from its entity than the reference's, counted only where the
+    reference touches (tip→surface ≤ ``CONTACT_REF_M``, the missing-contact rule's test); 0 = all held."""
+    ref = np.asarray(ref_tip_dist, dtype=np.float64)
+    excess = np.maximum(np.asarray(sim_tip_dist, dtype=np.float64) - ref, 0.0)
+    lost = np.where(ref <= CONTACT_REF_M, 1.0 - np.exp(-rate * excess), 0.0)
+    return lost.mean(axis=-1)

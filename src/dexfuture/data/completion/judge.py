@@ -40,6 +40,7 @@ class TaskCompletion:
     def __init__(self, rule: CompletionRule = CompletionRule()):
         self.rule = rule
         self._demo: OrderedDict[int, tuple[Any, np.ndarray]] = OrderedDict()  # id(episode) → (episode, task frames)
+        self._near: OrderedDict[int, tuple[Any, np.ndarray]] = OrderedDict()  # id(episode) → (episode, near them)
 
     @staticmethod
     def _parts(episode: Any):
@@ -63,6 +64,29 @@ class TaskCompletion:
         self._demo.move_to_end(id(episode))
         return hit[1]
 
+    def near_task_frames(self, episode: Any) -> np.ndarray:
+        """``(T,)`` bool: the frames within ``tolerance_frames`` of one of the demo's task frames."""
+        return dilate(self.demo_task_frames(episode), self.rule.tolerance_frames)
+
+    def task_event_now(
+        self, episodes: Any, frames: np.ndarray, entity_pos: np.ndarray, entity_quat: np.ndarray
+    ) -> np.ndarray:
+        """The per-step criterion (:class:`dexfuture.completion.StepCompletion`): ``(N,)`` bool."""
+        out = np.zeros(len(episodes), bool)
+        for i, episode in enumerate(episodes):
+            near = self._near.get(id(episode))
+            if near is None or near[0] is not episode:
+                near = self._near[id(episode)] = (episode, self.near_task_frames(episode))
+                while len(self._near) > CACHE_EPISODES:
+                    self._near.popitem(last=False)
+            f = int(np.clip(frames[i], 0, len(near[1]) - 1))
+            if not near[1][f]:
+                continue
+            verb, tool, obj = self._parts(episode)
+            pose = Poses.of(np.asarray(entity_pos[i])[None], np.asarray(entity_quat[i])[None])
+            out[i] = bool(task_events(verb, tool, obj, pose, self._demo_poses(episode), np.array([f]))[0])
+        return out
+
     def judge(self, episode: Any, frames: np.ndarray, entity_pos: np.ndarray, entity_quat: np.ndarray) -> Completion:
         verb, tool, obj = self._parts(episode)
         demo_mask = self.demo_task_frames(episode)
@@ -78,11 +102,7 @@ class TaskCompletion:
         sim = task_events(verb, tool, obj, Poses.of(entity_pos, entity_quat), self._demo_poses(episode), frames)
         met = np.zeros(t_len, bool)
         met[frames[sim]] = True
-        tol = self.rule.tolerance_frames
-        if tol:  # dilate: a condition met within ± tol frames of a task frame counts for it
-            c = np.concatenate([[0], np.cumsum(met)])
-            lo, hi = np.clip(np.arange(t_len) - tol, 0, t_len), np.clip(np.arange(t_len) + tol + 1, 0, t_len)
-            met = (c[hi] - c[lo]) > 0
+        met = dilate(met, self.rule.tolerance_frames)  # a condition met within ± tol frames of a task frame counts
         window = np.arange(t_len) >= frames.min()
         task = demo_mask & window
         n = int(task.sum())
@@ -90,3 +110,13 @@ class TaskCompletion:
             return Completion(True, float("nan"), n, verb)
         share = float((met & task).sum() / n)
         return Completion(share >= self.rule.min_share, share, n, verb)
+
+
+def dilate(mask: np.ndarray, tol: int) -> np.ndarray:
+    """``(T,)`` bool: true within ± ``tol`` frames of a true frame of ``mask``."""
+    if not tol:
+        return np.asarray(mask, bool)
+    t_len = len(mask)
+    c = np.concatenate([[0], np.cumsum(mask)])
+    lo, hi = np.clip(np.arange(t_len) - tol, 0, t_len), np.clip(np.arange(t_len) + tol + 1, 0, t_len)
+    return (c[hi] - c[lo]) > 0

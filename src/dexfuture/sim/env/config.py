@@ -13,7 +13,8 @@ from dexfuture.sim.scene import SceneConfig
 #: fields whose default is what the env did before they existed: absent from an older saved config, nothing
 #: changes (loading one says nothing about them)
 SAME_AS_BEFORE_DEFAULTS = ("judge_timing", "align_max_advance", "align_time_slack", "align_jump_m", "pace",
-                           "train_contact_margin_m", "backend", "one_structure_per_task", "warp_device")
+                           "train_contact_margin_m", "backend", "one_structure_per_task", "warp_device",
+                           "contact_kept", "task_event")
 
 
 @dataclass(frozen=True)

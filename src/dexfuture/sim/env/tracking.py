@@ -10,7 +10,8 @@ target source gets a :class:`~dexfuture.target_source.TargetView`, never the env
 - Observations: ``proprio (N, 2·83)``, ``target (N, 900)``, ``privileged (N, 2·20)`` (named fields in
   :mod:`dexfuture.spec.layout`).
 - Reward: the named terms of :mod:`dexfuture.sim.reward` against the *demo's* reference frame reached,
-  whatever the target source; every term's mean is in ``info["reward_terms"]``.
+  whatever the target source; every term's mean is in ``info["reward_terms"]``. Its ``task_event`` term
+  asks the completion judge for its per-step criterion (:class:`~dexfuture.completion.StepCompletion`).
 - Judged frame (``EnvConfig.judge_timing``): ``clock`` — the state after t steps is judged (errors,
   failure rule, reward, completion) against reference frame start + t; ``aligned`` — against the frame a
   progress pointer reached (:meth:`TrackingEnv._align`: the nearest in hand links and entity positions
@@ -36,7 +37,7 @@ from dataclasses import replace
 import mujoco
 import numpy as np
 
-from dexfuture.completion import CompletionJudge
+from dexfuture.completion import CompletionJudge, StepCompletion
 from dexfuture.metrics import SUCCESS_MARGIN_STEPS, EpisodeMetrics, FailureThresholds, tracking_errors
 from dexfuture.sim.env.actions import ActionDecoder
 from dexfuture.sim.env.config import EnvConfig
@@ -324,7 +325,9 @@ class TrackingEnv:
             wrench[..., 3:] * live.wrist_ang_vel
         ).sum(-1)
         terms = reward_terms(self.config.reward, ref, live, errors, self.state.finger_power(), wrist_power,
-                             self.actions.prev_action, judged_advance=self.judged_frame - judged_before)  # fmt: skip
+                             self.actions.prev_action, judged_advance=self.judged_frame - judged_before,
+                             tip_entity_dist=(ref.tip_entity_dist, tip_dist),
+                             task_event=self._task_event(live))  # fmt: skip
         reward = sum(terms.values())
         failed = self.metrics.update(errors, tip_dist=(ref.tip_entity_dist, tip_dist)) | unstable
         # the success rule of the metrics: the end of the reference minus the margin reached without failing
@@ -381,6 +384,17 @@ class TrackingEnv:
             obs = {k: np.where(done[:, None], fresh[k], v) for k, v in obs.items()}
         info["log"] = self._log()  # after the finished episodes moved the running success rates
         return obs, reward.astype(np.float32), terminated, truncated, info
+
+    def _task_event(self, live: LiveState) -> np.ndarray | None:
+        """``(N,)`` bool for the ``task_event`` reward term (None when it is off): the judge's per-step
+        criterion at the judged demo frame."""
+        if not self.config.reward.task_event:
+            return None
+        if not isinstance(self.completion, StepCompletion):
+            raise ValueError("RewardConfig.task_event needs a completion judge with a per-step criterion "
+                             "(dexfuture.completion.StepCompletion, e.g. dexfuture.data.completion.TaskCompletion)")
+        episodes = [self.episodes[int(e)] for e in self.episode_of_env]
+        return self.completion.task_event_now(episodes, self.judged_frame, live.entity_pos, live.entity_quat)
 
     def _judge(self, i: int, by_clock: bool = False):
         """The completion verdict on env ``i``'s episode, from the poses of its tracked steps and the reference
