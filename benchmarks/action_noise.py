@@ -2,14 +2,16 @@
 
     python benchmarks/action_noise.py --data DEMOS [--tasks cut_bread,shear_paper] [--per-task 24]
                                       [--sigmas 0,0.02,0.05,0.135] [--contact-margins 0.01,0.03]
+                                      [--noise-on all,wrist,fingers]
 
 The zero-residual tracker (the demo target with action 0: the PD floor in the policy's action space) with
 i.i.d. Gaussian noise of std ``sigma`` added to its (56,) action each control step, clipped to [-1, 1], as a
 PPO policy with ``log_std = log(sigma)`` samples its actions in training. Training thresholds (the env's
 ``thresholds="train"``), the missing-contact rule's margin set per column (0.01 m is the suite's). Every
-demo of a task starts at frame 0. Per (task, sigma, margin): survival and success (survival and completion)
-with Wilson 95 % intervals, the mean steps, and what failed the episodes. The shipped recipe trains with
-std 0.135 (``init_log_std -2``) at the suite's 0.01 m margin.
+demo of a task starts at frame 0. ``--noise-on`` picks the action entries the noise is added to (``wrist``:
+each hand's 6 wrist-pose entries; ``fingers``: its 22 joint entries). Per (task, noise, sigma, margin):
+survival and success (survival and completion) with Wilson 95 % intervals, the mean steps, and what failed
+the episodes. The shipped recipe trains with std 0.135 (``init_log_std -2``) at the suite's 0.01 m margin.
 """
 
 from __future__ import annotations
@@ -27,19 +29,32 @@ from dexfuture.data.completion import TaskCompletion  # noqa: E402
 from dexfuture.data.io import DemoDataset  # noqa: E402
 from dexfuture.eval.stats import wilson_interval  # noqa: E402
 from dexfuture.sim.env import EnvConfig, TrackingEnv, load_episodes  # noqa: E402
-from dexfuture.spec.layout import ACTION_DIM  # noqa: E402
+from dexfuture.spec.layout import ACTION, ACTION_DIM, HAND_ACTION_DIM  # noqa: E402
 
 
-def run(episodes, sigma: float, margin: float, seed: int = 0) -> list[dict]:
+def noise_mask(on: str) -> np.ndarray:
+    """``(56,)`` 1 where ``on`` (all / wrist / fingers) adds noise, after :data:`dexfuture.spec.layout.ACTION`."""
+    per_hand = np.zeros(HAND_ACTION_DIM)
+    wrist = ACTION.index("wrist_pos").start, ACTION.index("wrist_rot").stop
+    if on in ("all", "wrist"):
+        per_hand[wrist[0] : wrist[1]] = 1.0
+    if on in ("all", "fingers"):
+        per_hand[wrist[1] :] = 1.0
+    if on not in ("all", "wrist", "fingers"):
+        raise SystemExit(f"--noise-on: expected all, wrist or fingers, got {on!r}")
+    return np.tile(per_hand, 2)
+
+
+def run(episodes, sigma: float, margin: float, on: str = "all", seed: int = 0) -> list[dict]:
     n = len(episodes)
     cfg = EnvConfig(num_envs=n, thresholds="train", train_contact_margin_m=margin, seed=seed)
     env = TrackingEnv(episodes, cfg, make_target_source("demo"), completion=TaskCompletion())
     env.reset(np.arange(n))
-    rng = np.random.default_rng(seed)
+    rng, mask = np.random.default_rng(seed), noise_mask(on)
     rows: dict[int, dict] = {}
     try:
         for _ in range(int(env.config.step_limit(int(env.episode_lengths().max()))) + 1):
-            _, _, _, _, info = env.step(np.clip(sigma * rng.standard_normal((n, ACTION_DIM)), -1.0, 1.0))
+            _, _, _, _, info = env.step(np.clip(sigma * mask * rng.standard_normal((n, ACTION_DIM)), -1.0, 1.0))
             for row in info["episodes"]:
                 rows.setdefault(row["env"], row)  # the first episode of each env (its reset starts another)
             if len(rows) == n:
@@ -56,26 +71,28 @@ def main() -> None:
     ap.add_argument("--per-task", type=int, default=24)
     ap.add_argument("--sigmas", default="0,0.02,0.05,0.135")
     ap.add_argument("--contact-margins", default="0.01,0.03")
+    ap.add_argument("--noise-on", default="all", help="comma-separated: all, wrist, fingers")
     args = ap.parse_args()
     episodes = load_episodes(DemoDataset(args.data))
     tasks = sorted({e.task for e in episodes}) if args.tasks == "all" else args.tasks.split(",")
-    print("| task | action noise std | contact margin (m) | episodes | survived (%) | success (%) | mean steps "
-          "| failed by |")  # fmt: skip
-    print("|---|---:|---:|---:|---:|---:|---:|---|")
+    print("| task | noise on | action noise std | contact margin (m) | episodes | survived (%) | success (%) "
+          "| mean steps | failed by |")  # fmt: skip
+    print("|---|---|---:|---:|---:|---:|---:|---:|---|")
     for task in tasks:
         eps = [e for e in episodes if e.task == task][: args.per_task]
         if not eps:
             raise SystemExit(f"--tasks: no demo of task {task!r} in {args.data}")
-        for margin in (float(m) for m in args.contact_margins.split(",")):
-            for sigma in (float(s) for s in args.sigmas.split(",")):
-                rows = run(eps, sigma, margin)
-                k = len(rows)
-                surv, succ = sum(r["survived"] for r in rows), sum(r["success"] for r in rows)
-                (s_lo, s_hi), (c_lo, c_hi) = wilson_interval(surv, k), wilson_interval(succ, k)
-                why = collections.Counter(r["failed_by"] for r in rows if r["failed_by"])
-                print(f"| {task} | {sigma:g} | {margin:g} | {k} | {100 * surv / k:.0f} [{100 * s_lo:.0f}, "
-                      f"{100 * s_hi:.0f}] | {100 * succ / k:.0f} [{100 * c_lo:.0f}, {100 * c_hi:.0f}] | "
-                      f"{np.mean([r['steps'] for r in rows]):.0f} | {dict(why) or '–'} |", flush=True)  # fmt: skip
+        configs = [(on, float(m), float(s)) for on in args.noise_on.split(",")
+                   for m in args.contact_margins.split(",") for s in args.sigmas.split(",")]  # fmt: skip
+        for on, margin, sigma in configs:
+            rows = run(eps, sigma, margin, on)
+            k = len(rows)
+            surv, succ = sum(r["survived"] for r in rows), sum(r["success"] for r in rows)
+            (s_lo, s_hi), (c_lo, c_hi) = wilson_interval(surv, k), wilson_interval(succ, k)
+            why = collections.Counter(r["failed_by"] for r in rows if r["failed_by"])
+            print(f"| {task} | {on} | {sigma:g} | {margin:g} | {k} | {100 * surv / k:.0f} [{100 * s_lo:.0f}, "
+                  f"{100 * s_hi:.0f}] | {100 * succ / k:.0f} [{100 * c_lo:.0f}, {100 * c_hi:.0f}] | "
+                  f"{np.mean([r['steps'] for r in rows]):.0f} | {dict(why) or '–'} |", flush=True)  # fmt: skip
 
 
 if __name__ == "__main__":

@@ -84,7 +84,7 @@ def test_max_log_std_lowers_the_noise_of_a_resumed_run(suite_dataset, tmp_path):
     assert [r["iteration"] for r in resumed] == [3, 4]
     assert all(r["action_std"] <= np.exp(-3.0) + 1e-6 for r in resumed)  # the rollouts already ran below it
     policy = load_policy(tmp_path / "r" / "checkpoints" / "iter_000004" / "policy")
-    assert float(policy.log_std.max()) <= -3.0
+    assert float(policy.log_std.detach().max()) <= -3.0
 
 
 def test_failure_weighted_task_sampling_and_frame0_starts(suite_dataset):
