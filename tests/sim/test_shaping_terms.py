@@ -26,7 +26,7 @@ def _config(**reward) -> EnvConfig:
 
 
 def test_the_terms_are_what_the_env_state_says(episodes):
-    """Over a whole zero-residual cut_bread episode: the contact term is −w · the lost share of the
+    """Over 120 steps of zero-residual cut_bread (2 envs): the contact term is −w · the lost share of the
     step's distances, the task term w at the steps the judge's per-step criterion holds (the knife on
     the loaf through the cut), and the other terms are unchanged by switching them on."""
     judge = TaskCompletion()

@@ -34,13 +34,22 @@ class CompletionRule:
             raise ValueError("CompletionRule: tolerance_frames must be ≥ 0 and min_task_frames ≥ 1")
 
 
+@dataclass(frozen=True)
+class _DemoEntry:
+    """What the rule reads of one demonstration, computed once per episode."""
+
+    episode: Any
+    poses: Poses  # the demo's tool and object poses
+    task_frames: np.ndarray  # (T,) bool: the demo meets its condition
+    near_task_frames: np.ndarray  # (T,) bool: within the rule's tolerance of a task frame
+
+
 class TaskCompletion:
     """The :class:`dexfuture.completion.CompletionJudge` of the registered tasks (by their verb)."""
 
     def __init__(self, rule: CompletionRule = CompletionRule()):
         self.rule = rule
-        self._demo: OrderedDict[int, tuple[Any, np.ndarray]] = OrderedDict()  # id(episode) → (episode, task frames)
-        self._near: OrderedDict[int, tuple[Any, np.ndarray]] = OrderedDict()  # id(episode) → (episode, near them)
+        self._demo: OrderedDict[int, _DemoEntry] = OrderedDict()  # id(episode) → what the rule reads of its demo
 
     @staticmethod
     def _parts(episode: Any):
@@ -52,21 +61,25 @@ class TaskCompletion:
     def _demo_poses(episode: Any) -> Poses:
         return Poses.of(episode.frames["entity_pos"], episode.frames["entity_quat"])
 
-    def demo_task_frames(self, episode: Any) -> np.ndarray:
-        """``(T,)`` bool: the frames at which the demonstration itself meets its task's condition."""
+    def _entry(self, episode: Any) -> _DemoEntry:
         hit = self._demo.get(id(episode))
-        if hit is None or hit[0] is not episode:
+        if hit is None or hit.episode is not episode:
             verb, tool, obj = self._parts(episode)
             demo = self._demo_poses(episode)
-            hit = self._demo[id(episode)] = (episode, task_events(verb, tool, obj, demo, demo))
+            task = task_events(verb, tool, obj, demo, demo)
+            hit = self._demo[id(episode)] = _DemoEntry(episode, demo, task, dilate(task, self.rule.tolerance_frames))
             while len(self._demo) > CACHE_EPISODES:  # the episode is kept alive while cached, so its id is its own
                 self._demo.popitem(last=False)
         self._demo.move_to_end(id(episode))
-        return hit[1]
+        return hit
+
+    def demo_task_frames(self, episode: Any) -> np.ndarray:
+        """``(T,)`` bool: the frames at which the demonstration itself meets its task's condition."""
+        return self._entry(episode).task_frames
 
     def near_task_frames(self, episode: Any) -> np.ndarray:
         """``(T,)`` bool: the frames within ``tolerance_frames`` of one of the demo's task frames."""
-        return dilate(self.demo_task_frames(episode), self.rule.tolerance_frames)
+        return self._entry(episode).near_task_frames
 
     def task_event_now(
         self, episodes: Any, frames: np.ndarray, entity_pos: np.ndarray, entity_quat: np.ndarray
@@ -74,22 +87,19 @@ class TaskCompletion:
         """The per-step criterion (:class:`dexfuture.completion.StepCompletion`): ``(N,)`` bool."""
         out = np.zeros(len(episodes), bool)
         for i, episode in enumerate(episodes):
-            near = self._near.get(id(episode))
-            if near is None or near[0] is not episode:
-                near = self._near[id(episode)] = (episode, self.near_task_frames(episode))
-                while len(self._near) > CACHE_EPISODES:
-                    self._near.popitem(last=False)
-            f = int(np.clip(frames[i], 0, len(near[1]) - 1))
-            if not near[1][f]:
+            entry = self._entry(episode)
+            f = int(np.clip(frames[i], 0, len(entry.near_task_frames) - 1))
+            if not entry.near_task_frames[f]:
                 continue
             verb, tool, obj = self._parts(episode)
             pose = Poses.of(np.asarray(entity_pos[i])[None], np.asarray(entity_quat[i])[None])
-            out[i] = bool(task_events(verb, tool, obj, pose, self._demo_poses(episode), np.array([f]))[0])
+            out[i] = bool(task_events(verb, tool, obj, pose, entry.poses, np.array([f]))[0])
         return out
 
     def judge(self, episode: Any, frames: np.ndarray, entity_pos: np.ndarray, entity_quat: np.ndarray) -> Completion:
         verb, tool, obj = self._parts(episode)
-        demo_mask = self.demo_task_frames(episode)
+        entry = self._entry(episode)
+        demo_mask = entry.task_frames
         frames = np.asarray(frames, dtype=np.int64)
         if frames.ndim != 1 or len(frames) != len(entity_pos):
             raise ValueError(
@@ -99,7 +109,7 @@ class TaskCompletion:
             return Completion(False, float("nan"), 0, verb)
         t_len = len(demo_mask)
         frames = np.clip(frames, 0, t_len - 1)
-        sim = task_events(verb, tool, obj, Poses.of(entity_pos, entity_quat), self._demo_poses(episode), frames)
+        sim = task_events(verb, tool, obj, Poses.of(entity_pos, entity_quat), entry.poses, frames)
         met = np.zeros(t_len, bool)
         met[frames[sim]] = True
         met = dilate(met, self.rule.tolerance_frames)  # a condition met within ± tol frames of a task frame counts
