@@ -2,14 +2,16 @@
 
     python benchmarks/action_noise.py --data DEMOS [--tasks cut_bread,shear_paper] [--per-task 24]
                                       [--sigmas 0,0.02,0.05,0.135] [--contact-margins 0.01,0.03]
-                                      [--noise-on all,wrist,fingers]
+                                      [--noise-on all,wrist,fingers] [--finger-sigmas 0.01,0.02]
 
 The zero-residual tracker (the demo target with action 0: the PD floor in the policy's action space) with
 i.i.d. Gaussian noise of std ``sigma`` added to its (56,) action each control step, clipped to [-1, 1], as a
 PPO policy with ``log_std = log(sigma)`` samples its actions in training. Training thresholds (the env's
 ``thresholds="train"``), the missing-contact rule's margin set per column (0.01 m is the suite's). Every
 demo of a task starts at frame 0. ``--noise-on`` picks the action entries the noise is added to (``wrist``:
-each hand's 6 wrist-pose entries; ``fingers``: its 22 joint entries). Per (task, noise, sigma, margin):
+each hand's 6 wrist-pose entries; ``fingers``: its 22 joint entries). ``--finger-sigmas`` instead gives the
+finger entries their own stds (each against every ``--sigmas`` value, which then holds for the wrist), as a
+policy trained with ``--init-log-std-fingers`` samples. Per (task, noise, sigma, margin):
 survival and success (survival and completion) with Wilson 95 % intervals, the mean steps, and what failed
 the episodes. The shipped recipe trains with std 0.135 (``init_log_std -2``) at the suite's 0.01 m margin.
 """
@@ -45,16 +47,24 @@ def noise_mask(on: str) -> np.ndarray:
     return np.tile(per_hand, 2)
 
 
-def run(episodes, sigma: float, margin: float, on: str = "all", seed: int = 0) -> list[dict]:
+def noise_std(on: str, sigma: float, finger_sigma: float | None = None) -> np.ndarray:
+    """``(56,)`` per-entry noise std: ``sigma`` where ``on`` adds noise, or ``sigma`` on the wrists and
+    ``finger_sigma`` on the fingers when that is given."""
+    if finger_sigma is None:
+        return sigma * noise_mask(on)
+    return sigma * noise_mask("wrist") + finger_sigma * noise_mask("fingers")
+
+
+def run(episodes, std: np.ndarray, margin: float, seed: int = 0) -> list[dict]:
     n = len(episodes)
     cfg = EnvConfig(num_envs=n, thresholds="train", train_contact_margin_m=margin, seed=seed)
     env = TrackingEnv(episodes, cfg, make_target_source("demo"), completion=TaskCompletion())
     env.reset(np.arange(n))
-    rng, mask = np.random.default_rng(seed), noise_mask(on)
+    rng = np.random.default_rng(seed)
     rows: dict[int, dict] = {}
     try:
         for _ in range(int(env.config.step_limit(int(env.episode_lengths().max()))) + 1):
-            _, _, _, _, info = env.step(np.clip(sigma * mask * rng.standard_normal((n, ACTION_DIM)), -1.0, 1.0))
+            _, _, _, _, info = env.step(np.clip(std * rng.standard_normal((n, ACTION_DIM)), -1.0, 1.0))
             for row in info["episodes"]:
                 rows.setdefault(row["env"], row)  # the first episode of each env (its reset starts another)
             if len(rows) == n:
@@ -72,6 +82,7 @@ def main() -> None:
     ap.add_argument("--sigmas", default="0,0.02,0.05,0.135")
     ap.add_argument("--contact-margins", default="0.01,0.03")
     ap.add_argument("--noise-on", default="all", help="comma-separated: all, wrist, fingers")
+    ap.add_argument("--finger-sigmas", default="", help="comma-separated finger stds (then --sigmas is the wrist's)")
     args = ap.parse_args()
     episodes = load_episodes(DemoDataset(args.data))
     tasks = sorted({e.task for e in episodes}) if args.tasks == "all" else args.tasks.split(",")
@@ -82,15 +93,18 @@ def main() -> None:
         eps = [e for e in episodes if e.task == task][: args.per_task]
         if not eps:
             raise SystemExit(f"--tasks: no demo of task {task!r} in {args.data}")
-        configs = [(on, float(m), float(s)) for on in args.noise_on.split(",")
-                   for m in args.contact_margins.split(",") for s in args.sigmas.split(",")]  # fmt: skip
-        for on, margin, sigma in configs:
-            rows = run(eps, sigma, margin, on)
+        fingers = [float(f) for f in args.finger_sigmas.split(",")] if args.finger_sigmas else [None]
+        groups = ["split"] if args.finger_sigmas else args.noise_on.split(",")
+        configs = [(on, float(m), float(s), f) for on in groups for m in args.contact_margins.split(",")
+                   for s in args.sigmas.split(",") for f in fingers]  # fmt: skip
+        for on, margin, sigma, finger in configs:
+            rows = run(eps, noise_std(on, sigma, finger), margin)
             k = len(rows)
             surv, succ = sum(r["survived"] for r in rows), sum(r["success"] for r in rows)
             (s_lo, s_hi), (c_lo, c_hi) = wilson_interval(surv, k), wilson_interval(succ, k)
             why = collections.Counter(r["failed_by"] for r in rows if r["failed_by"])
-            print(f"| {task} | {on} | {sigma:g} | {margin:g} | {k} | {100 * surv / k:.0f} [{100 * s_lo:.0f}, "
+            label = f"{sigma:g}" if finger is None else f"{sigma:g} wrist, {finger:g} fingers"
+            print(f"| {task} | {on} | {label} | {margin:g} | {k} | {100 * surv / k:.0f} [{100 * s_lo:.0f}, "
                   f"{100 * s_hi:.0f}] | {100 * succ / k:.0f} [{100 * c_lo:.0f}, {100 * c_hi:.0f}] | "
                   f"{np.mean([r['steps'] for r in rows]):.0f} | {dict(why) or '–'} |", flush=True)  # fmt: skip
 

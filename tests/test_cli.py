@@ -72,6 +72,9 @@ def test_train_and_eval_on_the_warp_backend(tiny_dataset, tmp_path, capsys):
     assert "| cut_bread | 1 |" in capsys.readouterr().out
 
 
+TRAIN_X = ["train", "policy", "--data", "/tmp/x", "--out", "/tmp/x/r"]
+
+
 @pytest.mark.parametrize(
     "argv, needle",
     [
@@ -80,6 +83,10 @@ def test_train_and_eval_on_the_warp_backend(tiny_dataset, tmp_path, capsys):
         (["floor", "--data", "/definitely/missing"], "dataset directory not found"),
         (["demos", "video", "--data", "/definitely/missing", "--out", "/tmp/v.mp4"], "not found"),
         (["eval", "policy", "--ckpt", "bundled:nope", "--data", "/tmp/x"], "bundled:nope: no such bundled policy"),
+        ([*TRAIN_X, "--final-max-log-std", "-3"], "need --anneal START,END"),
+        ([*TRAIN_X, "--anneal", "5", "--final-max-log-std", "-3"], "expected START,END"),
+        ([*TRAIN_X, "--anneal", "9,3", "--final-max-log-std", "-3"], "start < end"),
+        ([*TRAIN_X, "--anneal", "1,3"], "give --final-max-log-std"),
     ],
 )
 def test_bad_input_is_one_clear_line(argv, needle, capsys):
@@ -93,14 +100,20 @@ def test_train_then_eval_policy_cli(tiny_dataset, tmp_path, capsys):
     run = tmp_path / "run"
     argv = ["train", "policy", "--data", str(tiny_dataset), "--arch", "mlp", "--target", "demo", "--out", str(run)]
     argv += ["--iterations", "1", "--num-envs", "2", "--horizon", "8", "--minibatch", "8", "--wrist-action", "pose",
-             "--init-log-std", "-2", "--contact-reward", "3", "--task-reward", "2"]  # fmt: skip
+             "--init-log-std", "-2", "--contact-reward", "3", "--task-reward", "2", "--init-log-std-fingers", "-4",
+             "--train-contact-margin", "0.03", "--anneal", "0,1", "--final-max-log-std", "-2.5",
+             "--final-train-contact-margin", "0.01"]  # fmt: skip
     assert main(argv) == 0
     assert (run / "latest").is_file() and (run / "metrics.jsonl").is_file()
     reward = json.loads((run / "config.json").read_text())["env"]["reward"]
     assert reward == {"contact_kept": [3.0, 150.0], "task_event": 2.0}
     assert {"reward/contact_kept", "reward/task_event"} <= set(json.loads((run / "metrics.jsonl").read_text()))
     policy_cfg = json.loads((run / (run / "latest").read_text().strip() / "policy" / "config.json").read_text())
-    assert policy_cfg["init_log_std"] == -2.0
+    assert policy_cfg["init_log_std"] == -2.0 and policy_cfg["init_log_std_fingers"] == -4.0
+    anneal = json.loads((run / "config.json").read_text())["anneal"]
+    assert anneal == {"start": 0, "end": 1, "final_max_log_std": -2.5, "final_contact_margin_m": 0.01}
+    first = json.loads((run / "metrics.jsonl").read_text().splitlines()[0])
+    assert first["anneal/max_log_std"] == -2.0 and first["anneal/contact_margin_m"] == 0.03
     out = tmp_path / "eval"
     evaluate = ["eval", "policy", "--ckpt", str(run), "--data", str(tiny_dataset), "--split", "all", "--episodes", "1"]
     # the run trained on both demos (seeds 0 and 1 are training demos) and its checkpoint says so
@@ -192,7 +205,10 @@ FLAGS = {
                           "--contact-reward", "--contact-rate", "--task-reward",  # session 20 (issue 12)
                           "--train-contact-margin",  # session 17
                           "--epochs",
-                          "--lr", "--kl-target", "--max-log-std", "--init-log-std", "--critic", "--torch-threads",
+                          "--lr", "--kl-target", "--max-log-std", "--init-log-std",
+                          "--anneal", "--final-max-log-std", "--final-train-contact-margin",
+                          "--init-log-std-fingers",  # session 21 (issue 12)
+                          "--critic", "--torch-threads",
                           "--precision", "--retain-memory",  # the last two added with bf16 training
                           "--predictors", "--predictor-role", "--predictor-inputs", "--refresh-stride",
                           "--init-policy",  # these with the hierarchy (issue 14)

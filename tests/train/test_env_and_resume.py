@@ -50,13 +50,14 @@ def test_env_contract_every_task(suite_dataset):
         env.close()
 
 
-def _train(data, out, iterations, resume=True, max_log_std=-2.05, arch="mlp", precision="fp32"):
+def _train(data, out, iterations, resume=True, max_log_std=-2.05, arch="mlp", precision="fp32", **more):
     # failure-weighted task sampling and frame-0 starts: their state (per-task success) must resume too;
     # the log-std ceiling (below the initial -2) is applied at start, after each update and on resume
     cfg = TrainConfig(data=str(data), out=str(out), arch=arch, num_envs=4, horizon=8, iterations=iterations,
                       checkpoint_every=2, split="all", seed=3,
                       ppo=PPOHyperParams(minibatch=16, epochs=2, max_log_std=max_log_std, precision=precision),
-                      env={"task_sampling": "failure", "first_frame_start": 0.3})  # fmt: skip
+                      env={"task_sampling": "failure", "first_frame_start": 0.3, **more.pop("env", {})},
+                      **more)  # fmt: skip
     return PPORunner(cfg, resume=resume).train(progress=False)
 
 
@@ -85,6 +86,44 @@ def test_max_log_std_lowers_the_noise_of_a_resumed_run(suite_dataset, tmp_path):
     assert all(r["action_std"] <= np.exp(-3.0) + 1e-6 for r in resumed)  # the rollouts already ran below it
     policy = load_policy(tmp_path / "r" / "checkpoints" / "iter_000004" / "policy")
     assert float(policy.log_std.detach().max()) <= -3.0
+
+
+def test_anneal_lowers_the_log_std_ceiling_and_tightens_the_contact_margin_and_resumes_exactly(
+    suite_dataset, tmp_path
+):
+    """Iterations 1 → 3: log-std ceiling -2 (the largest initial) → -3, training margin 3 cm → 1 cm; the
+    fingers start at their own, lower std; a resume at iteration 2 continues the same schedule."""
+    from dexfuture.spec.layout import ACTION, HAND_ACTION_DIM
+    from dexfuture.train.ppo.schedule import Anneal
+
+    kw = {"max_log_std": None, "anneal": Anneal(1, 3, final_max_log_std=-3.0, final_contact_margin_m=0.01),
+          "policy": {"init_log_std_fingers": -3.5}, "env": {"train_contact_margin_m": 0.03}}  # fmt: skip
+    straight = _train(suite_dataset, tmp_path / "a", 4, **kw)
+    np.testing.assert_allclose([r["anneal/max_log_std"] for r in straight], [-2.0, -2.0, -2.5, -3.0])
+    np.testing.assert_allclose([r["anneal/contact_margin_m"] for r in straight], [0.03, 0.03, 0.02, 0.01])
+    policy = load_policy(tmp_path / "a" / "checkpoints" / "iter_000004" / "policy")
+    log_std = policy.log_std.detach().numpy().reshape(2, HAND_ACTION_DIM)
+    assert log_std.max() <= -3.0 + 1e-6
+    joints = ACTION.index("joints")
+    assert np.all(log_std[:, joints] < -3.2)  # the fingers kept their lower start (PPO moves it a little)
+    _train(suite_dataset, tmp_path / "b", 2, **kw)
+    resumed = _train(suite_dataset, tmp_path / "b", 4, **kw)
+    assert [r["iteration"] for r in resumed] == [3, 4]
+    for a, b in zip(straight[2:], resumed):
+        for key in ("reward/total", "policy_loss", "approx_kl", "anneal/max_log_std", "anneal/contact_margin_m"):
+            assert a[key] == b[key], key
+
+
+def test_anneal_refuses_a_window_without_final_values_and_the_reverse():
+    from dexfuture.train.ppo.schedule import Anneal
+
+    with pytest.raises(ValueError, match="iteration window"):
+        Anneal(final_max_log_std=-3.0)
+    with pytest.raises(ValueError, match="start < end"):
+        Anneal(5, 3, final_max_log_std=-3.0)
+    a = Anneal(10, 20, final_contact_margin_m=0.01)
+    assert a.value(0.03, 0.01, 5) == 0.03 and a.value(0.03, 0.01, 15) == pytest.approx(0.02)
+    assert a.value(0.03, 0.01, 99) == 0.01 and a.value(-2.0, None, 15) == -2.0
 
 
 def test_failure_weighted_task_sampling_and_frame0_starts(suite_dataset):

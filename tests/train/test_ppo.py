@@ -64,6 +64,16 @@ def test_policy_save_load_identical(arch, tmp_path):
         load_policy(path)
 
 
+def test_finger_entries_start_at_their_own_log_std():
+    from dexfuture.spec.layout import ACTION, HAND_ACTION_DIM
+
+    policy = make_policy(PolicyConfig(arch="mlp", init_log_std=-3.0, init_log_std_fingers=-4.5))
+    log_std = policy.log_std.detach().numpy().reshape(2, HAND_ACTION_DIM)
+    joints, wrist = ACTION.index("joints"), slice(0, ACTION.index("joints").start)
+    assert np.all(log_std[:, joints] == -4.5) and np.all(log_std[:, wrist] == -3.0)
+    assert joints.stop - joints.start == 22 and wrist.stop == 6
+
+
 def test_normalizer_matches_numpy():
     from dexfuture.models.normalizer import RunningNorm
 

@@ -197,13 +197,16 @@ def train_policy(cfg: TrainPolicyCommand) -> list[dict]:
         horizon=cfg.horizon, num_envs=cfg.num_envs, seed=cfg.seed, checkpoint_every=cfg.checkpoint_every,
         ppo=PPOHyperParams(minibatch=cfg.minibatch, epochs=cfg.epochs, lr=cfg.lr, kl_target=cfg.kl_target,
                            max_log_std=cfg.max_log_std, precision=cfg.precision),
+        anneal=_anneal(cfg),
         env={"wrist_action": cfg.wrist_action, "action_base": cfg.action_base, "thresholds": cfg.thresholds,
              "first_frame_start": cfg.first_frame_start, "task_sampling": cfg.task_sampling,
              "judge_timing": cfg.judge_timing, "backend": cfg.backend,
              **({"reward": reward} if (reward := _reward_options(cfg)) else {}),
              **({} if cfg.train_contact_margin is None else {"train_contact_margin_m": cfg.train_contact_margin})},
         torch_threads=cfg.torch_threads, retain_memory=cfg.retain_memory,
-        policy={"critic": cfg.critic, **({} if cfg.init_log_std is None else {"init_log_std": cfg.init_log_std})},
+        policy={"critic": cfg.critic, **{k: v for k, v in (("init_log_std", cfg.init_log_std),
+                                                             ("init_log_std_fingers", cfg.init_log_std_fingers))
+                                           if v is not None}},
         target_options={"refresh_stride": cfg.refresh_stride} if cfg.target == "demo_reanchored" else {} if cfg.target
         != "predicted" else {
             "predictors": list(cfg.predictors), "role": cfg.predictor_role, "observations": cfg.predictor_inputs,
@@ -220,6 +223,27 @@ def train_policy(cfg: TrainPolicyCommand) -> list[dict]:
     latest = (Path(cfg.out) / "latest").read_text().strip()
     print(f"checkpoints in {cfg.out}/checkpoints (latest: {latest})")
     return rows
+
+
+def _anneal(cfg):
+    """``--anneal START,END`` with its final values → the run's ``schedule.Anneal`` (one-line errors)."""
+    from dexfuture.train.ppo.schedule import Anneal
+
+    finals = {"final_max_log_std": cfg.final_max_log_std, "final_contact_margin_m": cfg.final_train_contact_margin}
+    if not cfg.anneal:
+        if any(v is not None for v in finals.values()):
+            raise ValueError("--final-max-log-std / --final-train-contact-margin need --anneal START,END")
+        return Anneal()
+    try:
+        start, end = (int(x) for x in cfg.anneal)
+    except ValueError:
+        raise ValueError(f"--anneal: expected START,END (two iteration counts), got {','.join(cfg.anneal)}") from None
+    if all(v is None for v in finals.values()):
+        raise ValueError("--anneal: give --final-max-log-std and/or --final-train-contact-margin")
+    try:
+        return Anneal(start, end, **finals)
+    except ValueError as e:
+        raise ValueError(f"--anneal: {e.args[0]}") from None
 
 
 def _reward_options(cfg: TrainPolicyCommand) -> dict:

@@ -225,6 +225,18 @@ class TrainPolicyCommand(Command):
     init_log_std: float | None = arg(
         None, help="initial log std of the Gaussian policy, in action units (default: PolicyConfig's, -2)"
     )
+    anneal: tuple[str, ...] = arg(
+        (), help="START,END: iterations over which --final-max-log-std and --final-train-contact-margin are reached "
+        "(linearly, from the run's initial values)", parse=comma_list)
+    final_max_log_std: float | None = arg(
+        None, help="with --anneal: the ceiling on the policy's log std at END (it starts at the largest initial "
+        "log std or --max-log-std): late iterations explore close to the deterministic policy the test runs")
+    final_train_contact_margin: float | None = arg(
+        None, help="m, with --anneal: the training missing-contact margin at END (it starts at "
+        "--train-contact-margin's), e.g. 0.03 → 0.01", at_least=0.0)
+    init_log_std_fingers: float | None = arg(
+        None, help="initial log std of the finger-joint action entries (default: --init-log-std's); the suite's "
+        "grasps break under far less finger noise than wrist noise")
     critic: Literal["mlp", "token"] = arg(
         "mlp", help="per-link transformer's critic: its own MLP over the observation, or a value head on the "
         "policy token's output (DESIGN §7; shares the trunk)")

@@ -15,7 +15,7 @@ import torch
 from torch import nn
 
 from dexfuture.models.normalizer import RunningNorm
-from dexfuture.spec.layout import ACTION_DIM, OBS_DIMS
+from dexfuture.spec.layout import ACTION, ACTION_DIM, HAND_ACTION_DIM, NUM_HANDS, OBS_DIMS
 
 PRECISIONS = {"fp32": torch.float32, "bf16": torch.bfloat16}  # compute precision of a forward pass
 
@@ -26,6 +26,9 @@ class PolicyConfig:
     obs_dims: dict = field(default_factory=lambda: dict(OBS_DIMS))
     action_dim: int = ACTION_DIM
     init_log_std: float = -2.0  # std 0.135 of the action scale (A/B in docs/policies.md: -1 hurt)
+    # initial log std of the finger-joint entries (ACTION's "joints"), None = init_log_std: the grasps of the
+    # suite break under far less finger noise than wrist noise (docs/suite.md, benchmarks/action_noise.py)
+    init_log_std_fingers: float | None = None
     # per-link transformer (DESIGN §7)
     d_model: int = 64
     num_layers: int = 4
@@ -41,6 +44,17 @@ class PolicyConfig:
     value_hidden: tuple = (256, 128)
 
 
+def initial_log_std(config: PolicyConfig) -> torch.Tensor:
+    """``(action_dim,)`` fp32: ``init_log_std``, with the finger-joint entries at ``init_log_std_fingers``."""
+    log_std = torch.full((config.action_dim,), float(config.init_log_std))
+    if config.init_log_std_fingers is not None:
+        if config.action_dim != ACTION_DIM:
+            raise ValueError(f"init_log_std_fingers needs the {ACTION_DIM}-D action layout, got {config.action_dim}")
+        joints = ACTION.index("joints")
+        log_std.view(NUM_HANDS, HAND_ACTION_DIM)[:, joints] = float(config.init_log_std_fingers)
+    return log_std
+
+
 class ActorCritic(nn.Module, abc.ABC):
     """Subclasses implement :meth:`trunk` (normalised obs → action mean, value)."""
 
@@ -48,7 +62,7 @@ class ActorCritic(nn.Module, abc.ABC):
         super().__init__()
         self.config = config
         self.norms = nn.ModuleDict({k: RunningNorm(v) for k, v in config.obs_dims.items()})
-        self.log_std = nn.Parameter(torch.full((config.action_dim,), float(config.init_log_std)))
+        self.log_std = nn.Parameter(initial_log_std(config))
 
     @abc.abstractmethod
     def trunk(self, obs: dict[str, torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor]:

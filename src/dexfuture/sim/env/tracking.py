@@ -127,6 +127,18 @@ class TrackingEnv:
                                                self._pads.get(episode))  # fmt: skip
         return self._scene_cache[episode]
 
+    def set_train_contact_margin(self, margin_m: float) -> None:
+        """Move the missing-contact rule's margin (m) of a training env, from the next step on (a curriculum;
+        :mod:`dexfuture.train.ppo.schedule`). Test thresholds are the suite's and refuse to move."""
+        if self.config.thresholds != "train":
+            raise ValueError("set_train_contact_margin: this env judges with the test thresholds, which are fixed")
+        if not margin_m >= 0.0:
+            raise ValueError(f"set_train_contact_margin: margin must be ≥ 0 m, got {margin_m}")
+        self.thresholds = replace(self.thresholds, contact_lost_m=float(margin_m))
+        for judge in (self.metrics, self._clock_metrics):
+            if judge is not None:
+                judge.thresholds = self.thresholds
+
     def episode_lengths(self) -> np.ndarray:
         """``(N,)`` frames of each env's reference episode."""
         return self.bank.lengths[self.episode_of_env]

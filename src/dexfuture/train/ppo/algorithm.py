@@ -8,7 +8,7 @@ normalisers, Gaussian head, losses, grad clipping and Adam stay fp32; see
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import torch
 from torch import nn
@@ -58,6 +58,11 @@ class PPO:
         if self.hp.max_log_std is not None:
             with torch.no_grad():
                 self.policy.log_std.clamp_(max=self.hp.max_log_std)
+
+    def set_max_log_std(self, value: float | None) -> None:
+        """Move the log-std ceiling (a schedule) and apply it now."""
+        self.hp = replace(self.hp, max_log_std=value)
+        self._cap_log_std()
 
     def state_dict(self) -> dict:
         return {"optimizer": self.optimizer.state_dict(), "value_norm": self.value_norm.state_dict(), "lr": self.lr}

@@ -51,6 +51,7 @@ from dexfuture.train.logging import RunLogger, commit_checkpoint, git_commit, tr
 from dexfuture.train.memory import retain_freed_memory
 from dexfuture.train.ppo.algorithm import PPO, PPOHyperParams
 from dexfuture.train.ppo.gae import compute_gae
+from dexfuture.train.ppo.schedule import Anneal
 from dexfuture.train.ppo.targets import make_training_source
 
 log = logging.getLogger(__name__)
@@ -75,6 +76,7 @@ class TrainConfig:
     checkpoint_every: int = 10
     random_start: bool = True
     ppo: PPOHyperParams = field(default_factory=PPOHyperParams)
+    anneal: Anneal = field(default_factory=Anneal)  # log-std ceiling and contact margin over iterations
     policy: dict = field(default_factory=dict)  # PolicyConfig overrides (e.g. ff_dim)
     env: dict = field(default_factory=dict)  # EnvConfig overrides (e.g. wrist_action="pose"; reward={"pace": 1})
     torch_threads: int = 0
@@ -125,6 +127,7 @@ class PPORunner:
                                  f"trains {config.arch}")  # fmt: skip
             self.policy = start.policy
         self.ppo = PPO(self.policy, config.ppo)
+        self._anneal_from = self._anneal_start_values()
         self.iteration = 0
         self.env_steps = 0
         self.obs = None
@@ -250,6 +253,37 @@ class PPORunner:
         if list(last.values()) != lines:
             write_text_atomic(metrics, "".join(last[it] for it in sorted(last)))
 
+    # ---- schedules -----------------------------------------------------------------------------
+    def _anneal_start_values(self) -> dict[str, float]:
+        """Where the annealed knobs start: the log-std ceiling at the run's ``max_log_std`` or the largest
+        initial log std of its policy config (not the live one, so a resume starts from the same value), the
+        contact margin at the env's own."""
+        a = self.config.anneal
+        if not a.active:
+            return {}
+        start = {}
+        if a.final_max_log_std is not None:
+            pc = self.policy.config
+            initial = max(x for x in (pc.init_log_std, pc.init_log_std_fingers) if x is not None)
+            start["max_log_std"] = self.config.ppo.max_log_std if self.config.ppo.max_log_std is not None else initial
+        if a.final_contact_margin_m is not None:
+            if not isinstance(self.env, TrackingEnv) or self.env.config.thresholds != "train":
+                raise ValueError("anneal.final_contact_margin_m needs a tracking env with training thresholds")
+            start["contact_margin_m"] = self.env.thresholds.contact_lost_m
+        return start
+
+    def _apply_anneal(self) -> dict[str, float]:
+        """Set this iteration's log-std ceiling and contact margin → their values (for the log)."""
+        a, now = self.config.anneal, {}
+        if "max_log_std" in self._anneal_from:
+            now["max_log_std"] = a.value(self._anneal_from["max_log_std"], a.final_max_log_std, self.iteration)
+            self.ppo.set_max_log_std(now["max_log_std"])
+        if "contact_margin_m" in self._anneal_from:
+            now["contact_margin_m"] = a.value(self._anneal_from["contact_margin_m"], a.final_contact_margin_m,
+                                              self.iteration)  # fmt: skip
+            self.env.set_train_contact_margin(now["contact_margin_m"])
+        return {f"anneal/{k}": v for k, v in now.items()}
+
     # ---- one iteration -------------------------------------------------------------------------
     def rollout(self) -> tuple[dict, dict]:
         cfg, env = self.config, self.env
@@ -311,7 +345,9 @@ class PPORunner:
         try:
             while self.iteration < total:
                 t0 = time.perf_counter()
+                annealed = self._apply_anneal()
                 batch, stats = self.rollout()
+                stats.update(annealed)
                 t_roll = time.perf_counter() - t0
                 stats.update(self.ppo.update(batch, self.generator))
                 self.iteration += 1
