@@ -101,12 +101,13 @@ def test_train_then_eval_policy_cli(tiny_dataset, tmp_path, capsys):
     argv = ["train", "policy", "--data", str(tiny_dataset), "--arch", "mlp", "--target", "demo", "--out", str(run)]
     argv += ["--iterations", "1", "--num-envs", "2", "--horizon", "8", "--minibatch", "8", "--wrist-action", "pose",
              "--init-log-std", "-2", "--contact-reward", "3", "--task-reward", "2", "--init-log-std-fingers", "-4",
+             "--action-l2", "0.5",
              "--train-contact-margin", "0.03", "--anneal", "0,1", "--final-max-log-std", "-2.5",
              "--final-train-contact-margin", "0.01"]  # fmt: skip
     assert main(argv) == 0
     assert (run / "latest").is_file() and (run / "metrics.jsonl").is_file()
     reward = json.loads((run / "config.json").read_text())["env"]["reward"]
-    assert reward == {"contact_kept": [3.0, 150.0], "task_event": 2.0}
+    assert reward == {"contact_kept": [3.0, 150.0], "task_event": 2.0, "action_l2": 0.5}
     assert {"reward/contact_kept", "reward/task_event"} <= set(json.loads((run / "metrics.jsonl").read_text()))
     policy_cfg = json.loads((run / (run / "latest").read_text().strip() / "policy" / "config.json").read_text())
     assert policy_cfg["init_log_std"] == -2.0 and policy_cfg["init_log_std_fingers"] == -4.0
@@ -203,6 +204,7 @@ FLAGS = {
                           "--judge-timing",  # added with time-aligned judging (issue 14)
                           "--pace-reward",  # session 16
                           "--contact-reward", "--contact-rate", "--task-reward",  # session 20 (issue 12)
+                          "--action-l2",  # session 21
                           "--train-contact-margin",  # session 17
                           "--epochs",
                           "--lr", "--kl-target", "--max-log-std", "--init-log-std",

@@ -253,6 +253,8 @@ def _reward_options(cfg: TrainPolicyCommand) -> dict:
         out["contact_kept"] = (cfg.contact_reward, cfg.contact_rate)
     if cfg.task_reward:
         out["task_event"] = cfg.task_reward
+    if cfg.action_l2 is not None:
+        out["action_l2"] = cfg.action_l2
     return out
 
 

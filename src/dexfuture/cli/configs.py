@@ -212,6 +212,9 @@ class TrainPolicyCommand(Command):
     task_reward: float = arg(0.0, help="reward per step at the demo's task frames for the task's own completion "
                              "condition holding in the simulation (cut, pour, wipe, shear, stir; 0 = off)",
                              at_least=0.0)
+    action_l2: float | None = arg(
+        None, help="β of the −β‖a‖² action penalty (default: RewardConfig's 0.1); on the residual action it pulls the "
+        "policy toward the PD floor wherever the tracking terms do not pay for a correction", at_least=0.0)
     train_contact_margin: float | None = arg(
         None, help="m: in training episodes, a fingertip the demo has touching its entity fails the episode only "
         "when this much further away than the demo's for 3 steps (default: the suite's 0.01; evaluation always "
