@@ -3,6 +3,7 @@
     python benchmarks/action_noise.py --data DEMOS [--tasks cut_bread,shear_paper] [--per-task 24]
                                       [--sigmas 0,0.02,0.05,0.135] [--contact-margins 0.01,0.03]
                                       [--noise-on all,wrist,fingers] [--finger-sigmas 0.01,0.02]
+                                      [--grasp-squeezes 0,0.02]
 
 The zero-residual tracker (the demo target with action 0: the PD floor in the policy's action space) with
 i.i.d. Gaussian noise of std ``sigma`` added to its (56,) action each control step, clipped to [-1, 1], as a
@@ -11,7 +12,8 @@ PPO policy with ``log_std = log(sigma)`` samples its actions in training. Traini
 demo of a task starts at frame 0. ``--noise-on`` picks the action entries the noise is added to (``wrist``:
 each hand's 6 wrist-pose entries; ``fingers``: its 22 joint entries). ``--finger-sigmas`` instead gives the
 finger entries their own stds (each against every ``--sigmas`` value, which then holds for the wrist), as a
-policy trained with ``--init-log-std-fingers`` samples. Per (task, noise, sigma, margin):
+policy trained with ``--init-log-std-fingers`` samples. ``--grasp-squeezes`` (rad) runs each configuration with
+``EnvConfig.grasp_squeeze`` added to every flexion target (0 = the suite's). Per (task, noise, sigma, margin, squeeze):
 survival and success (survival and completion) with Wilson 95 % intervals, the mean steps, and what failed
 the episodes. The shipped recipe trains with std 0.135 (``init_log_std -2``) at the suite's 0.01 m margin.
 """
@@ -55,9 +57,9 @@ def noise_std(on: str, sigma: float, finger_sigma: float | None = None) -> np.nd
     return sigma * noise_mask("wrist") + finger_sigma * noise_mask("fingers")
 
 
-def run(episodes, std: np.ndarray, margin: float, seed: int = 0) -> list[dict]:
+def run(episodes, std: np.ndarray, margin: float, seed: int = 0, squeeze: float = 0.0) -> list[dict]:
     n = len(episodes)
-    cfg = EnvConfig(num_envs=n, thresholds="train", train_contact_margin_m=margin, seed=seed)
+    cfg = EnvConfig(num_envs=n, thresholds="train", train_contact_margin_m=margin, seed=seed, grasp_squeeze=squeeze)
     env = TrackingEnv(episodes, cfg, make_target_source("demo"), completion=TaskCompletion())
     env.reset(np.arange(n))
     rng = np.random.default_rng(seed)
@@ -83,29 +85,32 @@ def main() -> None:
     ap.add_argument("--contact-margins", default="0.01,0.03")
     ap.add_argument("--noise-on", default="all", help="comma-separated: all, wrist, fingers")
     ap.add_argument("--finger-sigmas", default="", help="comma-separated finger stds (then --sigmas is the wrist's)")
+    ap.add_argument("--grasp-squeezes", default="0", help="comma-separated rad added to every flexion target")
     args = ap.parse_args()
     episodes = load_episodes(DemoDataset(args.data))
     tasks = sorted({e.task for e in episodes}) if args.tasks == "all" else args.tasks.split(",")
-    print("| task | noise on | action noise std | contact margin (m) | episodes | survived (%) | success (%) "
-          "| mean steps | failed by |")  # fmt: skip
-    print("|---|---|---:|---:|---:|---:|---:|---:|---|")
+    print("| task | noise on | action noise std | contact margin (m) | grasp squeeze (rad) | episodes | survived (%) "
+          "| success (%) | mean steps | failed by |")  # fmt: skip
+    print("|---|---|---:|---:|---:|---:|---:|---:|---:|---|")
     for task in tasks:
         eps = [e for e in episodes if e.task == task][: args.per_task]
         if not eps:
             raise SystemExit(f"--tasks: no demo of task {task!r} in {args.data}")
         fingers = [float(f) for f in args.finger_sigmas.split(",")] if args.finger_sigmas else [None]
         groups = ["split"] if args.finger_sigmas else args.noise_on.split(",")
-        configs = [(on, float(m), float(s), f) for on in groups for m in args.contact_margins.split(",")
+        margins, squeezes = args.contact_margins.split(","), args.grasp_squeezes.split(",")
+        configs = [(on, float(m), float(s), f, float(q)) for on in groups for m in margins for q in squeezes
                    for s in args.sigmas.split(",") for f in fingers]  # fmt: skip
-        for on, margin, sigma, finger in configs:
-            rows = run(eps, noise_std(on, sigma, finger), margin)
+        for on, margin, sigma, finger, squeeze in configs:
+            rows = run(eps, noise_std(on, sigma, finger), margin, squeeze=squeeze)
             k = len(rows)
             surv, succ = sum(r["survived"] for r in rows), sum(r["success"] for r in rows)
             (s_lo, s_hi), (c_lo, c_hi) = wilson_interval(surv, k), wilson_interval(succ, k)
             why = collections.Counter(r["failed_by"] for r in rows if r["failed_by"])
             label = f"{sigma:g}" if finger is None else f"{sigma:g} wrist, {finger:g} fingers"
-            print(f"| {task} | {on} | {label} | {margin:g} | {k} | {100 * surv / k:.0f} [{100 * s_lo:.0f}, "
-                  f"{100 * s_hi:.0f}] | {100 * succ / k:.0f} [{100 * c_lo:.0f}, {100 * c_hi:.0f}] | "
+            print(f"| {task} | {on} | {label} | {margin:g} | {squeeze:g} | {k} | "
+                  f"{100 * surv / k:.0f} [{100 * s_lo:.0f}, {100 * s_hi:.0f}] | "
+                  f"{100 * succ / k:.0f} [{100 * c_lo:.0f}, {100 * c_hi:.0f}] | "
                   f"{np.mean([r['steps'] for r in rows]):.0f} | {dict(why) or '–'} |", flush=True)  # fmt: skip
 
 

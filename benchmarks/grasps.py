@@ -3,6 +3,7 @@ floor and under learned policies.
 
     python benchmarks/grasps.py [--tasks all] [--per-task 8] [--seed 5000] [--starts 4] [--no-floor]
         [--data DIR [--split heldout]] [--policy SPEC[,SPEC...]]... [--num-envs 16] [--threads 1] [--json OUT]
+        [--grasp-squeeze RAD]
 
 Demos are generated like ``dexfuture demos generate --seed SEED --per-task N`` (demo i of a task has
 seed SEED + i), or, with ``--data``, are a dataset's episodes: the first ``--per-task`` (0 = all) of each
@@ -60,7 +61,7 @@ from dexfuture.models.checkpoint import PolicyCheckpoint, load_checkpoint
 from dexfuture.sim.contacts import ContactReader
 from dexfuture.sim.env import EnvConfig, EpisodeData
 from dexfuture.sim.hands.mano import DOF_NAMES
-from dexfuture.sim.physics import settle_reference_frame, squeezed_fingers
+from dexfuture.sim.physics import GRASP_SQUEEZE, settle_reference_frame, squeezed_fingers
 from dexfuture.sim.scene import HAND_ENTITY_SLOT, Scene
 
 SLIP_M = 0.01  # a held mug that moves this far in its wrist frame has slipped
@@ -161,10 +162,10 @@ class Samples:
                 self.grip_ratio.append(float(ratio[h]))
 
 
-def settled_contacts(scene, reader: ContactReader, frames, t: int):
+def settled_contacts(scene, reader: ContactReader, frames, t: int, squeeze: float = GRASP_SQUEEZE):
     """Contacts of reference frame ``t`` after the reset's grasp settling, read at rest."""
     data = mujoco.MjData(scene.model)
-    targets = squeezed_fingers(scene, frames["joint_pos"][t])
+    targets = squeezed_fingers(scene, frames["joint_pos"][t], squeeze)
     settle_reference_frame(scene, data, frames, t, targets)
     data.ctrl[scene.actuator_ids.reshape(-1)] = targets.reshape(-1)
     mujoco.mj_forward(scene.model, data)
@@ -182,15 +183,17 @@ def ref_in_wrist(frames, t: int, hand: int, slot: int) -> np.ndarray:
     return quat_rotate(quat_conj(wq), frames["entity_pos"][t, slot] - frames["wrist_pos"][t, hand])
 
 
-def run_episode(demo: Demo, starts: int, floor: bool, reset: Samples, rolled: Samples) -> dict:
-    """Reset samples of ``demo`` (and, with ``floor``, the floor's samples and its script-fault measures)."""
+def run_episode(demo: Demo, starts: int, floor: bool, reset: Samples, rolled: Samples,
+                squeeze: float = GRASP_SQUEEZE) -> dict:
+    """Reset samples of ``demo`` (and, with ``floor``, the floor's samples and its script-fault measures), the
+    reference's flexion targets closed by ``squeeze`` rad."""
     task, seed, scene, frames = demo.task, demo.seed, demo.scene, demo.episode.frames
     held = demo.held if demo.held is not None else np.zeros((demo.episode.length, 2), bool)
     reader = ContactReader(scene)
     rng = np.random.default_rng(seed if seed >= 0 else demo.episode.index)
     t_len = demo.episode.length
     for t in [0, *rng.integers(1, t_len - 1, starts)]:
-        reset.add(settled_contacts(scene, reader, frames, int(t)), held[t])
+        reset.add(settled_contacts(scene, reader, frames, int(t), squeeze), held[t])
     out = {"task": task, "seed": seed, "episode": demo.episode.index, "held_known": demo.held is not None}
     if not floor:
         return out
@@ -214,7 +217,7 @@ def run_episode(demo: Demo, starts: int, floor: bool, reset: Samples, rolled: Sa
             drift = np.linalg.norm(in_wrist(data, scene, 0, HAND_ENTITY_SLOT[0]) - ref_in_wrist(frames, t, 0, 0))
             log["mug_drift"] = max(log["mug_drift"], float(drift))
 
-    row = replay_pd(frames, demo.episode.meta, FloorConfig(), observe=observe)
+    row = replay_pd(frames, demo.episode.meta, FloorConfig(grasp_squeeze=squeeze), observe=observe)
     release = phase == PHASES.index("release")
     left_speed = np.abs(frames["joint_vel"][release, 1]).max() if release.any() else 0.0
     held_until = int(np.flatnonzero(held[:, 0]).max()) if held[:, 0].any() else 0
@@ -363,6 +366,8 @@ def main() -> None:
     p.add_argument("--data", default=None, help="measure on this dataset's episodes instead of generating demos")
     p.add_argument("--split", choices=("train", "heldout", "all"), default="heldout", help="with --data: which demos")
     p.add_argument("--starts", type=int, default=4, help="random start frames per demo (besides frame 0)")
+    p.add_argument("--grasp-squeeze", type=float, default=GRASP_SQUEEZE,
+                   help="rad added to every flexion target at reset and in the floor (policies: their own)")
     p.add_argument("--no-floor", action="store_true", help="skip the PD floor (reset and policies still measured)")
     p.add_argument(
         "--policy",
@@ -402,7 +407,7 @@ def main() -> None:
     reset = {task: Samples() for task in dict.fromkeys(d.task for d in demos)}
     rolled = {task: Samples() for task in reset}
     episodes = [
-        run_episode(d, args.starts, not args.no_floor, reset[d.task], rolled[d.task])
+        run_episode(d, args.starts, not args.no_floor, reset[d.task], rolled[d.task], args.grasp_squeeze)
         for d in tqdm(demos, desc="reset + floor" if not args.no_floor else "reset", unit="demo")
     ]
     policies = {}

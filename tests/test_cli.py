@@ -54,6 +54,12 @@ def test_sheet_video_floor(tiny_dataset, tmp_path, capsys):
     assert main(["floor", "--data", str(tiny_dataset), "--split", "all", "--csv", str(tmp_path / "f.csv")]) == 0
     out = capsys.readouterr().out
     assert "| cut_bread | 2 |" in out and (tmp_path / "f.csv").exists()
+    # the floor with its flexion targets closed by 0.05 rad: labelled, and a different replay
+    squeezed = ["floor", "--data", str(tiny_dataset), "--split", "all", "--grasp-squeeze", "0.05"]
+    assert main([*squeezed, "--csv", str(tmp_path / "g.csv")]) == 0
+    assert "PD floor, grasp squeeze 0.05 rad" in capsys.readouterr().out
+    plain, tight = ((tmp_path / f).read_text().splitlines() for f in ("f.csv", "g.csv"))
+    assert plain[0] == tight[0] and plain[1:] != tight[1:]
 
 
 def test_train_and_eval_on_the_warp_backend(tiny_dataset, tmp_path, capsys):
@@ -101,7 +107,7 @@ def test_train_then_eval_policy_cli(tiny_dataset, tmp_path, capsys):
     argv = ["train", "policy", "--data", str(tiny_dataset), "--arch", "mlp", "--target", "demo", "--out", str(run)]
     argv += ["--iterations", "1", "--num-envs", "2", "--horizon", "8", "--minibatch", "8", "--wrist-action", "pose",
              "--init-log-std", "-2", "--contact-reward", "3", "--task-reward", "2", "--init-log-std-fingers", "-4",
-             "--action-l2", "0.5",
+             "--action-l2", "0.5", "--grasp-squeeze", "0.01",
              "--train-contact-margin", "0.03", "--anneal", "0,1", "--final-max-log-std", "-2.5",
              "--final-train-contact-margin", "0.01"]  # fmt: skip
     assert main(argv) == 0
@@ -111,6 +117,8 @@ def test_train_then_eval_policy_cli(tiny_dataset, tmp_path, capsys):
     assert {"reward/contact_kept", "reward/task_event"} <= set(json.loads((run / "metrics.jsonl").read_text()))
     policy_cfg = json.loads((run / (run / "latest").read_text().strip() / "policy" / "config.json").read_text())
     assert policy_cfg["init_log_std"] == -2.0 and policy_cfg["init_log_std_fingers"] == -4.0
+    tracking = json.loads((run / (run / "latest").read_text().strip() / "policy" / "tracking.json").read_text())
+    assert tracking["env"]["grasp_squeeze"] == 0.01  # evaluation drives with the squeeze it trained with
     anneal = json.loads((run / "config.json").read_text())["anneal"]
     assert anneal == {"start": 0, "end": 1, "final_max_log_std": -2.5, "final_contact_margin_m": 0.01}
     first = json.loads((run / "metrics.jsonl").read_text().splitlines()[0])
@@ -197,14 +205,15 @@ FLAGS = {
     ("demos", "sheet"): ["--data", "--out"],
     ("demos", "check"): ["--tasks", "--seeds"],
     ("floor",): ["--data", "--split", "--max-episodes-per-task", "--csv", "--markdown",
-                 "--min-episodes-per-task"],  # the last added with the evaluation protocol (issue 12)
+                 "--min-episodes-per-task",  # added with the evaluation protocol (issue 12)
+                 "--grasp-squeeze"],  # session 21
     ("train", "policy"): ["--data", "--target", "--arch", "--tasks", "--out", "--iterations", "--num-envs",
                           "--horizon", "--minibatch", "--seed", "--checkpoint-every", "--no-resume", "--wrist-action",
                           "--action-base", "--thresholds", "--first-frame-start", "--task-sampling",
                           "--judge-timing",  # added with time-aligned judging (issue 14)
                           "--pace-reward",  # session 16
                           "--contact-reward", "--contact-rate", "--task-reward",  # session 20 (issue 12)
-                          "--action-l2",  # session 21
+                          "--grasp-squeeze", "--action-l2",  # session 21
                           "--train-contact-margin",  # session 17
                           "--epochs",
                           "--lr", "--kl-target", "--max-log-std", "--init-log-std",
@@ -233,7 +242,8 @@ FLAGS = {
                          "--min-episodes-per-task", "--allow-train-seeds",  # these two: evaluation protocol
                          "--backend"],  # issue 17
     ("eval", "compare"): ["--data", "--policies", "--split", "--episodes", "--out", "--markdown", "--no-video",
-                          "--min-episodes-per-task", "--allow-train-seeds"],  # the last two: evaluation protocol
+                          "--min-episodes-per-task", "--allow-train-seeds",  # these two: evaluation protocol
+                          "--floor-grasp-squeeze"],  # session 21
     ("eval", "table1"): ["--data", "--predictors", "--mlp", "--linktf", "--linktf-none", "--dexfuture", "--roles",
                          "--split", "--episodes", "--refresh-stride", "--predictor-inputs", "--out", "--video",
                          "--timing", "--async-predictor", "--forecast-delay", "--min-episodes-per-task",
@@ -449,3 +459,12 @@ def test_run_calls_each_step_with_its_config(tmp_path, monkeypatch):
     calls.clear()
     run_main_job(RunCommand(out=tmp_path, eval_per_task=0))
     assert [name for name, _ in calls] == ["generate", "sheet", "video", "floor"]
+
+
+def test_grasp_squeeze_flags_default_to_the_suites():
+    from dexfuture.cli import configs
+    from dexfuture.sim.physics import GRASP_SQUEEZE
+
+    for cls, name in ((configs.FloorCommand, "grasp_squeeze"), (configs.TrainPolicyCommand, "grasp_squeeze"),
+                      (configs.EvalCompareCommand, "floor_grasp_squeeze")):  # fmt: skip
+        assert cls.__dataclass_fields__[name].default == GRASP_SQUEEZE

@@ -168,10 +168,12 @@ def floor(cfg: FloorCommand) -> list[dict]:
     indices = _chosen_episodes(cfg.data, ds, cfg.split, cfg.max_episodes_per_task)
     fields = [f for f in ds.frame_fields if f != "rgb"]
     rows = [  # ``episode``: the dataset index, by which the floor pairs with policies on the same episodes
-        dict(replay_pd(ds.episode(i, fields=fields), ds.episodes[i], FloorConfig()), episode=i)
+        dict(replay_pd(ds.episode(i, fields=fields), ds.episodes[i], FloorConfig(grasp_squeeze=cfg.grasp_squeeze)),
+             episode=i)
         for i in tqdm(indices, desc="floor", unit="ep")
     ]
-    table = per_task_markdown(rows, notes=["PD floor", *_protocol_notes(cfg, ds, indices)])
+    label = "PD floor" + (f", grasp squeeze {cfg.grasp_squeeze:g} rad" if cfg.grasp_squeeze else "")
+    table = per_task_markdown(rows, notes=[label, *_protocol_notes(cfg, ds, indices)])
     print(table)
     if cfg.csv:
         write_rows_csv(rows, cfg.csv)
@@ -200,7 +202,7 @@ def train_policy(cfg: TrainPolicyCommand) -> list[dict]:
         anneal=_anneal(cfg),
         env={"wrist_action": cfg.wrist_action, "action_base": cfg.action_base, "thresholds": cfg.thresholds,
              "first_frame_start": cfg.first_frame_start, "task_sampling": cfg.task_sampling,
-             "judge_timing": cfg.judge_timing, "backend": cfg.backend,
+             "judge_timing": cfg.judge_timing, "backend": cfg.backend, "grasp_squeeze": cfg.grasp_squeeze,
              **({"reward": reward} if (reward := _reward_options(cfg)) else {}),
              **({} if cfg.train_contact_margin is None else {"train_contact_margin_m": cfg.train_contact_margin})},
         torch_threads=cfg.torch_threads, retain_memory=cfg.retain_memory,
@@ -582,7 +584,8 @@ def eval_compare(cfg: EvalCompareCommand) -> dict[str, list[dict]]:
     checkpoints = {spec: _load_policy_for_eval(spec)[0] for spec in cfg.policies}
     notes = [*_protocol_notes(cfg, ds, indices), *_train_seed_notes(checkpoints, ds, indices, cfg.allow_train_seeds)]
     shared = dict(data=cfg.data, split=cfg.split, min_episodes_per_task=cfg.min_episodes_per_task)
-    results = {BASELINE: floor(FloorCommand(**shared, max_episodes_per_task=cfg.episodes))}
+    results = {BASELINE: floor(FloorCommand(**shared, max_episodes_per_task=cfg.episodes,
+                                            grasp_squeeze=cfg.floor_grasp_squeeze))}
     for spec in cfg.policies:
         name = _policy_label(spec, taken=results)
         results[name] = eval_policy(EvalPolicyCommand(

@@ -162,6 +162,9 @@ class FloorCommand(Command):
     csv: Path | None = arg(None, help="write per-episode rows here")
     markdown: Path | None = arg(None, help="write the per-task table here")
     min_episodes_per_task: int = _min_episodes()
+    grasp_squeeze: float = arg(
+        0.0, help="rad added to every flexion target of the reference when it is driven (the floor's and the "
+        "policy's action base; 0 = the suite's: the demos' grip targets as recorded)", at_least=0.0)
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -212,6 +215,9 @@ class TrainPolicyCommand(Command):
     task_reward: float = arg(0.0, help="reward per step at the demo's task frames for the task's own completion "
                              "condition holding in the simulation (cut, pour, wipe, shear, stir; 0 = off)",
                              at_least=0.0)
+    grasp_squeeze: float = arg(
+        0.0, help="rad added to every flexion target of the reference when it is driven (the floor's and the "
+        "policy's action base; 0 = the suite's: the demos' grip targets as recorded)", at_least=0.0)
     action_l2: float | None = arg(
         None, help="β of the −β‖a‖² action penalty (default: RewardConfig's 0.1); on the residual action it pulls the "
         "policy toward the PD floor wherever the tracking terms do not pay for a correction", at_least=0.0)
@@ -424,6 +430,9 @@ class EvalCompareCommand(Command):
     no_video: bool = arg(False, help="with --out: write the CSVs only")
     min_episodes_per_task: int = _min_episodes()
     allow_train_seeds: bool = _allow_train_seeds()
+    floor_grasp_squeeze: float = arg(
+        0.0, help="the PD floor row's --grasp-squeeze (rad; each policy drives with the one it trained with)",
+        at_least=0.0)
 
     def __post_init__(self) -> None:
         super().__post_init__()
