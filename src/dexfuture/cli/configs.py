@@ -74,6 +74,13 @@ class Command:
 _TASKS_HELP = "comma-separated task names, or 'all' (see `dexfuture tasks`)"
 
 
+def _grasp_squeeze(whose: str = "") -> Any:
+    what = ("rad added to every flexion target of the reference when it is driven (the floor's and the policy's "
+            "action base; 0 = the suite's: the demos' grip targets as recorded)")
+    # default = sim.physics.GRASP_SQUEEZE (a test keeps them equal; this module imports nothing)
+    return arg(0.0, at_least=0.0, help=f"{what}; {whose}" if whose else what)
+
+
 def _min_episodes() -> Any:
     return arg(PROTOCOL_EPISODES_PER_TASK, at_least=1,
                help="episodes per task the protocol scores: a task with fewer gets a WARNING line in the table "
@@ -162,9 +169,7 @@ class FloorCommand(Command):
     csv: Path | None = arg(None, help="write per-episode rows here")
     markdown: Path | None = arg(None, help="write the per-task table here")
     min_episodes_per_task: int = _min_episodes()
-    grasp_squeeze: float = arg(
-        0.0, help="rad added to every flexion target of the reference when it is driven (the floor's and the "
-        "policy's action base; 0 = the suite's: the demos' grip targets as recorded)", at_least=0.0)
+    grasp_squeeze: float = _grasp_squeeze()
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -215,9 +220,7 @@ class TrainPolicyCommand(Command):
     task_reward: float = arg(0.0, help="reward per step at the demo's task frames for the task's own completion "
                              "condition holding in the simulation (cut, pour, wipe, shear, stir; 0 = off)",
                              at_least=0.0)
-    grasp_squeeze: float = arg(
-        0.0, help="rad added to every flexion target of the reference when it is driven (the floor's and the "
-        "policy's action base; 0 = the suite's: the demos' grip targets as recorded)", at_least=0.0)
+    grasp_squeeze: float = _grasp_squeeze()
     action_l2: float | None = arg(
         None, help="β of the −β‖a‖² action penalty (default: RewardConfig's 0.1); on the residual action it pulls the "
         "policy toward the PD floor wherever the tracking terms do not pay for a correction", at_least=0.0)
@@ -430,9 +433,7 @@ class EvalCompareCommand(Command):
     no_video: bool = arg(False, help="with --out: write the CSVs only")
     min_episodes_per_task: int = _min_episodes()
     allow_train_seeds: bool = _allow_train_seeds()
-    floor_grasp_squeeze: float = arg(
-        0.0, help="the PD floor row's --grasp-squeeze (rad; each policy drives with the one it trained with)",
-        at_least=0.0)
+    floor_grasp_squeeze: float = _grasp_squeeze("the PD floor row's; each policy drives with the one it trained with")
 
     def __post_init__(self) -> None:
         super().__post_init__()
