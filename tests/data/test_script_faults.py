@@ -100,3 +100,68 @@ def test_cut_apple_stays_under_the_fingertip_claw(seed):
     row, _ = _floor("cut_apple", seed, observe)
     assert row["success"] and row["completed"], row
     assert max(off) < 0.005, max(off)
+
+
+def _tool_drift_in_wrist_mm(task: str, seed: int) -> tuple[dict, float]:
+    """(floor row, largest distance (mm) of the right hand's tool from its reference position in the wrist
+    frame while the demo holds it)."""
+    drift = {"max": 0.0}
+
+    def observe(t, scene, demo, frames, data):
+        if not demo.attached[t, 0]:
+            return
+        wq = wxyz_to_xyzw(data.xquat[scene.wrist_body_ids[0]])
+        sim = quat_rotate(quat_conj(wq), data.xpos[scene.entity_body_ids[0]] - data.xpos[scene.wrist_body_ids[0]])
+        ref_q = frames["wrist_quat"][t, 0]
+        ref = quat_rotate(quat_conj(ref_q), frames["entity_pos"][t, 0] - frames["wrist_pos"][t, 0])
+        drift["max"] = max(drift["max"], float(np.linalg.norm(sim - ref)))
+
+    row, _ = _floor(task, seed, observe)
+    return row, 1000.0 * drift["max"]
+
+
+@pytest.mark.parametrize(("task", "seed"), [("wipe_board_big", 0), ("wipe_board_small", 1), ("stir_bowl", 1)])
+def test_used_tools_stay_in_their_squeezed_grip(task, seed):
+    """The brush and the spoon, gripped past their planned press (``BRUSH_GRIP_SQUEEZE``,
+    ``SPOON_GRIP_SQUEEZE``), stay within 10 mm of their place in the right hand through the PD floor's
+    whole episode (measured 6.3, 5.0, 5.4 mm). Gripped by their weight alone they slipped out while wiping
+    or stirring: 29.5, 47.3 and 25.3 mm, and the episode failed (seeds 0–3: 1 / 4, 0 / 4 and 3 / 4
+    survived, against 4 / 4, 3 / 4 and 4 / 4 squeezed)."""
+    row, drift_mm = _tool_drift_in_wrist_mm(task, seed)
+    assert row["survived"] and drift_mm < 10.0, (row["failed_at"], drift_mm)
+
+
+@pytest.mark.parametrize(
+    ("task", "module", "name"),
+    [("wipe_board_big", "wipe", "BRUSH_GRIP_SQUEEZE"), ("stir_bowl", "stir", "SPOON_GRIP_SQUEEZE")],
+)  # fmt: skip
+def test_a_grip_squeeze_closes_only_the_holding_hands_flexion_joints(task, module, name, monkeypatch):
+    """The squeezed demo differs from the unsqueezed one (same seed) only in the right hand's flexion
+    angles (the thumb's only where the grasp says so: the spoon's, not the brush's), by the squeeze while it
+    holds its tool, and records the squeeze. (Not every seed draws the same numbers squeezed: the brush grip
+    of wipe_board_small's seed 0, squeezed, comes nearer the table than the wrapped grasp may, and the
+    script takes its other branch.)"""
+    import importlib
+
+    script = importlib.import_module(f"dexfuture.data.demos.tasks.{module}")
+    amount = getattr(script, name)
+    assert amount > 0.0
+    scene, squeezed = make_demo(task, 0, scene_config(64))
+    hand = scene.hands[0]
+    monkeypatch.setattr(script, name, 0.0)
+    _, plain = make_demo(task, 0, scene_config(64))
+    assert squeezed.params["grasp_press"][0]["squeeze_rad"] == amount
+    assert (
+        plain.params["grasp_press"][0]["squeeze_rad"] == 0.0 and squeezed.params["grasp_press"][1]["squeeze_rad"] == 0
+    )
+    np.testing.assert_array_equal(squeezed.wrist_pos, plain.wrist_pos)
+    np.testing.assert_array_equal(squeezed.joint_pos[:, 1], plain.joint_pos[:, 1])  # the left hand is as it was
+    diff = squeezed.joint_pos[:, 0] - plain.joint_pos[:, 0]
+    thumb = np.char.startswith(np.array(hand.dof_names), "j_thumb")
+    assert squeezed.params["grasp_press"][0]["squeeze_thumb"] == (task == "stir_bowl")
+    flex = np.asarray(hand.flexion_mask, bool) & (~thumb | squeezed.params["grasp_press"][0]["squeeze_thumb"])
+    np.testing.assert_array_equal(diff[:, ~flex], 0.0)
+    held = squeezed.attached[:, 0]
+    unclipped = np.abs(squeezed.joint_pos[held, 0][:, flex] - hand.dof_upper[flex]) > 1e-9
+    np.testing.assert_allclose(diff[held][:, flex][unclipped], amount, atol=1e-9)
+    assert np.abs(diff).max() <= amount + 1e-9

@@ -13,6 +13,9 @@ from dexfuture.sim.physics import settle_reference_frame, squeezed_fingers
 MAX_DEPTH_M = 0.002  # deepest hand–entity penetration allowed after the reset's settling
 MAX_GRIP_N = 30.0  # summed normal force of a hand on its entity
 MAX_GRIP_RATIO = 30.0  # … and that force over the entity's weight
+# a tool gripped for its use (the brush, the spoon: DemoScript.grasp's squeeze) is held against the board's or the
+# bowl's push, not its weight: its grip is bounded in N only (a firm human tool grip, tens of N)
+MAX_USE_GRIP_N = 50.0
 MIN_LIFTED_RATIO = 0.95  # a hand holding its entity off the table presses about its weight or more (a sheet
 # lying on the palm-up fingers, shear_paper, is carried by normal forces of 0.99 × its weight)
 
@@ -56,7 +59,8 @@ def test_reset_grasps_press_on_the_surface(task):
     finger more than 2 mm inside a tool or object (measured: 0.2–1.4 mm, seed 0; with the 0.15 rad
     uniform squeeze and entities pinned during the settling it was 2–8 mm), and each holding hand grips
     with at most 30 N and 30 × its entity's weight, at least once the weight if the entity is off the
-    table (measured 1.2–13 ×; before: up to 55 N, 700 × on the scissors)."""
+    table (measured 1.2–13 ×; before: up to 55 N, 700 × on the scissors). A grip squeezed for its tool's use
+    presses at most 50 N (measured 22–46 N: 31–56 × the weight of a 40–150 g brush or spoon)."""
     scene, demo = make_demo(task, 0, scene_config(64))
     frames, _, _ = record_demo(scene, demo)
     reader = ContactReader(scene)
@@ -68,7 +72,10 @@ def test_reset_grasps_press_on_the_surface(task):
         assert contacts.max_depth_m() <= MAX_DEPTH_M, (task, t, contacts.max_depth_m())
         force, ratio = contacts.own_grip()
         for h in np.flatnonzero(demo.attached[t]):
-            assert force[h] <= MAX_GRIP_N and ratio[h] <= MAX_GRIP_RATIO, (task, t, h, force[h], ratio[h])
+            if demo.params["grasp_press"][h]["squeeze_rad"] > 0.0:
+                assert force[h] <= MAX_USE_GRIP_N, (task, t, h, force[h])
+            else:
+                assert force[h] <= MAX_GRIP_N and ratio[h] <= MAX_GRIP_RATIO, (task, t, h, force[h], ratio[h])
             gap = min(
                 mujoco.mj_geomDistance(scene.model, data, int(g), table, 0.05, np.zeros(6))
                 for g in scene.entity_geoms(h)

@@ -101,7 +101,10 @@ def _predicted(**kwargs) -> TargetSource:
 
 
 _SOURCES: dict[str, Callable[..., TargetSource]] = {
-    "demo": DemoTargets, "none": NoTargets, "predicted": _predicted, "demo_reanchored": ReanchoredDemoTargets,
+    "demo": DemoTargets,
+    "none": NoTargets,
+    "predicted": _predicted,
+    "demo_reanchored": ReanchoredDemoTargets,
 }
 
 

@@ -8,7 +8,7 @@ entity where it was put down. Timeline: grasp → approach → use → retreat �
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import mujoco
 import numpy as np
@@ -85,11 +85,24 @@ class DemoScript:
         return pose
 
     def grasp(
-        self, hand: int, wrist_in_entity: Pose, open_joints: np.ndarray, *, standoff: bool = True, **close_kw
+        self,
+        hand: int,
+        wrist_in_entity: Pose,
+        open_joints: np.ndarray,
+        *,
+        standoff: bool = True,
+        squeeze: float = 0.0,
+        squeeze_thumb: bool = False,
+        **close_kw,
     ) -> HandGrasp:
         """Place hand ``hand``'s wrist at ``wrist_in_entity`` relative to its resting entity and close
         the fingers from ``open_joints`` until they touch it. ``standoff`` first backs the open hand
-        out of any penetration; a grasp that is exact by construction (a pinch) turns it off."""
+        out of any penetration; a grasp that is exact by construction (a pinch) turns it off.
+        ``squeeze`` (rad) closes the four fingers' flexion joints of the holding targets further than the
+        planned press (and the thumb's, with ``squeeze_thumb``): a tool that its use pushes and twists in the
+        hand (a brush dragged over a board, a spoon through a bowl) needs a firmer grip than its weight
+        sizes. A thumb laid along a handle may go into it rather than round it (the brush's: its reference
+        tip 10-12 mm inside the handle at 0.05 rad), so it keeps its press unless asked."""
         slot = HAND_ENTITY_SLOT[hand]
         data = self.posed_data(hand, self.entity_rest[slot].compose(wrist_in_entity), open_joints)
         if standoff:
@@ -98,7 +111,11 @@ class DemoScript:
         press = press_fingers(
             self.scene, data, hand, res.joint_pos, entity_slots=(slot,), supported=self._on_table(data, slot)
         )
-        g = HandGrasp(wrist_in_entity, np.asarray(open_joints, float), res.joint_pos, res, press.joint_pos, press)
+        h = self.scene.hands[hand]
+        fingers = h.flexion_mask * np.array([squeeze_thumb or not n.startswith("j_thumb") for n in h.dof_names])
+        grip = np.clip(press.joint_pos + squeeze * fingers, h.dof_lower, h.dof_upper)
+        press = replace(press, squeeze_rad=float(squeeze), squeeze_thumb=bool(squeeze_thumb))
+        g = HandGrasp(wrist_in_entity, np.asarray(open_joints, float), res.joint_pos, res, grip, press)
         self.grasps[hand] = g
         return g
 
@@ -241,7 +258,8 @@ class DemoScript:
                     h: dict(g.result.contacts) for h, g in enumerate(self.grasps) if g is not None},
                 "grasp_press": {  # the holding press each hand plans: total and unbalanced force, N
                     h: {"planned_n": float(g.press.contact_forces.sum()), "net_n": g.press.net_force_n,
-                        "weight_n": g.press.weight_n, "supported": g.press.supported}
+                        "weight_n": g.press.weight_n, "supported": g.press.supported,
+                        "squeeze_rad": g.press.squeeze_rad, "squeeze_thumb": g.press.squeeze_thumb}
                     for h, g in enumerate(self.grasps) if g is not None},
             },
         )  # fmt: skip

@@ -34,6 +34,10 @@ from dexfuture.geometry.rotations import mat_to_quat, quat_from_two_vectors, qua
 from dexfuture.sim.entities import EntitySpec, Primitive
 
 METAL = (0.80, 0.81, 0.84, 1.0)
+# rad: the spoon grip closes this much past its planned press (DemoScript.grasp), the thumb on the handle's top
+# too: dragged through the bowl, the spoon turns in a grip sized by its weight (floor on 24 validation demos: 14
+# stirred at 0, 16 with the fingers squeezed, 21 with the thumb as well)
+SPOON_GRIP_SQUEEZE = 0.05
 GLAZE = ((0.92, 0.90, 0.85, 1.0), (0.70, 0.30, 0.25, 1.0), (0.30, 0.45, 0.65, 1.0), (0.85, 0.70, 0.30, 1.0))
 
 
@@ -148,7 +152,7 @@ def generate_stir(scene, entities: list[EntitySpec], rng: np.random.Generator, *
         thumb1y=uniform(rng, 0.3, 0.45),
         thumb1z=-0.3,
     )  # thumb laid along the handle's top
-    s.grasp(RIGHT, spoon_rest.inverse().compose(wrist), shape)
+    s.grasp(RIGHT, spoon_rest.inverse().compose(wrist), shape, squeeze=SPOON_GRIP_SQUEEZE, squeeze_thumb=True)
     # the bowl grasp is defined on the +y side of the bowl frame: turn it to the world's left
     to_left = rot([0, 0, 1], -_yaw_of(bowl_rest.quat) + uniform(rng, -0.15, 0.15))
     for attempt in range(4):

@@ -58,6 +58,10 @@ THUMB_ALONG = {"thumb1x": 0.0, "thumb1y": 0.5, "thumb1z": -0.4, "thumb2y": 0.0, 
 # m: the brush grasp's fingers stay this far above the bristle face (the board under it while wiping is
 # pressed 1–2.5 mm into the bristles' plane; a fingertip on that plane was pushed 0.6 rad off by the board)
 BRUSH_FINGER_CLEARANCE = 0.004
+# rad: the brush grip's fingers close this much past their planned press (DemoScript.grasp): dragged over the board,
+# the brush slips and turns in a grip sized by its weight (floor on 24 validation demos each: big 1 and small 0
+# wiped at 0, 19 and 13 at 0.05; the thumb, along the handle, keeps its press)
+BRUSH_GRIP_SQUEEZE = 0.05
 
 
 # ---- entities ---------------------------------------------------------------------------------
@@ -117,14 +121,14 @@ def _brush_grasp(s: DemoScript, brush: EntitySpec, rng: np.random.Generator) -> 
     # against the table stopped them beside the handle where their curl first dips towards it, and the
     # brush, pressed from above with nothing under it, slid out of the hand at the lift). The wrapped
     # grasp is used if it clears the table (and so the board under the bristles) by BRUSH_FINGER_CLEARANCE.
-    g = s.grasp(RIGHT, Pose.of(wrist, q), shape, include_table=False)
+    g = s.grasp(RIGHT, Pose.of(wrist, q), shape, include_table=False, squeeze=BRUSH_GRIP_SQUEEZE)
     data = s.posed_data(RIGHT, s.entity_rest[0].compose(g.wrist_in_entity), g.grip_joints)
     m = s.scene.model
     hand_geoms = np.flatnonzero(np.isin(m.geom_bodyid, s.scene.hand_body_ids[RIGHT]))
     fromto = np.zeros(6)
     clearance = min(mujoco.mj_geomDistance(m, data, int(h), m.geom("table").id, 0.05, fromto) for h in hand_geoms)
     if clearance < BRUSH_FINGER_CLEARANCE:
-        s.grasp(RIGHT, g.wrist_in_entity, shape, standoff=False)
+        s.grasp(RIGHT, g.wrist_in_entity, shape, standoff=False, squeeze=BRUSH_GRIP_SQUEEZE)
 
 
 def _board_press_grasp(s: DemoScript, board_rest: Pose, board: EntitySpec, rng: np.random.Generator) -> None:
