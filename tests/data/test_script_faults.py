@@ -124,7 +124,7 @@ def _tool_drift_in_wrist_mm(task: str, seed: int) -> tuple[dict, float]:
 def test_used_tools_stay_in_their_squeezed_grip(task, seed):
     """The brush and the spoon, gripped past their planned press (``BRUSH_GRIP_SQUEEZE``,
     ``SPOON_GRIP_SQUEEZE``), stay within 10 mm of their place in the right hand through the PD floor's
-    whole episode (measured 6.3, 5.0, 5.4 mm). Gripped by their weight alone they slipped out while wiping
+    whole episode (measured 3.3, 3.5, 5.4 mm). Gripped by their weight alone they slipped out while wiping
     or stirring: 29.5, 47.3 and 25.3 mm, and the episode failed (seeds 0–3: 1 / 4, 0 / 4 and 3 / 4
     survived, against 4 / 4, 3 / 4 and 4 / 4 squeezed)."""
     row, drift_mm = _tool_drift_in_wrist_mm(task, seed)
