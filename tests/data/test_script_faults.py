@@ -67,41 +67,6 @@ def test_wipe_board_small_index_follows_its_reference_while_wiping():
     assert err["use_steps"] > 30 and err["max"] < 0.15, err
 
 
-@pytest.mark.parametrize("seed", [0, 2])
-def test_pour_mug_stays_in_the_hook_grip(seed):
-    """While the demo holds it, the pouring mug stays within 8 mm of its reference pose in the right
-    wrist's frame (measured 4.0 and 3.3 mm)."""
-    drift = {"max": 0.0}
-
-    def observe(t, scene, demo, frames, data):
-        if not demo.attached[t, 0]:
-            return
-        wq = wxyz_to_xyzw(data.xquat[scene.wrist_body_ids[0]])
-        sim = quat_rotate(quat_conj(wq), data.xpos[scene.entity_body_ids[0]] - data.xpos[scene.wrist_body_ids[0]])
-        ref_q = frames["wrist_quat"][t, 0]
-        ref = quat_rotate(quat_conj(ref_q), frames["entity_pos"][t, 0] - frames["wrist_pos"][t, 0])
-        drift["max"] = max(drift["max"], float(np.linalg.norm(sim - ref)))
-
-    row, _ = _floor("pour_mug", seed, observe)
-    assert row["survived"] and drift["max"] < 0.008, (row["failed_at"], drift)
-
-
-@pytest.mark.parametrize("seed", [0, 1])
-def test_cut_apple_stays_under_the_fingertip_claw(seed):
-    """The apple stands on its flat base under the claw's fingertip while the knife saws its top: the PD
-    floor completes the cut with the apple at most 1.6–1.8 mm off its reference (measured). A bare sphere
-    squirted out sideways at ~10 cm/s under the fingertip and the knife; held by the side claw it rolled
-    2.5–4 cm away and the cut was never completed."""
-    off = []
-
-    def observe(t, scene, demo, frames, data):
-        off.append(float(np.linalg.norm(data.xpos[scene.entity_body_ids[1]] - frames["entity_pos"][t, 1])))
-
-    row, _ = _floor("cut_apple", seed, observe)
-    assert row["success"] and row["completed"], row
-    assert max(off) < 0.005, max(off)
-
-
 def _tool_drift_in_wrist_mm(task: str, seed: int) -> tuple[dict, float]:
     """(floor row, largest distance (mm) of the right hand's tool from its reference position in the wrist
     frame while the demo holds it)."""
@@ -118,6 +83,30 @@ def _tool_drift_in_wrist_mm(task: str, seed: int) -> tuple[dict, float]:
 
     row, _ = _floor(task, seed, observe)
     return row, 1000.0 * drift["max"]
+
+
+@pytest.mark.parametrize("seed", [0, 2])
+def test_pour_mug_stays_in_the_hook_grip(seed):
+    """While the demo holds it, the pouring mug stays within 8 mm of its reference pose in the right
+    wrist's frame (measured 4.0 and 3.3 mm)."""
+    row, drift_mm = _tool_drift_in_wrist_mm("pour_mug", seed)
+    assert row["survived"] and drift_mm < 8.0, (row["failed_at"], drift_mm)
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_cut_apple_stays_under_the_fingertip_claw(seed):
+    """The apple stands on its flat base under the claw's fingertip while the knife saws its top: the PD
+    floor completes the cut with the apple at most 1.6–1.8 mm off its reference (measured). A bare sphere
+    squirted out sideways at ~10 cm/s under the fingertip and the knife; held by the side claw it rolled
+    2.5–4 cm away and the cut was never completed."""
+    off = []
+
+    def observe(t, scene, demo, frames, data):
+        off.append(float(np.linalg.norm(data.xpos[scene.entity_body_ids[1]] - frames["entity_pos"][t, 1])))
+
+    row, _ = _floor("cut_apple", seed, observe)
+    assert row["success"] and row["completed"], row
+    assert max(off) < 0.005, max(off)
 
 
 @pytest.mark.parametrize(("task", "seed"), [("wipe_board_big", 0), ("wipe_board_small", 1), ("stir_bowl", 1)])
