@@ -416,9 +416,8 @@ def test_metrics_state_roundtrip_keeps_contact_counts():
     other = EpisodeMetrics(2)
     other.set_state(m.get_state())
     assert np.array_equal(other.lost_frames, m.lost_frames) and other.lost_frames.max() == CONTACT_LOST_FRAMES - 1
-    a, b = (
-        m.update(zero_errors((2,)), tip_dist=_tips(5, 30, n=2)),
-        other.update(zero_errors((2,)), tip_dist=_tips(5, 30, n=2)),
+    a, b = m.update(zero_errors((2,)), tip_dist=_tips(5, 30, n=2)), other.update(
+        zero_errors((2,)), tip_dist=_tips(5, 30, n=2)
     )
     assert np.array_equal(a, b) and a.all()
 

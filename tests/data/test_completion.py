@@ -114,10 +114,10 @@ def test_window_and_tolerance(demos):
     half = task[len(task) // 2]  # the episode ends half-way through the cutting
     assert not _judge(judge, episode, f["entity_pos"][1:half, :2], f["entity_quat"][1:half, :2]).completed
     lag = 3  # the simulation is 3 frames late
-    late = _judge(judge, episode, f["entity_pos"][1:-lag, :2], f["entity_quat"][1:-lag, :2], start=1 + lag)
+    late = _judge(judge, episode, f["entity_pos"][1 : -lag, :2], f["entity_quat"][1 : -lag, :2], start=1 + lag)
     assert late.completed and late.share > 0.95
     strict = TaskCompletion(CompletionRule(tolerance_frames=0))
-    late0 = _judge(strict, episode, f["entity_pos"][1:-lag, :2], f["entity_quat"][1:-lag, :2], start=1 + lag)
+    late0 = _judge(strict, episode, f["entity_pos"][1 : -lag, :2], f["entity_quat"][1 : -lag, :2], start=1 + lag)
     assert late0.share < late.share
     # a window after the last task frame has nothing to judge: completed, share NaN
     tail = _judge(judge, episode, f["entity_pos"][task[-1] + 5 :, :2], f["entity_quat"][task[-1] + 5 :, :2],

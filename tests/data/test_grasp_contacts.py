@@ -19,3 +19,4 @@ def test_every_holding_hand_touches_its_entity(task):
         fingers = contacts.get(hand, contacts.get(str(hand)))
         assert fingers is not None, f"{task}: hand {hand} holds an entity but records no grasp"
         assert any(fingers.values()), f"{task}: hand {hand} holds its entity with no finger touching it: {fingers}"
+

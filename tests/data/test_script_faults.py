@@ -123,7 +123,7 @@ def test_used_tools_stay_in_their_squeezed_grip(task, seed):
 @pytest.mark.parametrize(
     ("task", "module", "name"),
     [("wipe_board_big", "wipe", "BRUSH_GRIP_SQUEEZE"), ("stir_bowl", "stir", "SPOON_GRIP_SQUEEZE")],
-)  # fmt: skip
+)
 def test_a_grip_squeeze_closes_only_the_holding_hands_flexion_joints(task, module, name, monkeypatch):
     """The squeezed demo differs from the unsqueezed one (same seed) only in the right hand's flexion
     angles (the thumb's only where the grasp says so: the spoon's, not the brush's), by the squeeze while it

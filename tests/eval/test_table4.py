@@ -15,19 +15,14 @@ from tests.world_model_fixtures import tiny_demos
 
 def test_rows_follow_the_paper():
     names = [r.name for r in planner_rows((1, 16), (1,))]
-    assert names[:4] == [
-        "DexWM (GT target, Finetune + Horizon 1)",
-        "DexWM (GT target, No-finetune + Horizon 1)",
-        "DexWM (GT target, Finetune + Horizon 16)",
-        "DexWM (GT target, No-finetune + Horizon 16)",
-    ]
+    assert names[:4] == ["DexWM (GT target, Finetune + Horizon 1)", "DexWM (GT target, No-finetune + Horizon 1)",
+                         "DexWM (GT target, Finetune + Horizon 16)", "DexWM (GT target, No-finetune + Horizon 16)"]
     assert names[4:] == ["Simulator CEM (GT target, Horizon 1)", "PD floor, planner's action space (GT target)"]
     assert all("Finetune +" not in n for n in [r.name for r in planner_rows((1,), (), finetuned=False)])
     prior = [r for r in planner_rows((1, 16), (1,), goal_prior=0.1) if r.prior == "goal"]
     assert [(r.name, r.goal_horizon, r.init_std) for r in prior] == [
         ("DexWM (GT target, Finetune + Horizon 1, goal-command prior)", 1, 0.1),
-        ("Simulator CEM (GT target, Horizon 1, goal-command prior)", 1, 0.1),
-    ]
+        ("Simulator CEM (GT target, Horizon 1, goal-command prior)", 1, 0.1)]
 
 
 @pytest.mark.slow
@@ -42,14 +37,9 @@ def test_eval_table4_end_to_end(tmp_path, capsys):
                  "--cem-samples", "6", "--cem-iterations", "1", "--episodes", "1", "--speed-steps", "2",
                  "--min-episodes-per-task", "1", "--out", str(out)]) == 0  # fmt: skip
     table = (out / "table4.md").read_text()
-    for row in (
-        "DexWM (GT target, Finetune + Horizon 1)",
-        "DexWM (GT target, No-finetune + Horizon 1)",
-        "Simulator CEM (GT target, Horizon 1)",
-        "PD floor, planner's action space (GT target)",
-        "DexFuture (Pred target, Horizon 16)",
-        "per-link transformer (demo target)",
-    ):
+    for row in ("DexWM (GT target, Finetune + Horizon 1)", "DexWM (GT target, No-finetune + Horizon 1)",
+                "Simulator CEM (GT target, Horizon 1)", "PD floor, planner's action space (GT target)",
+                "DexFuture (Pred target, Horizon 16)", "per-link transformer (demo target)"):
         assert f"| {row} |" in table
     assert "speed ÷ reference" in table and "6 samples" in table
     with open(out / "summary.csv") as f:

@@ -84,11 +84,8 @@ def build(name: str, vits_folder: Path, precision: str = "fp32") -> FrozenEncode
 
 def test_registry_covers_every_encoder_and_rejects_unknown_names():
     # the package's own encoders (tests may register small fakes of their own beside them)
-    shipped = {
-        name
-        for name, builder in ENCODERS.items()
-        if getattr(builder, "func", builder).__module__.startswith("dexfuture.")
-    }  # partials: their func
+    shipped = {name for name, builder in ENCODERS.items()
+               if getattr(builder, "func", builder).__module__.startswith("dexfuture.")}  # partials: their func
     assert shipped == set(CONTRACT) | set(CONFIG_ONLY)
     with pytest.raises(ValueError) as info:
         make_encoder("resnet50")

@@ -60,7 +60,7 @@ def test_reset_grasps_press_on_the_surface(task):
     uniform squeeze and entities pinned during the settling it was 2–8 mm), and each holding hand grips
     with at most 30 N and 30 × its entity's weight, at least once the weight if the entity is off the
     table (measured 1.2–13 ×; before: up to 55 N, 700 × on the scissors). A grip squeezed for its tool's use
-    presses at most 50 N (measured 22–46 N: 31–56 × the weight of a 40–150 g brush or spoon)."""
+    presses at most 50 N (measured 22–45 N: 31–56 × the weight of a 40–150 g brush or spoon)."""
     scene, demo = make_demo(task, 0, scene_config(64))
     frames, _, _ = record_demo(scene, demo)
     reader = ContactReader(scene)

@@ -329,7 +329,7 @@ def test_success_is_survival_and_the_injected_completion(episodes, verdict):
     assert len(rows) == 1 and rows[0]["survived"] is True
     assert rows[0]["completed"] is verdict and rows[0]["success"] is verdict
     assert rows[0]["completion_share"] == (1.0 if verdict else 0.25)
-    ((episode, frames, pos, quat),) = judge.calls
+    (episode, frames, pos, quat), = judge.calls
     assert episode is episodes[0]
     np.testing.assert_array_equal(frames, np.arange(1, expect_steps + 1))
     assert pos.shape == (expect_steps, 2, 3) and quat.shape == (expect_steps, 2, 4)

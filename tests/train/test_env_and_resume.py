@@ -72,8 +72,7 @@ def test_resume_continues_identically(suite_dataset, tmp_path, arch, precision):
         for key in ("reward/total", "policy_loss", "value_loss", "approx_kl", "lr"):
             assert a[key] == b[key], key
         assert {k: v for k, v in a.items() if k.startswith("task_prob/")} == {
-            k: v for k, v in b.items() if k.startswith("task_prob/")
-        }
+            k: v for k, v in b.items() if k.startswith("task_prob/")}
     assert any(k.startswith("task_prob/") for k in resumed[-1])
     lines = (tmp_path / "b" / "metrics.jsonl").read_text().splitlines()
     assert len(lines) == 4 and "reward/entity_pos" in json.loads(lines[-1])
@@ -89,7 +88,9 @@ def test_max_log_std_lowers_the_noise_of_a_resumed_run(suite_dataset, tmp_path):
     assert float(policy.log_std.detach().max()) <= -3.0
 
 
-def test_anneal_lowers_the_log_std_ceiling_and_tightens_the_contact_margin_and_resumes_exactly(suite_dataset, tmp_path):
+def test_anneal_lowers_the_log_std_ceiling_and_tightens_the_contact_margin_and_resumes_exactly(
+    suite_dataset, tmp_path
+):
     """Iterations 1 → 3: log-std ceiling -2 (the largest initial) → -3, training margin 3 cm → 1 cm; the
     fingers start at their own, lower std; a resume at iteration 2 continues the same schedule."""
     from dexfuture.spec.layout import ACTION, HAND_ACTION_DIM
@@ -162,9 +163,8 @@ def test_failure_weighted_task_sampling_and_frame0_starts(suite_dataset):
 def test_pose_mode_wrist_holds_still(suite_dataset):
     """Base "current": zero action keeps the wrist where it is (the impedance drive is stable)."""
     ds = DemoDataset(suite_dataset)
-    env = TrackingEnv(
-        load_episodes(ds, tasks=["cut_bread"]), EnvConfig(num_envs=1, action_base="current"), make_target_source("demo")
-    )
+    env = TrackingEnv(load_episodes(ds, tasks=["cut_bread"]), EnvConfig(num_envs=1, action_base="current"),
+                      make_target_source("demo"))
     env.reset()
     start = env.live_state().wrist_pos.copy()
     for _ in range(20):
@@ -173,11 +173,8 @@ def test_pose_mode_wrist_holds_still(suite_dataset):
     assert np.all(ang < 2.0), ang
     assert np.abs(env.live_state().wrist_pos - start).max() < 0.01
     with pytest.raises(ValueError, match="wrist_action"):
-        TrackingEnv(
-            load_episodes(ds, tasks=["cut_bread"]),
-            EnvConfig(num_envs=1, wrist_action="joint"),
-            make_target_source("demo"),
-        )
+        TrackingEnv(load_episodes(ds, tasks=["cut_bread"]), EnvConfig(num_envs=1, wrist_action="joint"),
+                    make_target_source("demo"))
     with pytest.raises(ValueError, match="action_base"):
         EnvConfig(action_base="demo")
 

@@ -70,17 +70,8 @@ def test_windows_and_quaternion_continuity(recorded):
 
 def _config(rollouts, out, **kw) -> WorldModelTrainConfig:
     kw = {"val_fraction": 0.5, "val_every": 4, "checkpoint_every": 3, **kw}
-    return WorldModelTrainConfig(
-        data=(str(rollouts),),
-        out=str(out),
-        batch_size=16,
-        unroll=2,
-        hidden_dim=16,
-        num_layers=1,
-        warmup_steps=2,
-        log_every=2,
-        **kw,
-    )
+    return WorldModelTrainConfig(data=(str(rollouts),), out=str(out), batch_size=16, unroll=2, hidden_dim=16,
+                                 num_layers=1, warmup_steps=2, log_every=2, **kw)
 
 
 def test_training_resumes_exactly_and_reports_errors(recorded, tmp_path):
@@ -96,8 +87,7 @@ def test_training_resumes_exactly_and_reports_errors(recorded, tmp_path):
         torch.testing.assert_close(a, b, atol=0, rtol=0, msg=name)
     rows = rollout_errors(resumed.model, resumed.val_windows, horizons=(1, 16), num_windows=32)
     assert [(r["model"], r["horizon"]) for r in rows] == [
-        (m, h) for h in (1, 16) for m in ("world_model", "copy_last", "constant_velocity")
-    ]
+        (m, h) for h in (1, 16) for m in ("world_model", "copy_last", "constant_velocity")]
     assert all(np.isfinite(r["link_cm"]) and r["link_cm"] >= 0 for r in rows)
     by = {(r["model"], r["horizon"]): r for r in rows}
     assert by["copy_last", 16]["link_cm"] > by["copy_last", 1]["link_cm"]  # things move over 16 steps

@@ -90,17 +90,9 @@ def convert_oakink2(cfg: ConvertOakInk2Command) -> Path:
     """Convert OakInk2 task ids into the dataset ``cfg.out`` → the dataset directory."""
     from dexfuture.data.oakink2.convert import ConvertConfig, convert
 
-    conv = ConvertConfig(
-        root=cfg.root,
-        mano_dir=cfg.mano,
-        tasks=tuple(cfg.tasks),
-        camera=cfg.camera,
-        rgb=not cfg.no_rgb,
-        image_size=cfg.image_size,
-        split=cfg.split,
-        overwrite=cfg.overwrite,
-        mano_origin=cfg.mano_origin,
-    )
+    conv = ConvertConfig(root=cfg.root, mano_dir=cfg.mano, tasks=tuple(cfg.tasks), camera=cfg.camera,
+                         rgb=not cfg.no_rgb, image_size=cfg.image_size, split=cfg.split, overwrite=cfg.overwrite,
+                         mano_origin=cfg.mano_origin)
     t0 = time.time()
     residual = []
     out = convert(cfg.out, conv, on_episode=lambda ep: residual.append(ep.meta["retarget_residual"]))
@@ -176,10 +168,8 @@ def floor(cfg: FloorCommand) -> list[dict]:
     indices = _chosen_episodes(cfg.data, ds, cfg.split, cfg.max_episodes_per_task)
     fields = [f for f in ds.frame_fields if f != "rgb"]
     rows = [  # ``episode``: the dataset index, by which the floor pairs with policies on the same episodes
-        dict(
-            replay_pd(ds.episode(i, fields=fields), ds.episodes[i], FloorConfig(grasp_squeeze=cfg.grasp_squeeze)),
-            episode=i,
-        )
+        dict(replay_pd(ds.episode(i, fields=fields), ds.episodes[i], FloorConfig(grasp_squeeze=cfg.grasp_squeeze)),
+             episode=i)
         for i in tqdm(indices, desc="floor", unit="ep")
     ]
     label = "PD floor" + (f", grasp squeeze {cfg.grasp_squeeze:g} rad" if cfg.grasp_squeeze else "")
@@ -594,11 +584,8 @@ def eval_compare(cfg: EvalCompareCommand) -> dict[str, list[dict]]:
     checkpoints = {spec: _load_policy_for_eval(spec)[0] for spec in cfg.policies}
     notes = [*_protocol_notes(cfg, ds, indices), *_train_seed_notes(checkpoints, ds, indices, cfg.allow_train_seeds)]
     shared = dict(data=cfg.data, split=cfg.split, min_episodes_per_task=cfg.min_episodes_per_task)
-    results = {
-        BASELINE: floor(
-            FloorCommand(**shared, max_episodes_per_task=cfg.episodes, grasp_squeeze=cfg.floor_grasp_squeeze)
-        )
-    }
+    results = {BASELINE: floor(FloorCommand(**shared, max_episodes_per_task=cfg.episodes,
+                                            grasp_squeeze=cfg.floor_grasp_squeeze))}
     for spec in cfg.policies:
         name = _policy_label(spec, taken=results)
         results[name] = eval_policy(EvalPolicyCommand(

@@ -75,10 +75,8 @@ _TASKS_HELP = "comma-separated task names, or 'all' (see `dexfuture tasks`)"
 
 
 def _grasp_squeeze(whose: str = "") -> Any:
-    what = (
-        "rad added to every flexion target of the reference when it is driven (the floor's and the policy's "
-        "action base; 0 = the suite's: the demos' grip targets as recorded)"
-    )
+    what = ("rad added to every flexion target of the reference when it is driven (the floor's and the policy's "
+            "action base; 0 = the suite's: the demos' grip targets as recorded)")
     # default = sim.physics.GRASP_SQUEEZE (a test keeps them equal; this module imports nothing)
     return arg(0.0, at_least=0.0, help=f"{what}; {whose}" if whose else what)
 
@@ -108,27 +106,18 @@ class ConvertOakInk2Command(Command):
 
     root: Path = arg(help="OakInk2 folder holding anno_preview/, program/, object_*/ and data/")
     mano: Path = arg(help="folder with MANO_RIGHT.pkl and MANO_LEFT.pkl (mano_v1_2/models or a parent of it)")
-    tasks: tuple[str, ...] = arg(
-        help="comma-separated OakInk2 task ids: 5 hex of the sequence hash @ primitive "
-        "index in program_info order, e.g. 083f7@0,9fc3e@0",
-        parse=comma_list,
-    )
+    tasks: tuple[str, ...] = arg(help="comma-separated OakInk2 task ids: 5 hex of the sequence hash @ primitive "
+                                      "index in program_info order, e.g. 083f7@0,9fc3e@0", parse=comma_list)
     out: Path = arg(help="dataset directory to create")
-    camera: str | None = arg(
-        None,
-        help="camera serial or cam_def name whose intrinsics, extrinsics and colour "
-        "frames are stored (default: the egocentric camera)",
-    )
+    camera: str | None = arg(None, help="camera serial or cam_def name whose intrinsics, extrinsics and colour "
+                                        "frames are stored (default: the egocentric camera)")
     split: Literal["train", "heldout"] = arg("train", help="demo split of the converted episodes")
     no_rgb: bool = arg(False, help="store no colour frames (projections are still computed)")
-    image_size: int = arg(
-        224, help="stored image width = height, px (centre square crop, resized)", at_least=32, at_most=1024
-    )
+    image_size: int = arg(224, help="stored image width = height, px (centre square crop, resized)",
+                          at_least=32, at_most=1024)
     overwrite: bool = arg(False, help="replace --out if it exists")
-    mano_origin: Literal["wrist", "model"] = arg(
-        "wrist",
-        help="what raw_mano's tsl translates: the wrist joint or the MANO model frame's origin (see docs/oakink2.md)",
-    )
+    mano_origin: Literal["wrist", "model"] = arg("wrist", help="what raw_mano's tsl translates: the wrist joint or "
+                                                 "the MANO model frame's origin (see docs/oakink2.md)")
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -188,12 +177,9 @@ class TrainPolicyCommand(Command):
     """PPO on the tracking env (resumes from --out if a checkpoint exists)"""
 
     data: Path = arg(help="dataset of demos (references)")
-    target: TrainTarget = arg(
-        "demo",
-        help="target source the policy sees (predicted: the frozen predictors'; "
-        "demo_reanchored: the demo re-anchored at the judged frame every --refresh-stride "
-        "steps, a perfect predictor)",
-    )
+    target: TrainTarget = arg("demo", help="target source the policy sees (predicted: the frozen predictors'; "
+                              "demo_reanchored: the demo re-anchored at the judged frame every --refresh-stride "
+                              "steps, a perfect predictor)")
     arch: Literal["linktf", "mlp"] = arg("linktf", help="actor-critic: per-link transformer or MLP")
     tasks: str = arg("all", help=_TASKS_HELP)
     out: Path = arg(help="run folder")
@@ -221,48 +207,27 @@ class TrainPolicyCommand(Command):
         "uniform", help="new training episodes: uniform over demos, or tasks weighted by recent failure rate"
     )
     judge_timing: Literal["clock", "aligned"] = arg(
-        "clock",
-        help="reward and failure against the demo frame of the same clock time, or the frame the motion "
-        "reached (aligned; for a policy whose targets keep their own pace: predicted)",
-    )
-    pace_reward: float = arg(
-        0.0,
-        help="with --judge-timing aligned: reward per step for the judged frame's advance "
-        "(clipped to 1 frame), which the tracking terms alone do not pay for (0 = off)",
-        at_least=0.0,
-    )
-    contact_reward: float = arg(
-        0.0,
-        help="weight per hand of the contact-keeping reward term: per fingertip the demo "
-        "has touching its entity, a penalty growing with how much further the simulated tip "
-        "is (the missing-contact rule, made dense; 0 = off)",
-        at_least=0.0,
-    )
-    contact_rate: float = arg(
-        150.0,
-        help="1/m: the contact term's rate (a tip 1 cm further than the demo's costs "
-        "1 - exp(-rate * 0.01) of its share)",
-        above=0.0,
-    )
-    task_reward: float = arg(
-        0.0,
-        help="reward per step at the demo's task frames for the task's own completion "
-        "condition holding in the simulation (cut, pour, wipe, shear, stir; 0 = off)",
-        at_least=0.0,
-    )
+        "clock", help="reward and failure against the demo frame of the same clock time, or the frame the motion "
+        "reached (aligned; for a policy whose targets keep their own pace: predicted)")
+    pace_reward: float = arg(0.0, help="with --judge-timing aligned: reward per step for the judged frame's advance "
+                             "(clipped to 1 frame), which the tracking terms alone do not pay for (0 = off)",
+                             at_least=0.0)
+    contact_reward: float = arg(0.0, help="weight per hand of the contact-keeping reward term: per fingertip the demo "
+                                "has touching its entity, a penalty growing with how much further the simulated tip "
+                                "is (the missing-contact rule, made dense; 0 = off)", at_least=0.0)
+    contact_rate: float = arg(150.0, help="1/m: the contact term's rate (a tip 1 cm further than the demo's costs "
+                              "1 - exp(-rate * 0.01) of its share)", above=0.0)
+    task_reward: float = arg(0.0, help="reward per step at the demo's task frames for the task's own completion "
+                             "condition holding in the simulation (cut, pour, wipe, shear, stir; 0 = off)",
+                             at_least=0.0)
     grasp_squeeze: float = _grasp_squeeze()
     action_l2: float | None = arg(
-        None,
-        help="β of the −β‖a‖² action penalty (default: RewardConfig's 0.1); on the residual action it pulls the "
-        "policy toward the PD floor wherever the tracking terms do not pay for a correction",
-        at_least=0.0,
-    )
+        None, help="β of the −β‖a‖² action penalty (default: RewardConfig's 0.1); on the residual action it pulls the "
+        "policy toward the PD floor wherever the tracking terms do not pay for a correction", at_least=0.0)
     train_contact_margin: float | None = arg(
-        None,
-        help="m: in training episodes, a fingertip the demo has touching its entity fails the episode only "
+        None, help="m: in training episodes, a fingertip the demo has touching its entity fails the episode only "
         "when this much further away than the demo's for 3 steps (default: the suite's 0.01; evaluation always "
-        "uses it) — a curriculum for targets that put fingertips only roughly where the demo has them",
-    )
+        "uses it) — a curriculum for targets that put fingertips only roughly where the demo has them")
     epochs: int = arg(5, help="PPO epochs per iteration", at_least=1)
     lr: float = arg(3e-4, help="initial learning rate (KL-adaptive)", above=0.0)
     kl_target: float = arg(0.008, help="approx-KL the learning rate adapts to", above=0.0)
@@ -273,55 +238,36 @@ class TrainPolicyCommand(Command):
         None, help="initial log std of the Gaussian policy, in action units (default: PolicyConfig's, -2)"
     )
     anneal: tuple[str, ...] = arg(
-        (),
-        help="START,END: iterations over which --final-max-log-std and --final-train-contact-margin are reached "
-        "(linearly, from the run's initial values)",
-        parse=comma_list,
-    )
+        (), help="START,END: iterations over which --final-max-log-std and --final-train-contact-margin are reached "
+        "(linearly, from the run's initial values)", parse=comma_list)
     final_max_log_std: float | None = arg(
-        None,
-        help="with --anneal: the ceiling on the policy's log std at END (it starts at the largest initial "
-        "log std or --max-log-std): late iterations explore close to the deterministic policy the test runs",
-    )
+        None, help="with --anneal: the ceiling on the policy's log std at END (it starts at the largest initial "
+        "log std or --max-log-std): late iterations explore close to the deterministic policy the test runs")
     final_train_contact_margin: float | None = arg(
-        None,
-        help="m, with --anneal: the training missing-contact margin at END (it starts at "
-        "--train-contact-margin's), e.g. 0.03 → 0.01",
-        at_least=0.0,
-    )
+        None, help="m, with --anneal: the training missing-contact margin at END (it starts at "
+        "--train-contact-margin's), e.g. 0.03 → 0.01", at_least=0.0)
     init_log_std_fingers: float | None = arg(
-        None,
-        help="initial log std of the finger-joint action entries (default: --init-log-std's); the suite's "
-        "grasps break under far less finger noise than wrist noise",
-    )
+        None, help="initial log std of the finger-joint action entries (default: --init-log-std's); the suite's "
+        "grasps break under far less finger noise than wrist noise")
     critic: Literal["mlp", "token"] = arg(
-        "mlp",
-        help="per-link transformer's critic: its own MLP over the observation, or a value head on the "
-        "policy token's output (DESIGN §7; shares the trunk)",
-    )
+        "mlp", help="per-link transformer's critic: its own MLP over the observation, or a value head on the "
+        "policy token's output (DESIGN §7; shares the trunk)")
     torch_threads: int = arg(0, help="0 = torch default", at_least=0)
     precision: Literal["fp32", "bf16"] = arg(
-        "fp32", help="compute precision of the policy's forward/backward in rollouts and updates (bf16: AMX CPUs)"
-    )
+        "fp32", help="compute precision of the policy's forward/backward in rollouts and updates (bf16: AMX CPUs)")
     retain_memory: bool = arg(False, help="keep freed heap memory for reuse (faster torch steps, more resident memory)")
     predictors: tuple[str, ...] = arg(
-        (), help="with --target predicted: comma-separated fold predictors (bundled:NAME or folders)", parse=comma_list
-    )
+        (), help="with --target predicted: comma-separated fold predictors (bundled:NAME or folders)", parse=comma_list)
     predictor_role: Literal["seen", "unseen"] = arg(
-        "seen", help="each task's predictor: one that trained on other demos of it, or one that never saw it"
-    )
+        "seen", help="each task's predictor: one that trained on other demos of it, or one that never saw it")
     predictor_inputs: Literal["demo", "live"] = arg(
-        "demo",
-        help="what the predictor reads: the recorded demo and its cached features (stage 1) or the frames "
-        "rendered from the rollout (stage 2)",
-    )
+        "demo", help="what the predictor reads: the recorded demo and its cached features (stage 1) or the frames "
+        "rendered from the rollout (stage 2)")
     refresh_stride: int = arg(4, help="control steps between predictor refreshes", at_least=1)
     init_policy: str = arg("", help="start from this policy's weights (bundled:NAME or a folder)")
     backend: Literal["c", "mjwarp"] = arg(
-        "c",
-        help="physics engine: MuJoCo C (one model per episode, a thread pool) or MuJoCo Warp (the envs as "
-        "worlds of one batched model per task; GPU, or Warp's CPU device; needs dexfuture[warp])",
-    )
+        "c", help="physics engine: MuJoCo C (one model per episode, a thread pool) or MuJoCo Warp (the envs as "
+        "worlds of one batched model per task; GPU, or Warp's CPU device; needs dexfuture[warp])")
 
     def __post_init__(self) -> None:
         super().__post_init__()
@@ -355,32 +301,21 @@ class TrainPredictorCommand(Command):
     encoder: str = arg("efficientnet_lite0", help="frozen image encoder (efficientnet_lite0, dinov2_vits14/b14/l14)")
     encoder_weights: Path | None = arg(None, help="local weights of the encoder (DINOv2 needs them; no downloads)")
     no_vision: bool = arg(False, help="ablation: the same model without visual features")
-    vision_dropout: float = arg(
-        0.0, help="training: probability that a window's visual terms are dropped", at_least=0.0, at_most=0.9
-    )
+    vision_dropout: float = arg(0.0, help="training: probability that a window's visual terms are dropped",
+                                at_least=0.0, at_most=0.9)
     horizons: Literal["h8", "h16", "h24"] = arg("h16", help="horizon schedule: h8 = 0..8, h16 = 0,2..16, h24 = 0,3..24")
     history: int = arg(8, help="K: past frames besides the current one", at_least=0)
     start_frames: int = arg(0, help="with --start-share: windows below this frame are the episode starts", at_least=0)
-    start_share: float = arg(
-        0.0, help="share of each batch drawn from the episode starts (0 = uniform)", at_least=0.0, at_most=0.9
-    )
-    clock_steps: int = arg(
-        0,
-        help="task clock: the model also reads the control steps since the task began, "
-        "saturating here (0 = none, the paper)",
-        at_least=0,
-    )
-    train_horizons: int = arg(
-        0,
-        help="horizons computed per training step, drawn each step (0 = all; 3 of h16's 9 costs about half)",
-        at_least=0,
-    )
-    closed_loop: str = arg(
-        "",
-        help="comma-separated closed-loop window .npz files (DAgger rounds, rolled out "
-        "on --data) to mix into every batch",
-    )
-    closed_loop_share: float = arg(0.0, help="share of each batch drawn from --closed-loop", at_least=0.0, at_most=0.9)
+    start_share: float = arg(0.0, help="share of each batch drawn from the episode starts (0 = uniform)",
+                             at_least=0.0, at_most=0.9)
+    clock_steps: int = arg(0, help="task clock: the model also reads the control steps since the task began, "
+                           "saturating here (0 = none, the paper)", at_least=0)
+    train_horizons: int = arg(0, help="horizons computed per training step, drawn each step (0 = all; "
+                              "3 of h16's 9 costs about half)", at_least=0)
+    closed_loop: str = arg("", help="comma-separated closed-loop window .npz files (DAgger rounds, rolled out "
+                           "on --data) to mix into every batch")
+    closed_loop_share: float = arg(0.0, help="share of each batch drawn from --closed-loop", at_least=0.0,
+                                   at_most=0.9)
     steps: int = arg(2000, help="train until this step (a resumed run continues up to it)", at_least=1)
     batch_size: int = arg(32, help="windows per step (split across torchrun ranks)", at_least=1)
     lr: float = arg(3e-4, help="peak learning rate (warm-up, then cosine)", above=0.0)
@@ -388,8 +323,7 @@ class TrainPredictorCommand(Command):
     seed: int = arg(0, help="seeds the init and the window sampling", at_least=0)
     checkpoint_every: int = arg(500, help="steps between checkpoints", at_least=1)
     precision: Literal["auto", "fp32", "bf16"] = arg(
-        "auto", help="autocast precision (auto: bf16 where the CPU runs it natively, e.g. AMX; else fp32)"
-    )
+        "auto", help="autocast precision (auto: bf16 where the CPU runs it natively, e.g. AMX; else fp32)")
     hidden_dim: int = arg(384, help="transformer width (paper: 384)", at_least=8)
     num_layers: int = arg(4, help="horizon-conditioned blocks", at_least=1)
     torch_threads: int = arg(0, help="0 = torch default", at_least=0)
@@ -405,24 +339,17 @@ class TrainDaggerCommand(Command):
     rounds: int = arg(2, help="bring the run to this many rounds", at_least=1)
     steps_per_round: int = arg(150, help="training steps after each round's rollouts", at_least=1)
     share: float = arg(0.5, help="share of each batch drawn from the closed-loop windows", above=0.0, at_most=0.9)
-    driver: str = arg(
-        "pd",
-        help="low level following the predicted targets: pd (the PD drives, action 0) or a "
-        "policy spec (bundled:linktf_demo, a run or policy folder)",
-    )
-    env_from: str = arg("bundled:linktf_demo", help="with --driver pd: policy spec whose env settings the rollouts use")
-    thresholds: Literal["train", "test"] = arg(
-        "test",
-        help="failure thresholds that end a rollout (test: only "
-        "states from which the task can still pass are labelled)",
-    )
+    driver: str = arg("pd", help="low level following the predicted targets: pd (the PD drives, action 0) or a "
+                      "policy spec (bundled:linktf_demo, a run or policy folder)")
+    env_from: str = arg("bundled:linktf_demo", help="with --driver pd: policy spec whose env settings the "
+                        "rollouts use")
+    thresholds: Literal["train", "test"] = arg("test", help="failure thresholds that end a rollout (test: only "
+                                               "states from which the task can still pass are labelled)")
     refresh_stride: int = arg(4, help="S: control steps between predictor refreshes", at_least=1)
-    max_steps: int = arg(0, help="stop each round's rollouts after this many steps (0 = until all ended)", at_least=0)
-    lr: float = arg(
-        0.0,
-        help="peak learning rate of each round's schedule (warm-up, cosine to the run's floor; 0 = the run's peak)",
-        at_least=0.0,
-    )
+    max_steps: int = arg(0, help="stop each round's rollouts after this many steps (0 = until all ended)",
+                         at_least=0)
+    lr: float = arg(0.0, help="peak learning rate of each round's schedule (warm-up, cosine to the run's floor; "
+                    "0 = the run's peak)", at_least=0.0)
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -432,8 +359,7 @@ class EvalHorizonsCommand(Command):
     data: Path = arg(help="test demos with RGB (seeds no predictor trained on)")
     predictors: tuple[str, ...] = arg(
         help="comma-separated SCHEDULE=FOLDER (e.g. h8=runs/a_h8,h16=runs/a,h24=runs/a_h24), same training tasks",
-        parse=comma_list,
-    )
+        parse=comma_list)
     stride: int = arg(4, help="frames between evaluated windows", at_least=1)
     out: Path = arg(help="folder for the tables (markdown + CSV)")
     allow_train_seeds: bool = _allow_train_seeds()
@@ -455,14 +381,11 @@ class EvalPredictorCommand(Command):
     predictors: tuple[str, ...] = arg(
         help="comma-separated predictor folders (run folders use latest); several = folds of tasks: each task "
         "is reported by the one that did not train on it (unseen) and by the one that did (seen)",
-        parse=comma_list,
-    )
+        parse=comma_list)
     ablations: tuple[str, ...] = arg(
-        (), help="comma-separated predictors trained without visual features, same folds", parse=comma_list
-    )
+        (), help="comma-separated predictors trained without visual features, same folds", parse=comma_list)
     train_data: Path | None = arg(
-        None, help="demos the nearest-neighbour baseline retrieves from (default: the predictors' training data)"
-    )
+        None, help="demos the nearest-neighbour baseline retrieves from (default: the predictors' training data)")
     tasks: str = arg("all", help=_TASKS_HELP)
     stride: int = arg(4, help="frames between evaluated windows", at_least=1)
     out: Path = arg(help="folder for the tables (markdown + CSV) and the figures")
@@ -489,10 +412,8 @@ class EvalPolicyCommand(Command):
     min_episodes_per_task: int = _min_episodes()
     allow_train_seeds: bool = _allow_train_seeds()
     backend: Literal["c", "mjwarp"] = arg(
-        "c",
-        help="physics engine: MuJoCo C (one model per episode, a thread pool) or MuJoCo Warp (the envs as "
-        "worlds of one batched model per task; GPU, or Warp's CPU device; needs dexfuture[warp])",
-    )
+        "c", help="physics engine: MuJoCo C (one model per episode, a thread pool) or MuJoCo Warp (the envs as "
+        "worlds of one batched model per task; GPU, or Warp's CPU device; needs dexfuture[warp])")
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -527,9 +448,7 @@ class EvalTable1Command(Command):
     data: Path = arg(help="test demos (seeds no policy or predictor trained on)")
     predictors: tuple[str, ...] = arg(
         help="comma-separated fold predictors (bundled:NAME or folders): each task's predicted rows use one that "
-        "never saw the task (unseen) and, with --roles seen, one that trained on other demos of it",
-        parse=comma_list,
-    )
+        "never saw the task (unseen) and, with --roles seen, one that trained on other demos of it", parse=comma_list)
     mlp: str = arg("bundled:mlp_demo", help="the MLP tracker trained with the demo target")
     linktf: str = arg("bundled:linktf_demo", help="the per-link transformer trained with the demo target")
     linktf_none: str = arg("bundled:linktf_none", help="the per-link transformer trained with no target")
@@ -540,18 +459,14 @@ class EvalTable1Command(Command):
     episodes: int = arg(24, help="episodes per task", at_least=1)
     refresh_stride: int = arg(4, help="S: control steps between predictor refreshes", at_least=1)
     predictor_inputs: Literal["live", "demo"] = arg(
-        "live",
-        help="what the predictor reads: the rollout (the system) or, as a diagnostic, the recorded test "
-        "demo (open loop, privileged; --data needs RGB)",
-    )
+        "live", help="what the predictor reads: the rollout (the system) or, as a diagnostic, the recorded test "
+        "demo (open loop, privileged; --data needs RGB)")
     out: Path = arg(help="folder for table1.md, table1_per_task.md, summary.csv, the episodes' CSVs and the chart")
     video: bool = arg(False, help="also write one mp4 per task and row (slow)")
     timing: Literal["clock", "aligned"] = arg(
-        "clock",
-        help="what each state is judged against: the demo frame of the same clock time (the demo's own "
+        "clock", help="what each state is judged against: the demo frame of the same clock time (the demo's own "
         "phase durations), or the demo frame the motion reached (aligned: a pointer advancing 0-30 frames a step; "
-        "1.5x the demo's length to reach its end); the PD floor row is then the PD drives in the env",
-    )
+        "1.5x the demo's length to reach its end); the PD floor row is then the PD drives in the env")
     async_predictor: bool = arg(False, help="also each DexFuture row with the predictor in its own thread (the "
                                 "policy never waits for it; the target follows the last forecast until the next "
                                 "arrives), next to the synchronous row")  # fmt: skip
@@ -573,9 +488,8 @@ class EvalStridesCommand(Command):
     """refresh-stride ablation: SR and evaluation speed of predicted targets refreshed every S steps"""
 
     data: Path = arg(help="test demos (seeds no policy or predictor trained on)")
-    predictors: tuple[str, ...] = arg(
-        help="comma-separated fold predictors (bundled:NAME or folders)", parse=comma_list
-    )
+    predictors: tuple[str, ...] = arg(help="comma-separated fold predictors (bundled:NAME or folders)",
+                                      parse=comma_list)
     policy: str = arg("bundled:linktf_demo", help="the policy that follows the predicted targets")
     role: Literal["unseen", "seen"] = arg("unseen", help="each task's predictor: never saw it, or trained on it")
     strides: tuple[str, ...] = arg(("1", "2", "4", "8", "16"), help="comma-separated S values", parse=comma_list)
@@ -607,15 +521,13 @@ class RecordTransitionsCommand(Command):
     out: Path = arg(help="dataset to write (fields action and action_valid beside the state)")
     tasks: str = arg("all", help=_TASKS_HELP)
     split: Split = arg("all", help="which demos of --data")
-    driver: str = arg(
-        "floor",
-        help="'floor' (the PD floor's command plus noise, in the planner's action space) or a "
-        "policy folder / bundled:NAME (its sampled actions, converted to the planner's space)",
-    )
+    driver: str = arg("floor", help="'floor' (the PD floor's command plus noise, in the planner's action space) or a "
+                      "policy folder / bundled:NAME (its sampled actions, converted to the planner's space)")
     noise_levels: tuple[float, ...] = arg((0.0, 0.05, 0.15, 0.3), parse=_floats,
                                           help="with the floor: comma-separated action-noise std, one per rollout, "
                                           "cycled")  # fmt: skip
-    noise_rho: float = arg(0.9, help="AR(1) correlation of the noise between control steps", at_least=0.0, at_most=0.99)
+    noise_rho: float = arg(0.9, help="AR(1) correlation of the noise between control steps", at_least=0.0,
+                           at_most=0.99)
     rollouts_per_demo: int = arg(2, help="rollouts of every demo", at_least=1)
     num_envs: int = arg(8, help="rollouts simulated at once", at_least=1)
     seed: int = arg(0, help="seeds the noise", at_least=0)
@@ -635,9 +547,8 @@ class TrainWorldModelCommand(Command):
     unroll: int = arg(4, help="steps the loss unrolls the model (fed its own predictions)", at_least=1)
     lr: float = arg(1e-3, help="peak learning rate (warm-up, then cosine)", above=0.0)
     warmup_steps: int = arg(100, help="steps of linear learning-rate warm-up", at_least=1)
-    val_fraction: float = arg(
-        0.1, help="share of each task's source demos whose rollouts are held out", at_least=0.0, at_most=0.5
-    )
+    val_fraction: float = arg(0.1, help="share of each task's source demos whose rollouts are held out",
+                              at_least=0.0, at_most=0.5)
     checkpoint_every: int = arg(250, help="steps between checkpoints", at_least=1)
     seed: int = arg(0, help="seeds the init and the window sampling", at_least=0)
     hidden_dim: int = arg(64, help="token width", at_least=8)
@@ -662,23 +573,15 @@ class EvalTable4Command(Command):
     budget: Literal["paper", "dexwm"] = arg("paper", help="CEM budget: the paper's state-based one (horizon 16, "
                                             "128 samples, 16 elites, 4 iterations) or DexWM's original (3, 1024, "
                                             "10, 10)")  # fmt: skip
-    cem_samples: int | None = arg(
-        None, help="override the budget's samples per iteration (elites scale with it)", at_least=2
-    )
+    cem_samples: int | None = arg(None, help="override the budget's samples per iteration (elites scale with it)",
+                                  at_least=2)
     cem_iterations: int | None = arg(None, help="override the budget's CEM iterations", at_least=1)
-    goal_prior_std: float | None = arg(
-        None,
-        help="also rows (beyond the paper) whose CEM starts from the command "
-        "towards the goal instead of holding still, with this initial std (the "
-        "first goal horizon's DexWM row and each simulator row)",
-        above=0.0,
-    )
+    goal_prior_std: float | None = arg(None, help="also rows (beyond the paper) whose CEM starts from the command "
+                                       "towards the goal instead of holding still, with this initial std (the "
+                                       "first goal horizon's DexWM row and each simulator row)", above=0.0)
     policy: str = arg("bundled:linktf_demo", help="the low level of the DexFuture row (and the oracle row)")
-    predictors: tuple[str, ...] = arg(
-        ("bundled:foldA", "bundled:foldB"),
-        parse=comma_list,
-        help="fold predictors of the DexFuture row (each task's never saw it)",
-    )
+    predictors: tuple[str, ...] = arg(("bundled:foldA", "bundled:foldB"), parse=comma_list,
+                                      help="fold predictors of the DexFuture row (each task's never saw it)")
     refresh_stride: int = arg(4, help="S of the DexFuture row", at_least=1)
     split: Split = arg("all", help="which demos of --data")
     episodes: int = arg(3, help="episodes per task (every row the same demos)", at_least=1)

@@ -113,13 +113,10 @@ def eval_table4(cfg: EvalTable4Command) -> dict[str, list[dict]]:
                  "target)")  # fmt: skip
     notes.append(f"speed: one env, the whole control step (decision + physics), mean of {cfg.speed_steps} steps "
                  "after a warm-up, every row in this process on this machine")  # fmt: skip
-    rows = planner_rows(
-        cfg.goal_horizons, cfg.simulator_horizons, finetuned="finetuned" in models, goal_prior=cfg.goal_prior_std
-    )
-    notes.append(
-        f"CEM initial std {cem.init_std} (action units)"
-        + (f"; the goal-command-prior rows {cfg.goal_prior_std}" if cfg.goal_prior_std else "")
-    )
+    rows = planner_rows(cfg.goal_horizons, cfg.simulator_horizons, finetuned="finetuned" in models,
+                        goal_prior=cfg.goal_prior_std)
+    notes.append(f"CEM initial std {cem.init_std} (action units)" + (
+        f"; the goal-command-prior rows {cfg.goal_prior_std}" if cfg.goal_prior_std else ""))
     results, speeds = run_planner_rows(rows, episodes, models, cem=cem, episodes_per_task=cfg.episodes,
                                        speed_steps=cfg.speed_steps, num_envs=cfg.num_envs, seed=cfg.seed,
                                        progress=lambda name: print(f"... {name}", flush=True))  # fmt: skip

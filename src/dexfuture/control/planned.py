@@ -131,9 +131,7 @@ class CostWeights:
 
 
 def target_space_cost(
-    predicted: Mapping[str, torch.Tensor],
-    goal: Mapping[str, torch.Tensor],
-    tip_links: torch.Tensor,
+    predicted: Mapping[str, torch.Tensor], goal: Mapping[str, torch.Tensor], tip_links: torch.Tensor,
     weights: CostWeights = CostWeights(),
 ) -> torch.Tensor:
     """Distance of predicted states to the goal in the terms the tracker is judged on.
@@ -314,9 +312,7 @@ class SimulatorPlanner(_Planner):
                 sync_kinematics(m, d)  # the poses of the last step (the decoding above reads qpos only)
                 pose = scene.read_pose(d, anchors=False)
                 out[k] = {f: pose[f] for f in ("wrist_pos", "wrist_quat", "link_pos")} | {
-                    "entity_pos": pose["entity_pos"][:2],
-                    "entity_quat": pose["entity_quat"][:2],
-                }
+                    "entity_pos": pose["entity_pos"][:2], "entity_quat": pose["entity_quat"][:2]}
 
         chunks = [range(i, s, self.num_threads) for i in range(self.num_threads)]
         if self._pool is None:
@@ -350,3 +346,4 @@ class SimulatorPlanner(_Planner):
     def close(self) -> None:
         if self._pool is not None:
             self._pool.shutdown()
+

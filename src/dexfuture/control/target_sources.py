@@ -101,10 +101,7 @@ def _predicted(**kwargs) -> TargetSource:
 
 
 _SOURCES: dict[str, Callable[..., TargetSource]] = {
-    "demo": DemoTargets,
-    "none": NoTargets,
-    "predicted": _predicted,
-    "demo_reanchored": ReanchoredDemoTargets,
+    "demo": DemoTargets, "none": NoTargets, "predicted": _predicted, "demo_reanchored": ReanchoredDemoTargets,
 }
 
 

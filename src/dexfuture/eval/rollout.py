@@ -96,7 +96,6 @@ def evaluate_policy(
             renderers = {i: EgoRenderer(env.sim.scenes[i].model) for i in frames}
         active = np.ones(len(group), bool)
         if observe is not None:  # every env still in its evaluation episode, after each step's physics
-
             def after_physics(e: TrackingEnv, active=active, group=group) -> None:  # (active changes in place)
                 for i in np.flatnonzero(active):
                     observe(int(i), group[i], int(e.frame[i]), e.sim.scenes[i], e.sim.datas[i])

@@ -57,12 +57,8 @@ class Table1Row:
 
 
 def default_rows(
-    policies: Sequence[str],
-    roles: Sequence[str] = PREDICTOR_ROLES,
-    *,
-    reanchored: bool = False,
-    asynchronous: bool = False,
-    forecast_delay: int = 0,
+    policies: Sequence[str], roles: Sequence[str] = PREDICTOR_ROLES, *, reanchored: bool = False,
+    asynchronous: bool = False, forecast_delay: int = 0,
 ) -> list[Table1Row]:
     """The table's rows for the policies there are (keys ``mlp_demo``, ``linktf_demo``, ``linktf_none``,
     ``dexfuture``) and the predictor roles asked for, in the paper's order; with ``reanchored`` (meaningful

@@ -67,16 +67,8 @@ def planner_rows(goal_horizons: Sequence[int] = (1, 16), simulator_horizons: Seq
     rows += [PlannerRow(f"Simulator CEM (GT target, Horizon {g})", "simulator", g) for g in simulator_horizons]
     if goal_prior is not None:
         label = "Finetune" if finetuned else "No-finetune"
-        rows += [
-            PlannerRow(
-                f"DexWM (GT target, {label} + Horizon {g}, goal-command prior)",
-                "finetuned" if finetuned else "base",
-                g,
-                "goal",
-                goal_prior,
-            )
-            for g in goal_horizons[:1]
-        ]
+        rows += [PlannerRow(f"DexWM (GT target, {label} + Horizon {g}, goal-command prior)",
+                            "finetuned" if finetuned else "base", g, "goal", goal_prior) for g in goal_horizons[:1]]
         rows += [PlannerRow(f"Simulator CEM (GT target, Horizon {g}, goal-command prior)", "simulator", g, "goal",
                             goal_prior) for g in simulator_horizons]  # fmt: skip
     rows.append(PlannerRow("PD floor, planner's action space (GT target)", "floor"))
@@ -91,19 +83,14 @@ def make_controller(row: PlannerRow, world_models: Mapping[str, WorldModel], cem
                     seed: int = 0) -> tuple[Controller, Callable[[], None]]:  # fmt: skip
     """The row's controller and its ``close``."""
     if row.model == "floor":
-
         def floor(env: TrackingEnv) -> np.ndarray:
             live = env.live_state()
             return floor_action(env.demo_reference(env.frame + 1), live.wrist_pos, live.wrist_quat,
                                 config=env.config, hands=env.hands)  # fmt: skip
 
         return floor, lambda: None
-    cfg = replace(
-        cem,
-        goal_horizon=row.goal_horizon,
-        horizon=max(cem.horizon, row.goal_horizon),
-        init_std=cem.init_std if row.init_std is None else row.init_std,
-    )
+    cfg = replace(cem, goal_horizon=row.goal_horizon, horizon=max(cem.horizon, row.goal_horizon),
+                  init_std=cem.init_std if row.init_std is None else row.init_std)
     if row.model == "simulator":
         planner = SimulatorPlanner(env_config, cfg, _hands(env_config), seed=seed)
 

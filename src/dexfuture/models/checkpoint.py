@@ -48,10 +48,8 @@ POLICY_SCHEMA_VERSION = 3  # config.json: the PolicyConfig fields; 2 added `crit
 #: config.json versions still read → what the fields they predate meant in them (from the file's own fields)
 POLICY_SCHEMA_COMPAT = {
     # before version 2 the per-link transformer's value head sat on its trunk; the MLP's critic was its own MLP
-    1: lambda data: {
-        "critic": "token" if data.get("arch", "linktf") == "linktf" else "mlp",
-        "init_log_std_fingers": None,
-    },
+    1: lambda data: {"critic": "token" if data.get("arch", "linktf") == "linktf" else "mlp",
+                     "init_log_std_fingers": None},
     2: lambda data: {"init_log_std_fingers": None},  # one initial log std for every action entry
 }
 #: tracking.json format: 1 = target + EnvConfig *overrides* only (before this module); 2 = fully resolved

@@ -60,9 +60,8 @@ class Primitive:
             raise ValueError(f"{self.kind} primitive takes no vertices (only kind='mesh' does)")
 
     @classmethod
-    def convex(
-        cls, vertices_entity: np.ndarray, *, rgba=(0.6, 0.6, 0.6, 1.0), role: str = "", decimals: int = 5
-    ) -> Primitive:
+    def convex(cls, vertices_entity: np.ndarray, *, rgba=(0.6, 0.6, 0.6, 1.0), role: str = "",
+               decimals: int = 5) -> Primitive:
         """A convex mesh part from its vertices in the entity frame ``(n, 3)`` m: the part's origin is the
         centre of their bounding box (axes = the entity's), vertices rounded to ``decimals`` (10 µm)."""
         v = np.asarray(vertices_entity, dtype=float)

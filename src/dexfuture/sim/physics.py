@@ -305,9 +305,7 @@ def check_wrist_command(wrist_wrench, wrist_goal) -> None:
 
 
 def parallel_map(
-    fn: Callable[[int], None],
-    ids: Sequence[int] | np.ndarray | range,
-    pool: ThreadPoolExecutor | None,
+    fn: Callable[[int], None], ids: Sequence[int] | np.ndarray | range, pool: ThreadPoolExecutor | None,
     num_threads: int,
 ) -> None:
     """``fn(i)`` for every ``i`` in ``ids`` on the calling thread and up to ``num_threads - 1`` threads of

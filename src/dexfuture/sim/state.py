@@ -89,18 +89,8 @@ _STACKED = ("link_body", "link_root", "joint_qpos", "joint_dof", "actuator", "wr
 _PADDED = {"tip_geom_owner": -1, "tip_geom_kind": -1, "tip_geom_size": 1.0}
 
 
-_LIVE_FIELDS = (
-    "wrist_pos",
-    "wrist_quat",
-    "wrist_lin_vel",
-    "wrist_ang_vel",
-    "link_pos",
-    "link_vel",
-    "entity_pos",
-    "entity_quat",
-    "entity_lin_vel",
-    "entity_ang_vel",
-)  # the order _live_state returns them in
+_LIVE_FIELDS = ("wrist_pos", "wrist_quat", "wrist_lin_vel", "wrist_ang_vel", "link_pos", "link_vel", "entity_pos",
+                "entity_quat", "entity_lin_vel", "entity_ang_vel")  # the order _live_state returns them in
 
 
 @numba.njit(cache=True)

@@ -170,8 +170,6 @@ class PressResult:
     net_force_n: float  # |sum of the planned forces| on the entity (N; without the table's push)
     weight_n: float = 0.0  # the gripped entities' weight (N)
     supported: bool = False  # the entity rests on the table, which takes part of the net force
-    squeeze_rad: float = 0.0  # the holding targets close the fingers' flexion joints this much further (rad)
-    squeeze_thumb: bool = False  # … and the thumb's
 
 
 def grip_force(mass_kg: float, lever_m: float = 0.0, gravity: float = 9.81) -> float:

@@ -8,7 +8,7 @@ entity where it was put down. Timeline: grasp → approach → use → retreat �
 
 from __future__ import annotations
 
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 
 import mujoco
 import numpy as np
@@ -53,6 +53,8 @@ class HandGrasp:
     result: GraspResult
     grip_joints: np.ndarray  # (22,) holding targets: touching phalanges pressed past contact (scripts hold with it)
     press: PressResult
+    squeeze_rad: float = 0.0  # grip_joints close the fingers' flexion joints this much past the press (rad)
+    squeeze_thumb: bool = False  # … and the thumb's
 
 
 class DemoScript:
@@ -114,8 +116,9 @@ class DemoScript:
         h = self.scene.hands[hand]
         fingers = h.flexion_mask * np.array([squeeze_thumb or not n.startswith("j_thumb") for n in h.dof_names])
         grip = np.clip(press.joint_pos + squeeze * fingers, h.dof_lower, h.dof_upper)
-        press = replace(press, squeeze_rad=float(squeeze), squeeze_thumb=bool(squeeze_thumb))
-        g = HandGrasp(wrist_in_entity, np.asarray(open_joints, float), res.joint_pos, res, grip, press)
+        g = HandGrasp(
+            wrist_in_entity, np.asarray(open_joints, float), res.joint_pos, res, grip, press, squeeze, squeeze_thumb
+        )
         self.grasps[hand] = g
         return g
 
@@ -259,7 +262,7 @@ class DemoScript:
                 "grasp_press": {  # the holding press each hand plans: total and unbalanced force, N
                     h: {"planned_n": float(g.press.contact_forces.sum()), "net_n": g.press.net_force_n,
                         "weight_n": g.press.weight_n, "supported": g.press.supported,
-                        "squeeze_rad": g.press.squeeze_rad, "squeeze_thumb": g.press.squeeze_thumb}
+                        "squeeze_rad": float(g.squeeze_rad), "squeeze_thumb": bool(g.squeeze_thumb)}
                     for h, g in enumerate(self.grasps) if g is not None},
             },
         )  # fmt: skip

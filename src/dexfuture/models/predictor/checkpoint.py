@@ -21,17 +21,8 @@ from dexfuture.models.model_folder import CONFIG_FILE, META_FILE, WEIGHTS_FILE, 
 from dexfuture.models.predictor.config import PredictorConfig
 from dexfuture.models.predictor.model import FuturePredictor
 
-__all__ = [
-    "CONFIG_FILE",
-    "META_FILE",
-    "WEIGHTS_FILE",
-    "PredictorCheckpointError",
-    "check_encoder_weights",
-    "export_predictor",
-    "load_predictor",
-    "resolve_predictor_dir",
-    "save_predictor",
-]
+__all__ = ["CONFIG_FILE", "META_FILE", "WEIGHTS_FILE", "PredictorCheckpointError", "check_encoder_weights",
+           "export_predictor", "load_predictor", "resolve_predictor_dir", "save_predictor"]
 PREDICTOR_SCHEMA_VERSION = 1
 PREDICTOR_FORMAT = "dexfuture-predictor"
 

@@ -188,6 +188,7 @@ class StructuredTokenizer(nn.Module):
         out = out + torch.einsum("bthlg,hdg->bthld", gamma_mean, w_rho_v.reshape(heads, dh, g))
         return out.transpose(2, 3).reshape(b, t, n_links, d)
 
+
     # -- entities -----------------------------------------------------------------------------------
     def entity_tokens(
         self, inputs: dict[str, torch.Tensor], patches: torch.Tensor | None, keep: torch.Tensor | None = None
@@ -247,3 +248,4 @@ class StructuredTokenizer(nn.Module):
         tool = masked_type_pool(ents, valid, types, ENTITY_TYPE_TOOL)
         obj = masked_type_pool(ents, valid, types, ENTITY_TYPE_OBJECT)
         return torch.cat([links, tool[:, :, None], obj[:, :, None]], dim=2)
+

@@ -39,9 +39,8 @@ class WorldModelConfig:
 
     def __post_init__(self) -> None:
         if self.hidden_dim % self.num_heads:
-            raise ValueError(
-                f"WorldModelConfig: hidden_dim {self.hidden_dim} not divisible by num_heads {self.num_heads}"
-            )
+            raise ValueError(f"WorldModelConfig: hidden_dim {self.hidden_dim} not divisible by num_heads "
+                             f"{self.num_heads}")
         if self.num_layers < 1 or self.action_dim < 1:
             raise ValueError("WorldModelConfig: num_layers and action_dim must be ≥ 1")
 
@@ -118,9 +117,8 @@ class WorldModel(nn.Module):
         for name, value in (("state_mean", state_mean), ("state_std", state_std), ("delta_std", delta_std)):
             value = torch.as_tensor(value, dtype=torch.float32)
             if value.shape != (STATE_DIM,):
-                raise ValueError(
-                    f"WorldModel.set_normalisation: {name} must be ({STATE_DIM},), got {tuple(value.shape)}"
-                )
+                raise ValueError(f"WorldModel.set_normalisation: {name} must be ({STATE_DIM},), "
+                                 f"got {tuple(value.shape)}")
             getattr(self, name).copy_(value.clamp_min(1e-6) if name != "state_mean" else value)
 
     def delta(self, state: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
@@ -151,3 +149,5 @@ class WorldModel(nn.Module):
             state = self(state, actions[:, t])
             out.append(state)
         return torch.stack(out, dim=1)
+
+

@@ -95,19 +95,12 @@ _PLANNER_SPACE = ("current", "absolute", "pose", 1.0)
 
 def _check_planner_space(config: EnvConfig, who: str) -> None:
     if (config.action_base, config.joint_action, config.wrist_action, config.ema) != _PLANNER_SPACE:
-        raise ValueError(
-            f"{who}: needs EnvConfig(action_base='current', joint_action='absolute', "
-            "wrist_action='pose', ema=1.0) (the planner's action space)"
-        )
+        raise ValueError(f"{who}: needs EnvConfig(action_base='current', joint_action='absolute', "
+                         "wrist_action='pose', ema=1.0) (the planner's action space)")
 
 
 def decode_planner_action(
-    action: np.ndarray,
-    wrist_pos: np.ndarray,
-    wrist_quat: np.ndarray,
-    *,
-    config: EnvConfig,
-    lo: np.ndarray,
+    action: np.ndarray, wrist_pos: np.ndarray, wrist_quat: np.ndarray, *, config: EnvConfig, lo: np.ndarray,
     hi: np.ndarray,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """:meth:`ActionDecoder.decode` in the planner's action space, stateless and batched over ``...``:

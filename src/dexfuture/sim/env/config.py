@@ -12,19 +12,9 @@ from dexfuture.sim.scene import SceneConfig
 
 #: fields whose default is what the env did before they existed: absent from an older saved config, nothing
 #: changes (loading one says nothing about them)
-SAME_AS_BEFORE_DEFAULTS = (
-    "judge_timing",
-    "align_max_advance",
-    "align_time_slack",
-    "align_jump_m",
-    "pace",
-    "train_contact_margin_m",
-    "backend",
-    "one_structure_per_task",
-    "warp_device",
-    "contact_kept",
-    "task_event",
-)
+SAME_AS_BEFORE_DEFAULTS = ("judge_timing", "align_max_advance", "align_time_slack", "align_jump_m", "pace",
+                           "train_contact_margin_m", "backend", "one_structure_per_task", "warp_device",
+                           "contact_kept", "task_event")
 
 
 @dataclass(frozen=True)
@@ -114,3 +104,5 @@ class EnvConfig:
     def scene_config(self) -> SceneConfig:
         """The scene config of every env: the wrist drive follows the wrist action."""
         return replace(self.scene, wrist_drive="impedance" if self.wrist_action == "pose" else "wrench")
+
+

@@ -371,13 +371,12 @@ class TrackingEnv:
             verdicts = ({int(i): self._judge(int(i), by_clock[i]) for i in ids} if self.completion is not None
                         else {})  # fmt: skip
             completed = np.array([verdicts[i].completed if i in verdicts else True for i in range(n)])
-            rows = self.metrics.rows(reached_step=reached, ref_length=lengths - self.start_frame, completed=completed)
+            rows = self.metrics.rows(
+                reached_step=reached, ref_length=lengths - self.start_frame, completed=completed
+            )
             if self._clock_metrics is not None:
-                clock_rows = self._clock_metrics.rows(
-                    reached_step=self.frame - self.start_frame,
-                    ref_length=lengths - self.start_frame,
-                    completed=completed,
-                )
+                clock_rows = self._clock_metrics.rows(reached_step=self.frame - self.start_frame,
+                                                      ref_length=lengths - self.start_frame, completed=completed)
                 rows = [dict(c if by_clock[i] else r, judged="clock" if by_clock[i] else "aligned")
                         for i, (r, c) in enumerate(zip(rows, clock_rows))]  # fmt: skip
             for i in ids:
@@ -404,10 +403,8 @@ class TrackingEnv:
         if not self.config.reward.task_event:
             return None
         if not isinstance(self.completion, StepCompletion):
-            raise ValueError(
-                "RewardConfig.task_event needs a completion judge with a per-step criterion "
-                "(dexfuture.completion.StepCompletion, e.g. dexfuture.data.completion.TaskCompletion)"
-            )
+            raise ValueError("RewardConfig.task_event needs a completion judge with a per-step criterion "
+                             "(dexfuture.completion.StepCompletion, e.g. dexfuture.data.completion.TaskCompletion)")
         episodes = [self.episodes[int(e)] for e in self.episode_of_env]
         return self.completion.task_event_now(episodes, self.judged_frame, live.entity_pos, live.entity_quat)
 

@@ -26,7 +26,9 @@ from dexfuture.target_source import TargetSource
 PREDICTED_OPTIONS = {"predictors", "role", "observations", "refresh_stride"}
 
 
-def make_training_source(target: str, options: Mapping, dataset: DemoDataset, tasks: Sequence[str]) -> TargetSource:
+def make_training_source(
+    target: str, options: Mapping, dataset: DemoDataset, tasks: Sequence[str]
+) -> TargetSource:
     """The source of ``target`` for a run on ``dataset``'s episodes of ``tasks``; one-line errors."""
     options = dict(options)
     if target == "demo_reanchored":  # privileged diagnostic: a perfect receding-horizon predictor

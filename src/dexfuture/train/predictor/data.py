@@ -83,11 +83,8 @@ class PredictorWindows:
         out["episode"] = torch.from_numpy(self.index[ids, 0].copy())
         out["t"] = torch.from_numpy(self.index[ids, 1].copy())
         if self.features is not None:
-            out["features"] = torch.from_numpy(
-                self.features.read(
-                    self.dataset.history_rows(self.index[ids, 0], self.index[ids, 1], self.history + 1).reshape(-1)
-                )
-            )
+            out["features"] = torch.from_numpy(self.features.read(
+                self.dataset.history_rows(self.index[ids, 0], self.index[ids, 1], self.history + 1).reshape(-1)))
             out["features"] = out["features"].reshape(len(ids), self.history + 1, *out["features"].shape[1:])
         return out
 

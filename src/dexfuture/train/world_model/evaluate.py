@@ -57,9 +57,8 @@ def rollout_errors(model: WorldModel, windows: TransitionWindows, *, horizons: S
         guesses = (("world_model", pred[:, h - 1]), ("copy_last", start),
                    ("constant_velocity", constant_velocity(start, h * dt)))  # fmt: skip
         for name, guess in guesses:
-            rows.append(
-                {"model": name, "horizon": int(h), "windows": int(num_windows), **_errors(guess, true[:, h - 1])}
-            )
+            rows.append({"model": name, "horizon": int(h), "windows": int(num_windows),
+                         **_errors(guess, true[:, h - 1])})
     return rows
 
 

@@ -89,18 +89,12 @@ def record_transitions(config: RecordConfig, *, progress: bool = True) -> Path:
     demos = load_episodes(dataset, split=c.split, tasks=list(c.tasks) or None)
     ckpt = _driver_policy(c.driver)
     if ckpt is None:
-        env_cfg = planner_env_config(
-            EnvConfig(thresholds=c.thresholds, seed=c.seed, train_contact_margin_m=c.contact_margin_m)
-        )
+        env_cfg = planner_env_config(EnvConfig(thresholds=c.thresholds, seed=c.seed,
+                                               train_contact_margin_m=c.contact_margin_m))
         source, policy = make_target_source("demo"), None
     else:
-        env_cfg = replace(
-            ckpt.env_config,
-            thresholds=c.thresholds,
-            seed=c.seed,
-            random_start=False,
-            train_contact_margin_m=c.contact_margin_m,
-        )
+        env_cfg = replace(ckpt.env_config, thresholds=c.thresholds, seed=c.seed, random_start=False,
+                          train_contact_margin_m=c.contact_margin_m)
         source, policy = make_target_source(ckpt.target), ckpt.policy
     plan_cfg = planner_env_config(env_cfg)
     jobs = [(d, r) for r in range(c.rollouts_per_demo) for d in range(len(demos))]

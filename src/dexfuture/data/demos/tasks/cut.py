@@ -57,10 +57,6 @@ GRIP_X = 0.10  # m, handle axis this far along the fingers from the wrist (just 
 GRIP_CLEARANCE = 0.002  # m, open-hand gap between the palm's volar surface (PALM_RADIUS) and the handle
 GRIP_Z = -0.01  # m, handle centre across the palm (index MCP at +0.026, pinky at −0.031)
 GRIP_THUMB = 0.95  # thumb opposition of the pre-shape (closes over the handle)
-# rad: the knife grip closes this much past its planned press (DemoScript.grasp). 0: at 0.05 the floor cut the bread
-# in 21 / 24 validation demos against 20 / 24, for a 66 N grip on a 180 g knife, and a knife that no longer gives in
-# the hand dragged the apple, held down by one fingertip, out of the claw (1 / 24 cut against 24 / 24).
-KNIFE_GRIP_SQUEEZE = 0.0
 # Apple claw (left hand): fingers pointing right, curled so their tips point down; the middle fingertip
 # presses on the apple's top APPLE_PRESS_AT × its radius left of the apex (a near-vertical press that the
 # table balances), the palm tipped APPLE_TILT rad down towards the fingers, the knife APPLE_CUT_CLEARANCE
@@ -187,13 +183,10 @@ def generate_cut(scene, entities: list[EntitySpec], rng: np.random.Generator, *,
     s.place(0, (0.0, -0.3), q_knife, z=TABLE_TOP_Z + 0.4)
     knife_axes_in_hand = np.stack([[0.0, 0.0, 1.0], [0.0, 1.0, 0.0], [-1.0, 0.0, 0.0]], axis=1)
     knife_in_hand = Pose.of([GRIP_X, PALM_RADIUS + hr + GRIP_CLEARANCE, GRIP_Z], mat_to_quat(knife_axes_in_hand))
-    s.grasp(
-        RIGHT,
-        knife_in_hand.inverse(),
-        preshape(curl=0.1, thumb_opposition=GRIP_THUMB),
-        include_table=False,
-        squeeze=KNIFE_GRIP_SQUEEZE,
-    )
+    # No use squeeze (DemoScript.grasp), unlike the brush and the spoon: at 0.05 rad the floor cut the bread in 21 / 24
+    # validation demos against 20 / 24, for a 66 N grip on a 180 g knife, and a knife that no longer gives in the
+    # hand dragged the apple, held down by one fingertip, out of the claw (1 / 24 cut against 24 / 24).
+    s.grasp(RIGHT, knife_in_hand.inverse(), preshape(curl=0.1, thumb_opposition=GRIP_THUMB), include_table=False)
     _left_grasp(s, obj, obj_rest, rng)
 
     # The blade comes down right of the left hand (−y), leaving a slice of 1.5–2.5 cm of bread or a
