@@ -109,3 +109,33 @@ def test_kl_adaptive_lr_ignores_the_trivial_first_minibatch_and_backs_off_when_k
     ppo = PPO(policy, PPOHyperParams(epochs=4, minibatch=64, lr=5e-2, kl_target=0.008))
     out = ppo.update(batch, torch.Generator().manual_seed(0))
     assert out["approx_kl"] > 2 * 0.008 and ppo.lr < 5e-2
+
+
+def test_anchor_pulls_the_action_mean_to_the_action_0_policy_and_reports_its_kl():
+    torch.manual_seed(0)
+    policy = make_policy(PolicyConfig(arch="mlp"))
+    with torch.no_grad():  # an actor whose mean is far from 0 (a fresh one starts near it)
+        for p in policy.parameters():
+            p.add_(0.05 * torch.randn_like(p))
+    batch = _fake_batch(policy, n=256)
+    batch["advantages"] = torch.zeros(256)  # no policy-gradient signal: only the anchor moves the mean
+
+    def mean_sq() -> float:
+        with torch.no_grad():
+            return float(policy.distribution(batch["obs"])[0].loc.pow(2).sum(-1).mean())
+
+    def kl0() -> float:
+        with torch.no_grad():
+            dist = policy.distribution(batch["obs"])[0]
+            return float((dist.loc.pow(2) / (2 * dist.scale.pow(2))).sum(-1).mean())
+
+    before, kl_before = mean_sq(), kl0()
+    assert before > 0.1
+    hp = PPOHyperParams(epochs=1, minibatch=256, lr=1e-3, kl_target=1e9, value_coef=0.0)
+    out = PPO(policy, hp).update(batch, torch.Generator().manual_seed(0))
+    assert out["anchor_kl"] == pytest.approx(kl_before, rel=1e-4)  # reported even when off: the drift from 0
+    assert mean_sq() == pytest.approx(before, rel=1e-6)  # off (coef 0) and no signal: the mean stays
+    ppo = PPO(policy, PPOHyperParams(epochs=20, minibatch=256, lr=1e-3, kl_target=1e9, value_coef=0.0,
+                                     anchor_coef=1.0))  # fmt: skip
+    ppo.update(batch, torch.Generator().manual_seed(0))
+    assert mean_sq() < 0.5 * before

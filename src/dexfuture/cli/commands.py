@@ -198,7 +198,7 @@ def train_policy(cfg: TrainPolicyCommand) -> list[dict]:
         tasks=tuple(resolve_tasks(cfg.tasks)) if cfg.tasks != "all" else (), iterations=cfg.iterations,
         horizon=cfg.horizon, num_envs=cfg.num_envs, seed=cfg.seed, checkpoint_every=cfg.checkpoint_every,
         ppo=PPOHyperParams(minibatch=cfg.minibatch, epochs=cfg.epochs, lr=cfg.lr, kl_target=cfg.kl_target,
-                           max_log_std=cfg.max_log_std, precision=cfg.precision),
+                           max_log_std=cfg.max_log_std, precision=cfg.precision, anchor_coef=cfg.anchor),
         anneal=_anneal(cfg),
         env={"wrist_action": cfg.wrist_action, "action_base": cfg.action_base, "thresholds": cfg.thresholds,
              "first_frame_start": cfg.first_frame_start, "task_sampling": cfg.task_sampling,

@@ -234,6 +234,8 @@ class TrainPolicyCommand(Command):
     max_log_std: float | None = arg(
         None, help="ceiling on the policy's log std, kept after every update (fine-tuning with less noise)"
     )
+    anchor: float = arg(0.0, help="weight of the PPO loss term coef·KL(π ‖ N(0, σ)) = coef·Σ μ²/2σ²: pulls the action "
+                        "mean to 0, which on the residual action is the PD floor (0 = off)", at_least=0.0)
     init_log_std: float | None = arg(
         None, help="initial log std of the Gaussian policy, in action units (default: PolicyConfig's, -2)"
     )

@@ -1,4 +1,5 @@
-"""PPO update (clipped objective, value/advantage normalisation, KL-adaptive learning rate).
+"""PPO update (clipped objective, value/advantage normalisation, KL-adaptive learning rate, optional anchor
+to the action-0 policy).
 
 ``PPOHyperParams.precision = "bf16"`` runs each minibatch's forward and backward in bf16 (manual mixed
 precision: the policy's fp32 parameters are cast per step, gradients come back to them in fp32, and the
@@ -41,6 +42,12 @@ class PPOHyperParams:
     # losses within ~1e-3 relative of fp32 (tests/train/test_precision.py). Roll out in the same precision
     # (policy(obs, precision=...)), or the first ratios carry the bf16 error of log π (~2 % for linktf_demo)
     precision: str = "fp32"
+    # weight of the anchor term ``coef · E_s[KL(π(·|s) ‖ N(0, σ))]`` = ``coef · E_s[Σ_d μ_d(s)² / (2 σ_d²)]``
+    # (σ detached): a direct, low-variance pull of the action mean back to 0, the action-0 policy of the
+    # same noise. On the residual action (``EnvConfig.action_base="target"``) that policy is the PD floor,
+    # so the learned part moves off it only where the advantages consistently pay for a correction; the
+    # −β‖a‖² reward term pulls the same way but through the returns' noise. 0 = off (the update unchanged)
+    anchor_coef: float = 0.0
 
 
 class PPO:
@@ -99,7 +106,7 @@ class PPO:
         self.value_norm.update(all_gather_cat(batch["returns"])[:, None])
         ret_n = self.value_norm(batch["returns"][:, None])[:, 0]
         b = adv.shape[0]
-        stats = {"policy_loss": 0.0, "value_loss": 0.0, "entropy": 0.0, "clip_frac": 0.0}
+        stats = {"policy_loss": 0.0, "value_loss": 0.0, "entropy": 0.0, "clip_frac": 0.0, "anchor_kl": 0.0}
         n_mb = 0
         kls: list[float] = []
         last_values = torch.full((b,), float("nan"))  # the critic on each sample in the last epoch
@@ -128,7 +135,10 @@ class PPO:
                 pg = -torch.min(ratio * a, torch.clamp(ratio, 1 - hp.clip, 1 + hp.clip) * a).mean()
                 v_loss = 0.5 * (value - ret_n[idx]).pow(2).mean()
                 ent = dist.entropy().sum(-1).mean()
+                anchor_kl = (dist.loc.pow(2) / (2 * dist.scale.detach().pow(2))).sum(-1).mean()
                 loss = pg + hp.value_coef * v_loss - hp.entropy_coef * ent
+                if hp.anchor_coef:
+                    loss = loss + hp.anchor_coef * anchor_kl
                 self.optimizer.zero_grad()
                 loss.backward()
                 average_gradients(self.policy.parameters())
@@ -139,6 +149,7 @@ class PPO:
                 stats["policy_loss"] += pg.item()
                 stats["value_loss"] += v_loss.item()
                 stats["entropy"] += ent.item()
+                stats["anchor_kl"] += anchor_kl.item()
                 if epoch == hp.epochs - 1:
                     last_values[idx] = value.detach()
                 n_mb += 1
