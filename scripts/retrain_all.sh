@@ -7,9 +7,10 @@
 #
 # Stages resume: every `train` command continues from the checkpoints in its --out, so an interrupted
 # script can simply be run again. On the 2-core CPU the bundled models were trained on: demos ~1 h, each
-# policy 1-2 h (bf16 on AMX cores; set POLICY_PRECISION=fp32 on CPUs without bf16 matrix units, where it
-# is the faster one), each fold predictor ~25 min, the evaluations ~1.5 h. The shipped weights are the
-# picks below (made on the validation demos); the recipes are in docs/suite.md and docs/predictor.md.
+# transformer policy ~20 min and the MLP ~7 min (bf16 on AMX cores; set POLICY_PRECISION=fp32 on CPUs
+# without bf16 matrix units, where it is the faster one), each fold predictor ~25 min, the evaluations
+# ~1.5 h. The shipped weights are the picks below (made on the validation demos); the recipes are in
+# docs/suite.md and docs/predictor.md.
 # No DexFuture policy (trained on predicted targets) is bundled yet: its two PPO stages run last, with
 # the recipe of docs/hierarchy.md, and Table 1 evaluates it beside the rest.
 set -euo pipefail
@@ -32,8 +33,9 @@ run dexfuture demos generate --tasks all --per-task 8 --seed 1000 --workers "$WO
 
 # 2. the three tracking policies (Table 1's oracle block): one recipe and budget, the six training tasks
 TRAIN_TASKS=cut_bread,pour_mug,shear_paper,stir_bowl,wipe_board_big,wipe_board_small
+#    (--anchor 0.1: the PPO loss's pull of the action mean back to action 0, the PD floor; docs/suite.md)
 R=(--data "$OUT/demos/train40" --tasks "$TRAIN_TASKS" --iterations 400 --num-envs 32 --horizon 32 --minibatch 512
-   --epochs 2 --first-frame-start 0.5 --checkpoint-every 25 --seed 0)
+   --epochs 2 --first-frame-start 0.5 --checkpoint-every 25 --seed 0 --anchor 0.1)
 run dexfuture train policy "${R[@]}" --arch linktf --target demo --critic mlp --precision "$POLICY_PRECISION" \
     --out "$OUT/runs/linktf_demo"
 run dexfuture train policy "${R[@]}" --arch linktf --target none --critic mlp --precision "$POLICY_PRECISION" \
@@ -45,8 +47,9 @@ for name in linktf_demo linktf_none mlp_demo; do
     run dexfuture eval compare --data "$OUT/demos/val24" --split all --episodes 24 --no-video \
         --out "$OUT/val/$name" --policies "$OUT/runs/$name/checkpoints/iter_000250,$OUT/runs/$name/checkpoints/iter_000400,$OUT/runs/${name}_avg300_400"
 done
-# the shipped picks (on validation): the tail means of the transformers, iteration 250 of the MLP
-LINKTF_DEMO="$OUT/runs/linktf_demo_avg300_400"
+# the shipped picks (on validation): iteration 250 of the demo-target rows, the tail mean of the no-target
+# transformer (every candidate of it 0 %)
+LINKTF_DEMO="$OUT/runs/linktf_demo/checkpoints/iter_000250"
 LINKTF_NONE="$OUT/runs/linktf_none_avg300_400"
 MLP_DEMO="$OUT/runs/mlp_demo/checkpoints/iter_000250"
 
