@@ -216,7 +216,7 @@ FLAGS = {
                           "--grasp-squeeze", "--action-l2",  # session 21
                           "--train-contact-margin",  # session 17
                           "--epochs",
-                          "--lr", "--kl-target", "--max-log-std", "--init-log-std",
+                          "--lr", "--kl-target", "--max-log-std", "--anchor", "--init-log-std",
                           "--anneal", "--final-max-log-std", "--final-train-contact-margin",
                           "--init-log-std-fingers",  # session 21 (issue 12)
                           "--critic", "--torch-threads",
